@@ -1,0 +1,153 @@
+//! The typed schema of endo-edge's one TOML configuration file, with defaults and validation.
+//!
+//! Every key has a documented default (the `Default` impls below mirror `config/sim.toml`), unknown
+//! keys are rejected, and every number is checked against its allowed range. Errors name the file,
+//! the key and what is allowed:
+//!
+//! ```
+//! let err = config::Config::from_toml_str("demo.toml", "[source]\nfps = 0\n").unwrap_err();
+//! assert_eq!(
+//!     err.to_string(),
+//!     "demo.toml: key `source.fps` = 0 is out of range; allowed: 1 to 240"
+//! );
+//! ```
+#![forbid(unsafe_code)]
+
+mod error;
+mod schema;
+mod validate;
+
+pub use error::{ConfigError, ConfigResult};
+pub use schema::*;
+
+use std::path::Path;
+
+/// Compile-time maximum of `pipeline.pool_frames`: the frame pool never holds more slots.
+pub const MAX_POOL_FRAMES: usize = 64;
+/// Compile-time maximum capacity of any ring between stages.
+pub const MAX_RING_CAPACITY: usize = 64;
+/// Largest frame width and height any source may deliver.
+pub const MAX_FRAME_SIDE: u32 = 4096;
+
+impl Config {
+    /// Reads, parses and validates the configuration file at `path`.
+    pub fn load(path: impl AsRef<Path>) -> ConfigResult<Self> {
+        let path = path.as_ref();
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            file: file.clone(),
+            source,
+        })?;
+        Self::from_toml_str(&file, &text)
+    }
+
+    /// Parses and validates configuration text; `file` names it in error messages.
+    pub fn from_toml_str(file: &str, text: &str) -> ConfigResult<Self> {
+        let de = toml::Deserializer::new(text);
+        let cfg: Config = serde_path_to_error::deserialize(de)
+            .map_err(|e| error::parse_error(file, text, e))?;
+        validate::validate(&cfg).map_err(|v| v.into_error(file))?;
+        Ok(cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> String {
+        match Config::from_toml_str("t.toml", text) {
+            Ok(_) => panic!("expected an error for {text:?}"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn empty_file_gives_documented_defaults() {
+        let cfg = Config::from_toml_str("t.toml", "").expect("defaults are valid");
+        assert_eq!(cfg, Config::default());
+        assert_eq!(cfg.source.kind, SourceKind::Sim);
+        assert_eq!(cfg.source.fps, 30.0);
+        assert_eq!(cfg.enhancer.kind, EnhancerKind::Bicubic);
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_its_line() {
+        let e = err("[source]\nfps = 30\nframerate = 30\n");
+        assert!(e.starts_with("t.toml: line 3"), "{e}");
+        assert!(e.contains("`source.framerate`"), "{e}");
+        assert!(e.contains("unknown key"), "{e}");
+    }
+
+    #[test]
+    fn unknown_table_is_named() {
+        let e = err("[sourse]\nfps = 30\n");
+        assert!(e.contains("`sourse`"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_names_key_and_expected_type() {
+        let e = err("[pipeline]\npool_frames = \"eight\"\n");
+        assert!(e.contains("line 2"), "{e}");
+        assert!(e.contains("`pipeline.pool_frames`"), "{e}");
+        assert!(e.ends_with("expected a whole number"), "{e}");
+    }
+
+    #[test]
+    fn bad_enum_lists_allowed_values() {
+        let e = err("[sim]\nprofile = \"spin\"\n");
+        assert!(e.contains("`sim.profile`"), "{e}");
+        assert!(e.contains("slow-survey"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_names_key_value_and_range() {
+        let e = err("[pipeline]\npool_frames = 1000\n");
+        assert_eq!(
+            e,
+            "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64"
+        );
+        let e = err("[pipeline.rings.capture]\ncapacity = 0\n");
+        assert!(e.contains("`pipeline.rings.capture.capacity` = 0"), "{e}");
+    }
+
+    #[test]
+    fn all_range_errors_are_reported_together() {
+        let e = err("[source]\nfps = 0\nwidth = 1\n");
+        assert!(e.contains("`source.fps`"), "{e}");
+        assert!(e.contains("`source.width`"), "{e}");
+    }
+
+    #[test]
+    fn pool_must_cover_the_rings() {
+        let e = err(
+            "[pipeline]\npool_frames = 4\n[pipeline.rings.capture]\ncapacity = 8\n",
+        );
+        assert!(e.contains("`pipeline.pool_frames`"), "{e}");
+    }
+
+    #[test]
+    fn replay_needs_a_directory() {
+        let e = err("[source]\nkind = \"replay\"\n");
+        assert!(e.contains("`replay.dir`"), "{e}");
+    }
+
+    #[test]
+    fn missing_file_is_named() {
+        let e = Config::load("/nonexistent/endo.toml").unwrap_err().to_string();
+        assert!(e.starts_with("/nonexistent/endo.toml: cannot read"), "{e}");
+    }
+
+    #[test]
+    fn shipped_files_are_valid() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        for name in ["sim.toml", "v4l2.toml", "replay-phantom.toml"] {
+            let path = root.join(name);
+            if let Err(e) = Config::load(&path) {
+                panic!("{name}: {e}");
+            }
+        }
+        let sim = Config::load(root.join("sim.toml")).expect("sim.toml");
+        assert_eq!(sim, Config::default(), "sim.toml must mirror the defaults in code");
+    }
+}

@@ -1,0 +1,390 @@
+//! The schema: one struct per TOML table. Defaults here mirror `config/sim.toml`.
+
+use serde::Deserialize;
+use std::path::PathBuf;
+
+/// The whole configuration file.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// `[device]`: identity of this appliance.
+    pub device: DeviceConfig,
+    /// `[source]`: where frames come from and how fast.
+    pub source: SourceConfig,
+    /// `[sim]`: the simulated endoscope, used when `source.kind = "sim"`.
+    pub sim: SimConfig,
+    /// `[replay]`: a directory of recorded frames, used when `source.kind = "replay"`.
+    pub replay: ReplayConfig,
+    /// `[v4l2]`: a live video device, used when `source.kind = "v4l2"`.
+    pub v4l2: V4l2Config,
+    /// `[pipeline]`: pool, rings and scheduling mode.
+    pub pipeline: PipelineConfig,
+    /// `[preprocess]`: field-of-view crop and brightness normalisation.
+    pub preprocess: PreprocessConfig,
+    /// `[enhancer]`: the resolution enhancer on the keyframe path.
+    pub enhancer: EnhancerConfig,
+    /// `[stats]`: status output.
+    pub stats: StatsConfig,
+}
+
+/// `[device]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeviceConfig {
+    /// Name of this tower on the network; letters, digits, `-` and `_`. Default `"tower-1"`.
+    pub name: String,
+}
+
+impl Default for DeviceConfig {
+    fn default() -> Self {
+        Self { name: "tower-1".into() }
+    }
+}
+
+/// Which source feeds the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SourceKind {
+    /// The hil-sim simulated endoscope.
+    Sim,
+    /// A directory of PNG/JPEG frames.
+    Replay,
+    /// A V4L2 video device.
+    V4l2,
+}
+
+/// `[source]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SourceConfig {
+    /// `sim`, `replay` or `v4l2`. Default `sim`.
+    pub kind: SourceKind,
+    /// Frame rate in frames per second, 1 to 240. Default 30. In real-time mode the source is
+    /// paced at this rate; in lockstep mode it sets the simulated clock only.
+    pub fps: f64,
+    /// Frame width in pixels, 64 to 4096 (sim and v4l2). Default 640.
+    pub width: u32,
+    /// Frame height in pixels, 64 to 4096 (sim and v4l2). Default 480.
+    pub height: u32,
+}
+
+impl Default for SourceConfig {
+    fn default() -> Self {
+        Self { kind: SourceKind::Sim, fps: 30.0, width: 640, height: 480 }
+    }
+}
+
+/// Named camera motion profiles of the simulator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MotionProfile {
+    /// A slow sweep across the cavity wall.
+    SlowSurvey,
+    /// Fast side-to-side panning.
+    FastPan,
+    /// Advancing towards the tissue and back.
+    PushIn,
+    /// A nearly still scope with physiological hand tremor.
+    Tremor,
+}
+
+impl MotionProfile {
+    /// Every profile, in documentation order.
+    pub const ALL: [MotionProfile; 4] =
+        [Self::SlowSurvey, Self::FastPan, Self::PushIn, Self::Tremor];
+
+    /// The profile's name as written in the config and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::SlowSurvey => "slow-survey",
+            Self::FastPan => "fast-pan",
+            Self::PushIn => "push-in",
+            Self::Tremor => "tremor",
+        }
+    }
+}
+
+impl std::str::FromStr for MotionProfile {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|p| p.name() == s).ok_or_else(|| {
+            format!(
+                "unknown motion profile `{s}`; allowed: {}",
+                Self::ALL.map(|p| p.name()).join(", ")
+            )
+        })
+    }
+}
+
+/// `[sim]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Seed of the scene and of the motion; the same seed renders the same frames. Default 7.
+    pub seed: u64,
+    /// Camera motion profile. Default `slow-survey`.
+    pub profile: MotionProfile,
+    /// Horizontal field of view of the simulated lens in degrees, 30 to 120. Default 70.
+    pub hfov_deg: f64,
+    /// Slow breathing deformation of the cavity wall. Default true.
+    pub breathing: bool,
+    /// Standard deviation of sensor noise in 8-bit levels, 0 to 20. Default 2.
+    pub noise_sigma: f64,
+    /// Radius of the circular field of view as a fraction of the image height, 0.3 to 1.0.
+    /// Default 0.55 (the circle is clipped slightly at the top and bottom).
+    pub fov_radius: f64,
+    /// Render the surgical tool held still in view. Default true.
+    pub tool: bool,
+    /// Threads that render each frame, 1 to 16 (row bands). Default 2.
+    pub render_threads: u32,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            seed: 7,
+            profile: MotionProfile::SlowSurvey,
+            hfov_deg: 70.0,
+            breathing: true,
+            noise_sigma: 2.0,
+            fov_radius: 0.55,
+            tool: true,
+            render_threads: 2,
+        }
+    }
+}
+
+/// `[replay]`
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Directory of `.png` / `.jpg` / `.jpeg` frames, played in file-name order. Relative paths
+    /// are taken from the working directory. Required when `source.kind = "replay"`.
+    pub dir: Option<PathBuf>,
+    /// Start again from the first frame after the last. Default false.
+    #[serde(rename = "loop")]
+    pub looping: bool,
+}
+
+/// Pixel formats a V4L2 device may deliver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PixelFormat {
+    /// Packed YUV 4:2:2.
+    Yuyv,
+    /// Motion JPEG.
+    Mjpeg,
+    /// Packed 8-bit RGB.
+    Rgb24,
+    /// Planar Y with interleaved UV at half resolution.
+    Nv12,
+}
+
+/// `[v4l2]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct V4l2Config {
+    /// Device node. Default `/dev/video0`.
+    pub device: PathBuf,
+    /// Requested pixel format. Default `yuyv`.
+    pub pixel_format: PixelFormat,
+    /// Number of mmap streaming buffers, 4 to 32. Default 4.
+    pub buffers: u32,
+}
+
+impl Default for V4l2Config {
+    fn default() -> Self {
+        Self { device: PathBuf::from("/dev/video0"), pixel_format: PixelFormat::Yuyv, buffers: 4 }
+    }
+}
+
+/// What a ring does when its consumer falls behind and it is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WhenFull {
+    /// The oldest queued frame is dropped to make room (keeps latency lowest).
+    OverwriteOldest,
+    /// The new frame is dropped.
+    DropNewest,
+}
+
+/// Declares a ring's config table; each ring has its own defaults for keys left out.
+macro_rules! ring_config {
+    ($(#[$doc:meta])* $name:ident, $capacity:expr, $when_full:expr) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+        #[serde(deny_unknown_fields, default)]
+        pub struct $name {
+            /// Slots in the ring, 1 to 64.
+            pub capacity: usize,
+            /// Policy when full in real-time mode (lockstep mode never drops).
+            pub when_full: WhenFull,
+        }
+
+        impl Default for $name {
+            fn default() -> Self {
+                Self { capacity: $capacity, when_full: $when_full }
+            }
+        }
+    };
+}
+
+ring_config!(
+    /// `[pipeline.rings.capture]`: source to preprocessing. Default capacity 4, `overwrite-oldest`.
+    CaptureRingConfig, 4, WhenFull::OverwriteOldest
+);
+ring_config!(
+    /// `[pipeline.rings.enhance]`: preprocessing to the enhancer. Default capacity 2, `drop-newest`.
+    EnhanceRingConfig, 2, WhenFull::DropNewest
+);
+
+/// `[pipeline.rings]`
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RingsConfig {
+    /// Source to preprocessing.
+    pub capture: CaptureRingConfig,
+    /// Preprocessing to the enhancer.
+    pub enhance: EnhanceRingConfig,
+}
+
+/// `[pipeline]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Frame slots preallocated at start, 3 to 64; at least the ring capacities plus 3 (one
+    /// frame in each stage). Default 10.
+    pub pool_frames: usize,
+    /// Lockstep mode: nothing is dropped and every frame is processed in order. Default false.
+    pub lockstep: bool,
+    /// The rings between stages.
+    pub rings: RingsConfig,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self { pool_frames: 10, lockstep: false, rings: RingsConfig::default() }
+    }
+}
+
+/// How the circular field of view is found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FovMode {
+    /// Detected from the first frame that shows one (the dark border of the scope image).
+    Auto,
+    /// Given by `cx`, `cy` and `radius`.
+    Fixed,
+    /// No crop: the whole frame is used.
+    Off,
+}
+
+/// `[preprocess.fov]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FovConfig {
+    /// `auto`, `fixed` or `off`. Default `auto`.
+    pub mode: FovMode,
+    /// Luminance (0 to 255) below which a pixel counts as outside the optics, for `auto`.
+    /// Default 12.
+    pub threshold: u8,
+    /// Circle centre x in pixels, for `fixed`.
+    pub cx: f64,
+    /// Circle centre y in pixels, for `fixed`.
+    pub cy: f64,
+    /// Circle radius in pixels, for `fixed`; must be positive.
+    pub radius: f64,
+    /// Pixels trimmed inside the circle's edge (its blurred rim), 0 to 64. Default 2.
+    pub margin: f64,
+}
+
+impl Default for FovConfig {
+    fn default() -> Self {
+        Self { mode: FovMode::Auto, threshold: 12, cx: 0.0, cy: 0.0, radius: 0.0, margin: 2.0 }
+    }
+}
+
+/// `[preprocess.brightness]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BrightnessConfig {
+    /// Normalise brightness. Default true.
+    pub enabled: bool,
+    /// Mean luminance inside the field of view after normalisation, 16 to 240. Default 110.
+    pub target_mean: f64,
+    /// Smallest gain applied, 0.1 to 1. Default 0.5.
+    pub min_gain: f64,
+    /// Largest gain applied, 1 to 16. Default 4.
+    pub max_gain: f64,
+    /// Pixels at or above this luminance (specular highlights) are left out of the mean, 128
+    /// to 255. Default 245.
+    pub highlight_level: u8,
+    /// Temporal smoothing of the gain, 0 (each frame on its own, as in the OmDF-SR paper) to
+    /// 0.99. Default 0.
+    pub smoothing: f64,
+}
+
+impl Default for BrightnessConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            target_mean: 110.0,
+            min_gain: 0.5,
+            max_gain: 4.0,
+            highlight_level: 245,
+            smoothing: 0.0,
+        }
+    }
+}
+
+/// `[preprocess]`
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PreprocessConfig {
+    /// The circular field of view.
+    pub fov: FovConfig,
+    /// Brightness normalisation.
+    pub brightness: BrightnessConfig,
+}
+
+/// Which enhancer runs on the keyframe path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EnhancerKind {
+    /// No enhancement: frames keep their resolution.
+    None,
+    /// Bicubic upscaling (Keys, a = -0.5): the explicit baseline enhancer.
+    Bicubic,
+}
+
+/// `[enhancer]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnhancerConfig {
+    /// `none` or `bicubic`. Default `bicubic`.
+    pub kind: EnhancerKind,
+    /// Upscaling factor, 2 or 4. Default 2.
+    pub scale: u32,
+    /// Enhance every Nth frame, 1 to 1000 (until odometry chooses keyframes). Default 1.
+    pub every_nth: u32,
+}
+
+impl Default for EnhancerConfig {
+    fn default() -> Self {
+        Self { kind: EnhancerKind::Bicubic, scale: 2, every_nth: 1 }
+    }
+}
+
+/// `[stats]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StatsConfig {
+    /// Seconds between status lines, 0.1 to 3600. Default 2.
+    pub status_interval_s: f64,
+}
+
+impl Default for StatsConfig {
+    fn default() -> Self {
+        Self { status_interval_s: 2.0 }
+    }
+}

@@ -1,0 +1,264 @@
+//! The endo-edge appliance binary: command line, thread wiring, signals and statistics output.
+#![forbid(unsafe_code)]
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use config::{Config, MotionProfile, SourceKind};
+use pipeline::prelude::*;
+use pipeline::stats::PipelineReport;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// endo-edge: live endoscopic video in, super-resolved keyframes, poses and meshes out.
+#[derive(Parser)]
+#[command(name = "endo-edge", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the pipeline on the configured source until stopped (Ctrl-C / SIGTERM), a frame
+    /// limit, or the end of a recording.
+    Run(RunArgs),
+    /// Validate a configuration file; exits non-zero and names each problem.
+    CheckConfig {
+        /// The TOML file.
+        file: PathBuf,
+    },
+    /// Render a simulated sequence to disk (PNG frames, 16-bit depth, masks, 2×/4× views, TUM
+    /// poses, intrinsics) for OpenCV, Open3D or COLMAP.
+    SimExport(SimExportArgs),
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Configuration file.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// Stop after this many frames have been captured.
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// Lockstep mode: nothing dropped, every frame processed in order (overrides the config).
+    #[arg(long)]
+    lockstep: bool,
+    /// Write the final statistics as JSON to this file.
+    #[arg(long)]
+    stats_json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct SimExportArgs {
+    /// Camera motion profile: slow-survey, fast-pan, push-in or tremor.
+    #[arg(long, default_value = "slow-survey")]
+    profile: MotionProfile,
+    /// Length of the sequence in simulated seconds.
+    #[arg(long)]
+    seconds: f64,
+    /// Output directory (created).
+    #[arg(long)]
+    out: PathBuf,
+    /// Configuration whose `[source]` size and rate and `[sim]` settings are used.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// Seed (overrides the config).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Super-resolved views to write, comma-separated: 2, 4 or "none".
+    #[arg(long, default_value = "2,4")]
+    hr: String,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Run(args) => run(args),
+        Command::CheckConfig { file } => check_config(&file),
+        Command::SimExport(args) => sim_export(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+fn check_config(file: &Path) -> Result<std::process::ExitCode> {
+    match Config::load(file) {
+        Ok(_) => {
+            println!("{}: ok", file.display());
+            Ok(std::process::ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("{e}");
+            Ok(std::process::ExitCode::from(1))
+        }
+    }
+}
+
+fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
+    Ok(match cfg.source.kind {
+        SourceKind::Sim => {
+            let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
+            Box::new(hil_sim::SimSource::with_threads(sim, cfg.sim.render_threads as usize))
+        }
+        SourceKind::Replay => {
+            let dir = cfg.replay.dir.as_deref().context("replay.dir is required for a replay source")?;
+            Box::new(ReplaySource::open(dir, cfg.source.fps, cfg.replay.looping)?)
+        }
+        SourceKind::V4l2 => bail!(
+            "source.kind = \"v4l2\" ({}): V4L2 capture is not part of this build yet; use \"sim\" or \"replay\"",
+            cfg.v4l2.device.display()
+        ),
+    })
+}
+
+fn run(args: RunArgs) -> Result<std::process::ExitCode> {
+    let mut cfg = Config::load(&args.config)?;
+    if args.lockstep {
+        cfg.pipeline.lockstep = true;
+    }
+    let source = make_source(&cfg)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("cannot install the SIGINT/SIGTERM handler")?;
+    }
+    tracing::info!(
+        config = %args.config.display(),
+        source = source.name(),
+        lockstep = cfg.pipeline.lockstep,
+        "starting"
+    );
+    let running = pipeline::standard_pipeline(&cfg, source)
+        .max_frames(args.frames)
+        .stop_flag(Arc::clone(&stop))
+        .start()?;
+    let started = Instant::now();
+    let interval = Duration::from_secs_f64(cfg.stats.status_interval_s);
+    let mut next_status = started + interval;
+    let mut prev = (started, 0);
+    while !running.is_finished() {
+        std::thread::sleep(Duration::from_millis(20));
+        if args.seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
+            running.stop();
+        }
+        if Instant::now() >= next_status {
+            tracing::info!("{}", running.monitor().status_line(&mut prev));
+            next_status += interval;
+        }
+    }
+    let report = running.join();
+    print_report(&report);
+    if let Some(path) = &args.stats_json {
+        let json = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
+        tracing::info!(file = %path.display(), "statistics written");
+    }
+    if let Some(e) = &report.source_error {
+        eprintln!("error: the source stopped: {e}");
+        return Ok(std::process::ExitCode::from(1));
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+fn ms(us: u64) -> f64 {
+    us as f64 / 1000.0
+}
+
+fn print_report(r: &PipelineReport) {
+    println!(
+        "{} frames in {:.1} s ({:.1} fps), {} dropped, {} source errors, {} late, mode {}",
+        r.completed,
+        r.duration_s,
+        r.fps,
+        r.dropped_total,
+        r.source.errors,
+        r.source.late,
+        if r.lockstep { "lockstep" } else { "real-time" }
+    );
+    println!("{:<18} {:>8} {:>9} {:>9} {:>9} {:>12} {:>12} {:>12}", "stage", "frames", "p50 ms", "p99 ms", "max ms", "cap p50 ms", "cap p99 ms", "cap max ms");
+    for s in &r.stages {
+        println!(
+            "{:<18} {:>8} {:>9.2} {:>9.2} {:>9.2} {:>12.2} {:>12.2} {:>12.2}",
+            s.name,
+            s.processed,
+            ms(s.latency_us.p50),
+            ms(s.latency_us.p99),
+            ms(s.latency_us.max),
+            ms(s.since_capture_us.p50),
+            ms(s.since_capture_us.p99),
+            ms(s.since_capture_us.max),
+        );
+    }
+    for ring in &r.rings {
+        println!(
+            "ring {:<10} capacity {:>2} {:<16} pushed {:>7} overwritten {:>5} dropped {:>5}",
+            ring.name, ring.capacity, ring.when_full, ring.pushed, ring.overwritten, ring.dropped_newest
+        );
+    }
+    if let Some(kib) = r.peak_rss_kib {
+        println!("peak RSS {:.1} MiB", kib as f64 / 1024.0);
+    }
+}
+
+fn sim_export(args: SimExportArgs) -> Result<std::process::ExitCode> {
+    let mut cfg = Config::load(&args.config)?;
+    cfg.sim.profile = args.profile;
+    if let Some(seed) = args.seed {
+        cfg.sim.seed = seed;
+    }
+    if !(args.seconds > 0.0 && args.seconds <= 3600.0) {
+        bail!("--seconds {} is out of range; allowed: more than 0, up to 3600", args.seconds);
+    }
+    let hr_scales: Vec<u32> = match args.hr.trim() {
+        "none" | "" => Vec::new(),
+        list => list
+            .split(',')
+            .map(|s| match s.trim() {
+                "2" => Ok(2),
+                "4" => Ok(4),
+                other => bail!("--hr: `{other}` is not a scale; allowed: 2, 4 or none"),
+            })
+            .collect::<Result<_>>()?,
+    };
+    let frames = (args.seconds * cfg.source.fps).round().max(1.0) as u64;
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
+    let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
+    let t0 = Instant::now();
+    let summary = hil_sim::export_sequence(
+        &sim,
+        &hil_sim::ExportOptions { out: args.out.clone(), frames, hr_scales, threads },
+    )?;
+    println!(
+        "wrote {} frames of {} ({}x{}, HR {:?}) to {} in {:.1} s",
+        summary.frames,
+        args.profile.name(),
+        summary.intrinsics.width,
+        summary.intrinsics.height,
+        summary.hr_scales,
+        summary.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(std::process::ExitCode::SUCCESS)
+}

@@ -1,0 +1,167 @@
+//! The `endo-edge` command line, end to end: exit codes, messages, statistics, signals, export.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_endo-edge"));
+    c.current_dir(repo_root());
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A small, fast simulated configuration written to `dir`.
+fn small_config(dir: &Path, extra: &str) -> PathBuf {
+    let path = dir.join("small.toml");
+    std::fs::write(
+        &path,
+        format!("[source]\nwidth = 160\nheight = 120\nfps = 30.0\n[stats]\nstatus_interval_s = 0.2\n{extra}"),
+    )
+    .expect("write config");
+    path
+}
+
+#[test]
+fn check_config_accepts_the_shipped_files() {
+    for f in ["config/sim.toml", "config/v4l2.toml", "config/replay-phantom.toml"] {
+        let out = bin().args(["check-config", f]).output().expect("runs");
+        assert!(out.status.success(), "{f}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+}
+
+#[test]
+fn check_config_names_file_key_and_range() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, "[pipeline]\npool_frames = 200\n").expect("write");
+    let out = bin().arg("check-config").arg(&bad).output().expect("runs");
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml") && err.contains("`pipeline.pool_frames` = 200") && err.contains("3 to 64"), "{err}");
+
+    let out = bin().args(["check-config", "/nonexistent.toml"]).output().expect("runs");
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.toml: cannot read"));
+}
+
+#[test]
+fn run_writes_statistics_per_stage() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let stats = tmp.path().join("stats.json");
+    let out = bin()
+        .args(["run", "--lockstep", "--frames", "60", "--config"])
+        .arg(&cfg)
+        .arg("--stats-json")
+        .arg(&stats)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("60 frames") && stdout.contains("enhance-bicubic"), "{stdout}");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    assert_eq!(json["completed"], 60);
+    assert_eq!(json["dropped_total"], 0);
+    let stages: Vec<&str> = json["stages"].as_array().expect("stages").iter().filter_map(|s| s["name"].as_str()).collect();
+    assert_eq!(stages, ["capture", "preprocess", "enhance-bicubic"]);
+    for s in json["stages"].as_array().expect("stages") {
+        assert!(s["latency_us"]["p99"].as_u64().is_some_and(|v| v > 0), "{s}");
+        assert!(s["since_capture_us"]["max"].as_u64() >= s["latency_us"]["p50"].as_u64());
+    }
+}
+
+#[test]
+fn sigterm_drains_writes_statistics_and_exits_zero() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let stats = tmp.path().join("stats.json");
+    let mut child = bin()
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .arg("--stats-json")
+        .arg(&stats)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("starts");
+    std::thread::sleep(Duration::from_millis(1500));
+    let killed = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().expect("kill runs");
+    assert!(killed.success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("endo-edge did not stop within 20 s of SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "{status:?}");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats written")).expect("json");
+    assert!(json["completed"].as_u64().is_some_and(|n| n > 5), "{json}");
+}
+
+#[test]
+fn unavailable_or_missing_inputs_fail_clearly() {
+    let out = bin().args(["run", "--config", "config/v4l2.toml", "--frames", "1"]).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/dev/video0"));
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "[replay]\ndir = \"/nonexistent/frames\"\n");
+    let text = std::fs::read_to_string(&cfg).expect("read").replace("[source]\n", "[source]\nkind = \"replay\"\n");
+    std::fs::write(&cfg, text).expect("write");
+    let out = bin().arg("run").arg("--config").arg(&cfg).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/frames"));
+}
+
+#[test]
+fn sim_export_writes_a_sequence_outside_tools_can_read() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let out_dir = tmp.path().join("seq");
+    let out = bin()
+        .args(["sim-export", "--profile", "push-in", "--seconds", "0.2", "--hr", "2,4", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let frames = 6;
+    for dir in ["rgb", "depth", "mask", "hr2", "hr4"] {
+        let n = std::fs::read_dir(out_dir.join(dir)).expect("dir").count();
+        assert_eq!(n, frames, "{dir}");
+    }
+    let rgb = image::open(out_dir.join("rgb/000000.png")).expect("png").to_rgb8();
+    assert_eq!(rgb.dimensions(), (160, 120));
+    let hr4 = image::open(out_dir.join("hr4/000005.png")).expect("png");
+    assert_eq!((hr4.width(), hr4.height()), (640, 480));
+    let depth = image::open(out_dir.join("depth/000003.png")).expect("png").to_luma16();
+    let centre = depth.get_pixel(80, 60)[0];
+    // 0.1 mm per count: a laparoscopic working distance of a few centimetres.
+    assert!((200..1500).contains(&centre), "{centre}");
+    let traj = std::fs::read_to_string(out_dir.join("groundtruth.txt")).expect("tum");
+    let poses: Vec<Vec<f64>> = traj
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| l.split_whitespace().map(|v| v.parse().expect("number")).collect())
+        .collect();
+    assert_eq!(poses.len(), frames);
+    for p in &poses {
+        assert_eq!(p.len(), 8);
+        let qn = (p[4] * p[4] + p[5] * p[5] + p[6] * p[6] + p[7] * p[7]).sqrt();
+        assert!((qn - 1.0).abs() < 1e-6);
+    }
+    let k: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("intrinsics.json")).expect("json")).expect("json");
+    assert_eq!(k["width"], 160);
+    assert_eq!(k["depth_unit_mm"], 0.1);
+    assert!(std::fs::read_to_string(out_dir.join("cameras.txt")).expect("colmap").contains("1 PINHOLE 160 120"));
+}

@@ -1,0 +1,203 @@
+//! The simulated endoscope of endo-edge: a procedural body cavity, a held tool, camera motion and
+//! ground truth.
+//!
+//! A [`Simulator`] renders 640×480 (or any size) RGB frames of a wet, vessel-textured cavity seen
+//! through a scope with its light at the lens, a circular field of view, vignetting and sensor
+//! noise; with each frame it knows the camera pose, metric depth, the intrinsics and the tool
+//! mask, and it can render the same view at 2× and 4× for super-resolution work. Everything is a
+//! pure function of the seed and the frame number.
+//!
+//! ```
+//! use hil_sim::Simulator;
+//! let mut cfg = config::Config::default();
+//! cfg.source.width = 160;
+//! cfg.source.height = 120;
+//! let sim = Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
+//! let frame = sim.render_frame(0, 1);
+//! assert_eq!(frame.rgb.len(), 160 * 120 * 3);
+//! assert!(frame.depth_mm.iter().any(|&z| z > 20.0 && z < 150.0));
+//! ```
+#![forbid(unsafe_code)]
+
+pub mod export;
+pub mod motion;
+pub mod noise;
+pub mod render;
+pub mod scene;
+mod source;
+
+pub use export::{ExportOptions, ExportSummary, export_sequence};
+pub use motion::Motion;
+pub use render::{RayTable, Renderer, Target, View};
+pub use scene::Scene;
+pub use source::SimSource;
+
+use config::SimConfig;
+use nalgebra::Isometry3;
+use pipeline::frame::Intrinsics;
+
+/// The simulated endoscope: a scene, a lens and a camera path.
+pub struct Simulator {
+    scene: Scene,
+    motion: Motion,
+    rays: RayTable,
+    intrinsics: Intrinsics,
+    fps: f64,
+    noise_sigma: f32,
+    fov_radius: f64,
+    seed: u64,
+}
+
+/// One rendered frame and its ground truth, in owned buffers.
+#[derive(Debug, Clone)]
+pub struct SimFrame {
+    /// RGB8, row-major.
+    pub rgb: Vec<u8>,
+    /// Z-depth in mm, 0 outside the field of view.
+    pub depth_mm: Vec<f32>,
+    /// 255 on the tool.
+    pub tool_mask: Vec<u8>,
+    /// The intrinsics of this image.
+    pub intrinsics: Intrinsics,
+    /// `world_from_camera`.
+    pub world_from_camera: Isometry3<f64>,
+    /// Scene time in seconds.
+    pub time_s: f64,
+}
+
+impl Simulator {
+    /// A simulator producing `width × height` frames at `fps`.
+    pub fn new(cfg: &SimConfig, width: u32, height: u32, fps: f64) -> Self {
+        let fx = f64::from(width) / 2.0 / (cfg.hfov_deg.to_radians() / 2.0).tan();
+        let intrinsics = Intrinsics {
+            fx,
+            fy: fx,
+            cx: (f64::from(width) - 1.0) / 2.0,
+            cy: (f64::from(height) - 1.0) / 2.0,
+            width,
+            height,
+        };
+        let rays = RayTable::new(&intrinsics, (cfg.fov_radius * f64::from(height)) as f32);
+        Self {
+            rays,
+            scene: Scene::new(cfg.seed, cfg.breathing, cfg.tool),
+            motion: Motion::new(cfg.profile, cfg.seed),
+            intrinsics,
+            fps,
+            noise_sigma: cfg.noise_sigma as f32,
+            fov_radius: cfg.fov_radius,
+            seed: cfg.seed,
+        }
+    }
+
+    /// The scene.
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+    /// The camera path.
+    pub fn motion(&self) -> &Motion {
+        &self.motion
+    }
+    /// Intrinsics of the native frames.
+    pub fn intrinsics(&self) -> Intrinsics {
+        self.intrinsics
+    }
+    /// The camera rays of the native frames.
+    pub fn rays(&self) -> &RayTable {
+        &self.rays
+    }
+
+    /// Camera rays for views at `scale` × the native resolution (computed now for scales
+    /// other than 1).
+    pub fn rays_at(&self, scale: u32) -> std::borrow::Cow<'_, RayTable> {
+        if scale == 1 {
+            std::borrow::Cow::Borrowed(&self.rays)
+        } else {
+            let view = self.view(0, scale);
+            std::borrow::Cow::Owned(RayTable::new(&view.intrinsics, view.fov_radius_px))
+        }
+    }
+
+    /// Frames per second of the simulated clock.
+    pub fn fps(&self) -> f64 {
+        self.fps
+    }
+    /// Scene time of frame `seq`.
+    pub fn time_of(&self, seq: u64) -> f64 {
+        seq as f64 / self.fps
+    }
+
+    /// The view of frame `seq` at `scale` × the native resolution. Only native frames carry
+    /// sensor noise: the 2× and 4× views are the clean ground truth.
+    pub fn view(&self, seq: u64, scale: u32) -> View {
+        let t = self.time_of(seq);
+        let intrinsics = if scale == 1 { self.intrinsics } else { self.intrinsics.scaled(scale) };
+        View {
+            intrinsics,
+            world_from_camera: self.motion.pose(t),
+            time_s: t,
+            fov_radius_px: (self.fov_radius * f64::from(intrinsics.height)) as f32,
+            noise_sigma: if scale == 1 { self.noise_sigma } else { 0.0 },
+            noise_key: noise::hash((seq as u32) ^ noise::hash(self.seed as u32 ^ 0x5e45)),
+        }
+    }
+
+    /// Renders frame `seq` at `scale` × resolution into owned buffers, using `threads` threads.
+    pub fn render_frame(&self, seq: u64, scale: u32) -> SimFrame {
+        self.render_frame_threads(seq, scale, 1)
+    }
+
+    /// As [`Simulator::render_frame`], splitting the rows over `threads` threads.
+    pub fn render_frame_threads(&self, seq: u64, scale: u32, threads: usize) -> SimFrame {
+        let view = self.view(seq, scale);
+        let k = view.intrinsics;
+        let (w, h) = (k.width as usize, k.height as usize);
+        let mut rgb = vec![0u8; w * h * 3];
+        let mut depth = vec![0f32; w * h];
+        let mut mask = vec![0u8; w * h];
+        let rays = self.rays_at(scale);
+        render_parallel(&Renderer::new(&self.scene), &view, &rays, &mut rgb, Some(&mut depth), Some(&mut mask), threads);
+        SimFrame { rgb, depth_mm: depth, tool_mask: mask, intrinsics: k, world_from_camera: view.world_from_camera, time_s: view.time_s }
+    }
+}
+
+/// Renders `view` into full-image buffers, splitting rows across `threads` scoped threads.
+pub fn render_parallel(
+    renderer: &Renderer<'_>,
+    view: &View,
+    rays: &RayTable,
+    rgb: &mut [u8],
+    depth: Option<&mut [f32]>,
+    mask: Option<&mut [u8]>,
+    threads: usize,
+) {
+    let (w, h) = (view.intrinsics.width as usize, view.intrinsics.height as usize);
+    let threads = threads.clamp(1, h.max(1));
+    if threads == 1 {
+        let mut t = Target { rgb, depth, mask };
+        renderer.render_rows(view, rays, 0, h as u32, &mut t);
+        return;
+    }
+    // Bands of whole guess blocks keep the output independent of the thread count.
+    let block = render::GUESS_BLOCK as usize;
+    let rows = h.div_ceil(threads).div_ceil(block) * block;
+    let mut depth_chunks: Vec<Option<&mut [f32]>> = match depth {
+        Some(d) => d.chunks_mut(rows * w).map(Some).collect(),
+        None => (0..threads).map(|_| None).collect(),
+    };
+    let mut mask_chunks: Vec<Option<&mut [u8]>> = match mask {
+        Some(m) => m.chunks_mut(rows * w).map(Some).collect(),
+        None => (0..threads).map(|_| None).collect(),
+    };
+    std::thread::scope(|s| {
+        for (i, rgb) in rgb.chunks_mut(rows * w * 3).enumerate() {
+            let depth = depth_chunks.get_mut(i).and_then(Option::take);
+            let mask = mask_chunks.get_mut(i).and_then(Option::take);
+            let n = (rgb.len() / (w * 3)) as u32;
+            s.spawn(move || {
+                let mut t = Target { rgb, depth, mask };
+                renderer.render_rows(view, rays, (i * rows) as u32, n, &mut t);
+            });
+        }
+    });
+}

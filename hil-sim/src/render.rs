@@ -1,0 +1,515 @@
+//! The renderer: one ray per pixel against the tool and the wall, shaded as an endoscope sees
+//! tissue — a light at the lens with inverse-square falloff, wet specular highlights, vessels,
+//! vignetting inside a circular field of view, and sensor noise.
+//!
+//! Texture detail is procedural and band-limited by each pixel's footprint, so a frame rendered
+//! at 2× or 4× shows real finer detail rather than an interpolated copy.
+
+use crate::noise::{RowRng, fast_atan2, hash, value2};
+use crate::scene::{DETAIL_FREQ, DetailTexel, JAW_LEN, Scene, ToolPart, WallSample};
+use nalgebra::{Isometry3, Point3, Vector3};
+use pipeline::frame::Intrinsics;
+use std::f32::consts::PI;
+
+/// Light power: a face-on wall at 60 mm with albedo 0.8 renders at about 60% of white.
+const LIGHT: f32 = 2600.0;
+/// Rows between restarts of the ray-cast guesses; bands of rows are split on multiples of it.
+pub const GUESS_BLOCK: u32 = 16;
+/// Widest image rendered (4× of 1024 columns).
+pub const MAX_WIDTH: usize = 4096;
+/// Wall distance tolerance of the ray cast, mm.
+const TOL: f32 = 4e-3;
+/// Light scattered back from the rest of the cavity.
+const AMBIENT: f32 = 0.05;
+
+/// What to draw besides the colour image.
+pub struct Target<'a> {
+    /// RGB8, `3 × width × rows` bytes.
+    pub rgb: &'a mut [u8],
+    /// Z-depth in millimetres (0 outside the field of view), `width × rows`, if wanted.
+    pub depth: Option<&'a mut [f32]>,
+    /// 255 where the tool is seen, `width × rows`, if wanted.
+    pub mask: Option<&'a mut [u8]>,
+}
+
+/// One view to render.
+#[derive(Debug, Clone, Copy)]
+pub struct View {
+    /// Pinhole intrinsics of the image to produce.
+    pub intrinsics: Intrinsics,
+    /// `world_from_camera`.
+    pub world_from_camera: Isometry3<f64>,
+    /// Scene time in seconds (breathing).
+    pub time_s: f64,
+    /// Field-of-view circle radius in pixels of this image; centred on the image.
+    pub fov_radius_px: f32,
+    /// Sensor noise, standard deviation in 8-bit levels (0 for a clean image).
+    pub noise_sigma: f32,
+    /// Key of the noise pattern (the frame number): the same key gives the same noise.
+    pub noise_key: u32,
+}
+
+/// Linear light to sRGB-like 8-bit, through a table.
+struct Tone {
+    lut: Vec<u8>,
+}
+
+const TONE_STEPS: usize = 4096;
+/// Linear values above this saturate.
+const TONE_MAX: f32 = 1.0;
+
+impl Tone {
+    fn new() -> Self {
+        let lut = (0..TONE_STEPS)
+            .map(|i| {
+                let x = i as f32 / (TONE_STEPS - 1) as f32 * TONE_MAX;
+                (255.0 * x.powf(1.0 / 2.2) + 0.5).min(255.0) as u8
+            })
+            .collect();
+        Self { lut }
+    }
+    #[inline]
+    fn map(&self, x: f32) -> f32 {
+        let i = (x * ((TONE_STEPS - 1) as f32 / TONE_MAX)).clamp(0.0, (TONE_STEPS - 1) as f32) as usize;
+        f32::from(self.lut[i])
+    }
+}
+
+/// The tone table, built once per process.
+static TONE: std::sync::LazyLock<Tone> = std::sync::LazyLock::new(Tone::new);
+
+/// Where a ray met the wall: distance, and the wall coordinates there.
+#[derive(Debug, Clone, Copy, Default)]
+struct WallHit {
+    s: f32,
+    phi: f32,
+    v: f32,
+    /// The last point evaluated, within the cast's tolerance of the hit.
+    p: Vector3<f32>,
+}
+
+/// The camera rays of one image geometry, computed once and reused for every frame: the unit
+/// direction in the camera frame (its z is the ratio of z-depth to distance) and the vignetting
+/// factor, 0 outside the field-of-view circle.
+#[derive(Clone)]
+pub struct RayTable {
+    width: u32,
+    height: u32,
+    rays: Vec<[f32; 4]>,
+}
+
+impl RayTable {
+    /// Rays for `k`, with a field-of-view circle of `fov_radius_px` centred on the image.
+    pub fn new(k: &Intrinsics, fov_radius_px: f32) -> Self {
+        let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+        let (ccx, ccy) = ((k.width as f32 - 1.0) * 0.5, (k.height as f32 - 1.0) * 0.5);
+        let mut rays = Vec::with_capacity(k.width as usize * k.height as usize);
+        for y in 0..k.height {
+            for x in 0..k.width {
+                let (px, py) = (x as f32, y as f32);
+                let rr = ((px - ccx).powi(2) + (py - ccy).powi(2)).sqrt() / fov_radius_px;
+                let dc = Vector3::new((px - cx) / fx, (py - cy) / fy, 1.0);
+                let d = dc / dc.norm();
+                // Natural (cos⁴-like) vignetting and the optics' darker rim.
+                let off = dc.x * dc.x + dc.y * dc.y;
+                let vig = if rr < 1.0 {
+                    ((1.0 / (1.0 + off)).powi(2) * (1.0 - smoothstep(0.9, 1.0, rr) * 0.85)).max(1e-6)
+                } else {
+                    0.0
+                };
+                rays.push([d.x, d.y, d.z, vig]);
+            }
+        }
+        Self { width: k.width, height: k.height, rays }
+    }
+}
+
+/// Renders views of one scene. Cheap to make: it only borrows the scene.
+pub struct Renderer<'s> {
+    scene: &'s Scene,
+    tone: &'static Tone,
+}
+
+#[inline]
+fn smoothstep(e0: f32, e1: f32, x: f32) -> f32 {
+    let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+#[inline]
+fn mix3(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
+    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+}
+
+type F4 = wide::f32x4;
+
+/// `[f(0), f(1), f(2), f(3)]`, inlined (array `map` is not, in these loops).
+#[inline(always)]
+fn map4<T>(f: impl Fn(usize) -> T) -> [T; 4] {
+    [f(0), f(1), f(2), f(3)]
+}
+
+/// `[f(0), f(1), f(2)]`, inlined.
+#[inline(always)]
+fn map3<T>(f: impl Fn(usize) -> T) -> [T; 3] {
+    [f(0), f(1), f(2)]
+}
+
+/// Four lanes from a per-lane function.
+#[inline(always)]
+fn lane(f: impl Fn(usize) -> f32) -> F4 {
+    F4::new([f(0), f(1), f(2), f(3)])
+}
+
+#[inline]
+fn smoothstep4(e0: f32, e1: f32, x: F4) -> F4 {
+    let t = ((x - F4::splat(e0)) * F4::splat(1.0 / (e1 - e0))).max(F4::ZERO).min(F4::ONE);
+    t * t * (F4::splat(3.0) - F4::splat(2.0) * t)
+}
+
+#[inline]
+fn cross(a: &[F4; 3], b: &[F4; 3]) -> [F4; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+#[inline]
+fn norm(a: &[F4; 3]) -> F4 {
+    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt().max(F4::splat(1e-12))
+}
+
+/// Four lanes of [`line`].
+#[inline]
+fn line4(dist: F4, w: f32, fp: F4) -> F4 {
+    let h = F4::splat(0.5) * fp.max(F4::splat(1e-4));
+    let half = F4::splat(0.5 * w);
+    let overlap = (dist + h).min(half) - (dist - h).max(-half);
+    (overlap.max(F4::ZERO) / (h + h)).min(F4::ONE)
+}
+
+/// Four lanes of [`contour_distance`] for fields whose gradients are already per mm.
+#[inline]
+fn contour4(n: (F4, F4, F4)) -> F4 {
+    let g = (n.1 * n.1 + n.2 * n.2).sqrt();
+    n.0.abs() / g.max(F4::splat(1e-3))
+}
+
+/// Box-filtered coverage of a line of width `w` by a pixel of footprint `fp` whose centre lies
+/// `dist` from the line's centre (all mm).
+#[inline]
+fn line(dist: f32, w: f32, fp: f32) -> f32 {
+    let h = 0.5 * fp.max(1e-4);
+    let overlap = (dist + h).min(0.5 * w) - (dist - h).max(-0.5 * w);
+    (overlap.max(0.0) / (2.0 * h)).min(1.0)
+}
+
+
+impl<'s> Renderer<'s> {
+    /// A renderer of `scene`.
+    pub fn new(scene: &'s Scene) -> Self {
+        Self { scene, tone: &TONE }
+    }
+
+    /// Renders rows `y0 .. y0 + rows` of `view` into `target` (sized for those rows), with the
+    /// camera rays of `rays` (made for `view.intrinsics` and `view.fov_radius_px`).
+    pub fn render_rows(&self, view: &View, rays: &RayTable, y0: u32, rows: u32, target: &mut Target<'_>) {
+        let k = &view.intrinsics;
+        let w = (k.width as usize).min(MAX_WIDTH);
+        let rot = view.world_from_camera.rotation.cast::<f32>().to_rotation_matrix();
+        let eye: Point3<f32> = view.world_from_camera.translation.vector.cast::<f32>().into();
+        let breath = self.scene.breath_phase(view.time_s as f32);
+        let fp_per_mm = 1.0 / k.fx as f32;
+        let geometry_ok = rays.width == k.width && rays.height == k.height;
+        // The tool's frame: eye and ray rotation precomputed once per view.
+        let tool_view = self.scene.tool.as_ref().map(|tl| {
+            let eye_local = tl.tool_from_world * eye;
+            let tool_from_camera = tl.tool_from_world.rotation.to_rotation_matrix() * rot;
+            (tl, eye_local, tool_from_camera)
+        });
+        // Each pixel's cast starts from the distances found in the two rows above, which keeps
+        // the pixels of a row independent of each other (the CPU overlaps their casts).
+        let mut above = [0f32; MAX_WIDTH];
+        let mut above2 = [0f32; MAX_WIDTH];
+        // Per-row scratch: what each pixel shows, and the wall hits waiting for shading.
+        let mut radiance = [[0f32; 3]; MAX_WIDTH];
+        let mut vigs = [0f32; MAX_WIDTH];
+        let mut wall_x = [0u16; MAX_WIDTH];
+        let mut wall_hit = [WallHit::default(); MAX_WIDTH];
+        let mut wall_dir = [Vector3::<f32>::zeros(); MAX_WIDTH];
+        let mut wall_fp = [0f32; MAX_WIDTH];
+        for row in 0..rows {
+            let y = y0 + row;
+            if y % GUESS_BLOCK == 0 {
+                // Restart the row-to-row guesses at fixed rows, so that any split of the image
+                // into bands of whole blocks renders the same bytes.
+                above.fill(0.0);
+                above2.fill(0.0);
+            }
+            let mut left = 0.0f32;
+            let mut rng = RowRng::new(view.noise_key ^ hash(y));
+            let mut walls = 0usize;
+            // Pass 1: geometry (ray casts) and the tool, pixel by pixel.
+            for x in 0..w {
+                let i = row as usize * w + x;
+                let ray = if geometry_ok { rays.rays[y as usize * w + x] } else { [0.0; 4] };
+                let vig = ray[3];
+                vigs[x] = vig;
+                let mut depth = 0.0;
+                let mut tool = false;
+                if vig > 0.0 {
+                    let inv = ray[2];
+                    let dc = Vector3::new(ray[0], ray[1], ray[2]);
+                    let d = rot * dc;
+                    let tool_hit = tool_view.as_ref().and_then(|(tl, lo, m)| tl.intersect_local(lo, &(m * dc)));
+                    // The tool is seen where it is hit inside the cavity; the shaft leaves the
+                    // cavity through the wall, and beyond it the wall is in front.
+                    let tool_seen = tool_hit.filter(|h| {
+                        let p = eye.coords + d * h.0;
+                        self.scene.wall_residual_at(p, breath) < 0.0
+                    });
+                    match tool_seen {
+                        Some((th, lp, ln, part)) => {
+                            tool = true;
+                            above2[x] = above[x];
+                            above[x] = 0.0;
+                            radiance[x] = self.shade_tool(&lp, &ln, part, &d, th, th * inv * fp_per_mm).map(|c| c * vig);
+                            depth = th * inv;
+                        }
+                        None => {
+                            let (a1, a2) = (above[x], above2[x]);
+                            let guess = match (a1 > 0.0, a2 > 0.0) {
+                                (true, true) => 2.0 * a1 - a2,
+                                (true, false) => a1,
+                                _ => left,
+                            };
+                            let hit = self.cast_wall(&eye, &d, breath, guess);
+                            above2[x] = a1;
+                            above[x] = hit.s;
+                            left = hit.s;
+                            depth = hit.s * inv;
+                            wall_x[walls] = x as u16;
+                            wall_fp[walls] = hit.s * inv * fp_per_mm;
+                            wall_dir[walls] = d;
+                            wall_hit[walls] = hit;
+                            walls += 1;
+                        }
+                    }
+                }
+                if let Some(dep) = target.depth.as_deref_mut() {
+                    dep[i] = depth;
+                }
+                if let Some(m) = target.mask.as_deref_mut() {
+                    m[i] = if tool { 255 } else { 0 };
+                }
+            }
+            // Pass 2: shade the wall hits four at a time (the last group padded).
+            let mut j = 0;
+            while j < walls {
+                let lanes: [usize; 4] = map4(|l| (j + l).min(walls - 1));
+                let out = self.shade_wall4(
+                    &lanes.map(|k| wall_dir[k]),
+                    &lanes.map(|k| wall_hit[k]),
+                    breath,
+                    &lanes.map(|k| wall_fp[k]),
+                );
+                for (l, rgb) in out.iter().enumerate().take((walls - j).min(4)) {
+                    let x = wall_x[j + l] as usize;
+                    radiance[x] = rgb.map(|c| c * vigs[x]);
+                }
+                j += 4;
+            }
+            // Pass 3: tone, sensor noise, 8-bit output.
+            for x in 0..w {
+                let i = row as usize * w + x;
+                let inside = vigs[x] > 0.0;
+                let out = &mut target.rgb[i * 3..i * 3 + 3];
+                for c in 0..3 {
+                    let mut v = if inside { self.tone.map(radiance[x][c]) } else { 0.0 };
+                    if view.noise_sigma > 0.0 {
+                        let sigma = view.noise_sigma * (0.5 + 0.5 * v / 255.0) * if inside { 1.0 } else { 0.5 };
+                        v += sigma * rng.noise();
+                    }
+                    out[c] = (v + 0.5).clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+    }
+
+    /// The wall along the unit ray `o + s d`, from inside the cavity.
+    #[inline]
+    fn cast_wall(&self, o: &Point3<f32>, d: &Vector3<f32>, breath: f32, guess: f32) -> WallHit {
+        let b = o.coords.dot(d);
+        let oo = o.coords.norm_squared();
+        let scene = self.scene;
+        // Sphere hit for radius rho, from inside.
+        let hit = |rho: f32| -b + (b * b - (oo - rho * rho)).max(0.0).sqrt();
+        let mut at = (0.0f32, 0.0f32, Vector3::zeros());
+        let mut step = |s: f32| {
+            let p = o.coords + d * s;
+            let n = p.norm().max(1e-6);
+            let v = (p.z / n).clamp(-1.0, 1.0);
+            let phi = fast_atan2(p.y, p.x);
+            at = (phi, v, p);
+            hit(scene.sample_r(phi, v) * scene.breath(breath, v))
+        };
+        let mut s0 = if guess > 0.0 { guess } else { hit(75.0) };
+        let mut g0 = step(s0) - s0;
+        let mut s1 = s0 + g0;
+        if g0.abs() >= TOL {
+            for _ in 0..12 {
+                let g1 = step(s1) - s1;
+                if g1.abs() < TOL {
+                    s1 += g1;
+                    break;
+                }
+                // Secant on the fixed-point residual, falling back to a plain step.
+                let denom = g1 - g0;
+                let next = if denom.abs() > 1e-9 { s1 - g1 * (s1 - s0) / denom } else { s1 + g1 };
+                let next = if next.is_finite() && next > 0.0 { next } else { s1 + g1 };
+                s0 = s1;
+                g0 = g1;
+                s1 = next;
+            }
+        }
+        WallHit { s: s1, phi: at.0, v: at.1, p: at.2 }
+    }
+
+    /// Shades four wall hits at once (SIMD lanes); the table look-ups are per lane.
+    fn shade_wall4(&self, d: &[Vector3<f32>; 4], hit: &[WallHit; 4], breath: f32, fp: &[f32; 4]) -> [[f32; 3]; 4] {
+        let scene = self.scene;
+        let v_s = map4(|i| hit[i].v.clamp(-0.999, 0.999));
+        let smp: [WallSample; 4] = map4(|i| scene.sample(hit[i].phi, v_s[i]));
+        let det: [DetailTexel; 4] = map4(|i| scene.detail(hit[i].phi * 75.0, v_s[i] * 75.0));
+        let v = F4::new(v_s);
+        let s = lane(|i| hit[i].s);
+        let fp = F4::new(*fp);
+        let (px, py) = (lane(|i| hit[i].p.x), lane(|i| hit[i].p.y));
+        let (dx, dy, dz) = (lane(|i| d[i].x), lane(|i| d[i].y), lane(|i| d[i].z));
+        let one = F4::splat(1.0);
+        let k = one + F4::splat(breath) * (F4::splat(0.6) + F4::splat(0.4) * v);
+        let r = lane(|i| smp[i].r) * k;
+        let (rp, rv) = (lane(|i| smp[i].dr_dphi) * k, lane(|i| smp[i].dr_dv) * k);
+        let sv = (one - v * v).sqrt();
+        let inv_sv = one / sv;
+        let inv_rxy = one / (px * px + py * py).sqrt().max(F4::splat(1e-6));
+        let (sp, cp) = (py * inv_rxy, px * inv_rxy);
+        // Tangents of the wall X(φ, v) = R·u(φ, v) and the normal between them.
+        let u = [sv * cp, sv * sp, v];
+        let u_phi = [-(sv * sp), sv * cp, F4::ZERO];
+        let u_v = [-(v * inv_sv * cp), -(v * inv_sv * sp), one];
+        let x_phi: [F4; 3] = map3(|c| u[c] * rp + u_phi[c] * r);
+        let x_v: [F4; 3] = map3(|c| u[c] * rv + u_v[c] * r);
+        let mut n = cross(&x_phi, &x_v);
+        let facing = n[0] * dx + n[1] * dy + n[2] * dz;
+        let flip = facing.simd_gt(F4::ZERO).select(-one, one) / norm(&n);
+        n = n.map(|c| c * flip);
+        // Fine bumps of the wet mucosa: perturb the normal along the unit tangents (lengths
+        // about r·sv and r/sv).
+        let inv_r = one / r;
+        let (ktp, ktv) = (inv_r * inv_sv, inv_r * sv);
+        let bump_w = one - smoothstep4(0.3, 1.2, fp * F4::splat(DETAIL_FREQ * 4.0));
+        let (b0, b1) = (lane(|i| det[i].bump.0), lane(|i| det[i].bump.1));
+        let amp = F4::splat(0.09) * bump_w;
+        let nb: [F4; 3] = map3(|c| n[c] - (x_phi[c] * ktp * b0 + x_v[c] * ktv * b1) * amp);
+        let nb_inv = one / norm(&nb);
+
+        // Albedo: tissue tint, mottling, three calibres of vessels (contours of smooth noise
+        // fields, drawn with box-filtered edges so any resolution shows them sharp).
+        let tint_raw = lane(|i| smp[i].tint);
+        let tint = smoothstep4(-0.35, 0.55, tint_raw);
+        let mottle = one + F4::splat(0.12) * lane(|i| det[i].mottle);
+        let mut alb: [F4; 3] = map3(|c| {
+            let (p0, p1) = ([0.78, 0.30, 0.27][c], [0.86, 0.50, 0.42][c]);
+            (F4::splat(p0) + F4::splat(p1 - p0) * tint) * mottle
+        });
+        // Vessel fields: gradients per mm along φ (arc r·sv) and v (arc r/sv).
+        let field = |k: usize| {
+            (lane(|i| smp[i].vessel[k].0), lane(|i| smp[i].vessel[k].1) * ktp, lane(|i| smp[i].vessel[k].2) * ktv)
+        };
+        let n1 = field(0);
+        let region = smoothstep4(-0.15, 0.2, tint_raw + F4::splat(0.25 * 18.0) * n1.1);
+        let c1 = line4(contour4(n1), 0.8, fp) * region;
+        let n2 = field(1);
+        let c2 = line4(contour4(n2), 0.28, fp) * (F4::splat(0.25) + F4::splat(0.75) * region);
+        let cap = (lane(|i| det[i].capillary.0), lane(|i| det[i].capillary.1), lane(|i| det[i].capillary.2));
+        let c3 = line4(contour4(cap), 0.09, fp) * (one - smoothstep4(0.25, 0.5, fp));
+        for (cov, col) in [
+            ((c3 * F4::splat(0.35)).min(one), [0.60, 0.12, 0.13]),
+            ((c2 * F4::splat(0.65)).min(one), [0.52, 0.07, 0.09]),
+            ((c1 * F4::splat(0.85)).min(one), [0.38, 0.09, 0.18]),
+        ] {
+            for c in 0..3 {
+                alb[c] = alb[c] + (F4::splat(col[c]) - alb[c]) * cov;
+            }
+        }
+
+        let ndl = (-(nb[0] * dx + nb[1] * dy + nb[2] * dz) * nb_inv).max(F4::ZERO);
+        let e = F4::splat(LIGHT) / (s * s);
+        // Wet, glossy mucosa: small saturated glints where the bumpy surface faces the lens
+        // exactly (ndl^512, by squaring).
+        let mut spec = ndl;
+        for _ in 0..9 {
+            spec = spec * spec;
+        }
+        let spec = F4::splat(4.0) * spec * e;
+        let light = e * (F4::splat(0.15) + F4::splat(0.85) * ndl) + F4::splat(AMBIENT);
+        let out: [[f32; 4]; 3] = map3(|c| (alb[c] * light + spec).to_array());
+        map4(|i| [out[0][i], out[1][i], out[2][i]])
+    }
+
+    fn shade_tool(&self, lp: &Point3<f32>, ln: &Vector3<f32>, part: ToolPart, d: &Vector3<f32>, s: f32, fp: f32) -> [f32; 3] {
+        let Some(tool) = self.scene.tool.as_ref() else { return [0.0; 3] };
+        let nw = tool.world_from_tool.rotation * ln;
+        let l = -d;
+        let ndl = nw.dot(&l).max(0.0);
+        let e = LIGHT / (s * s);
+        let seed = self.scene.seed;
+        let (alb, ks, shin) = match part {
+            ToolPart::Shaft => {
+                let theta = fast_atan2(lp.z, lp.y);
+                let x = lp.x - JAW_LEN;
+                // Printed depth rings every 10 mm and a band of lettering blocks.
+                let ring = line(((x + 5.0).rem_euclid(10.0) - 5.0).abs(), 0.9, fp);
+                let (cx, cy) = ((x / 1.3).floor(), ((theta + PI) / 0.22).floor());
+                let in_band = (theta.abs() < 0.45) as u32 as f32;
+                let glyph = (hash(seed ^ hash(cx as i32 as u32) ^ hash((cy as i32 as u32) << 8)) & 3 == 0) as u32 as f32;
+                let frac_x = (x / 1.3).fract();
+                let block = glyph * in_band * (frac_x > 0.15 && frac_x < 0.85) as u32 as f32;
+                let white = ring.max(block * 0.9);
+                let g = 0.06 + 0.8 * white;
+                ([g, g, g * 1.03], 0.35, 3)
+            }
+            ToolPart::Collar => {
+                let theta = fast_atan2(lp.z, lp.y);
+                let knurl = line(((theta / 0.25).fract() - 0.5).abs() * 0.25 * 5.6, 0.25, fp);
+                let g = 0.32 - 0.2 * knurl;
+                ([g, g, g], 0.6, 5)
+            }
+            ToolPart::Anvil => {
+                let brushed = 1.0 + 0.12 * value2(seed ^ 0xa1, lp.x * 0.2, lp.y * 6.0).0;
+                let groove = line(((lp.x / 3.0).fract() - 0.5).abs() * 3.0, 0.35, fp);
+                let g = (0.38 * brushed) * (1.0 - 0.7 * groove);
+                ([g, g, g * 1.02], 0.6, 5)
+            }
+            ToolPart::Cartridge => {
+                // Staggered staple slots on every face, in the face's own coordinates.
+                let (u, v) = if ln.z.abs() > 0.5 { (lp.x, lp.y) } else { (lp.x, lp.z) };
+                let row = (v / 1.4).floor();
+                let shift = if (row as i32) % 2 == 0 { 0.0 } else { 1.5 };
+                let su = (u + shift).rem_euclid(3.0);
+                let sv = v.rem_euclid(1.4);
+                let slot = (su > 0.4 && su < 2.6 && sv > 0.45 && sv < 0.95) as u32 as f32;
+                let inside = (lp.x > 1.5 && lp.x < JAW_LEN - 1.0) as u32 as f32;
+                let dark = slot * inside;
+                let c = mix3([0.16, 0.47, 0.52], [0.03, 0.05, 0.06], dark);
+                (c, 0.35, 4)
+            }
+        };
+        // ndl^(2^shin) by squaring.
+        let mut sp = ndl;
+        for _ in 0..shin {
+            sp *= sp;
+        }
+        let spec = ks * sp * e;
+        alb.map(|c| c * (e * (0.1 + 0.9 * ndl) + AMBIENT) + spec)
+    }
+}

@@ -1,0 +1,506 @@
+//! The scene: a closed body cavity whose wall is a star-shaped surface around the world origin,
+//! and a rigid stapler-like tool held still inside it. All lengths in millimetres.
+//!
+//! The wall is `|p| = R(u, t)` for the direction `u = p / |p|`: an ellipsoid with folds from
+//! fractal noise, tabulated once over longitude `φ = atan2(u.y, u.x)` and height `v = u.z` and
+//! read back bilinearly, times a slow breathing factor. That function is the exact geometry the
+//! renderer intersects, so depth can be checked against it ([`Scene::wall_residual`]).
+
+use crate::noise::{fast_atan2, fbm3, perlin2, perlin2_periodic};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use std::f32::consts::PI;
+
+/// Columns of the wall table (longitude).
+pub(crate) const MAP_W: usize = 1024;
+const _: () = assert!(MAP_W.is_power_of_two());
+/// Rows of the wall table (height `v` from -1 to 1).
+pub(crate) const MAP_H: usize = 512;
+
+/// Breathing period in seconds and relative amplitude of the wall's motion.
+const BREATH_PERIOD_S: f32 = 4.5;
+const BREATH_AMPLITUDE: f32 = 0.012;
+
+/// One texel of the wall table: radius, its derivatives in φ and v, and a low-frequency tint.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct WallTexel {
+    pub r: f32,
+    pub dr_dphi: f32,
+    pub dr_dv: f32,
+    pub tint: f32,
+    /// Fields whose zero sets are the large and the medium vessels.
+    pub vessel: [f32; 2],
+}
+
+/// A bilinear sample of the wall table.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct WallSample {
+    pub r: f32,
+    pub dr_dphi: f32,
+    pub dr_dv: f32,
+    pub tint: f32,
+    /// Vessel fields `(value, d/dφ, d/dv)`, gradients of the bilinear interpolant.
+    pub vessel: [(f32, f32, f32); 2],
+}
+
+/// Side of the fine-detail tile in texels, and in millimetres of wall.
+pub(crate) const DETAIL_TEXELS: usize = 256;
+pub(crate) const DETAIL_MM: f32 = 20.0;
+/// Lattice frequency of the fine-detail noise, per mm (10 cells across the tile).
+pub(crate) const DETAIL_FREQ: f32 = 0.5;
+
+/// One texel of the periodic fine-detail tile: capillary field and gradient (per mm), mucosal
+/// bump gradient (per lattice unit) and mottling.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct DetailTexel {
+    pub capillary: (f32, f32, f32),
+    pub bump: (f32, f32),
+    pub mottle: f32,
+}
+
+/// The surgical tool: a shaft, a joint collar and two jaws (anvil and staple cartridge),
+/// described in its own frame: the axis is +x from the tip at the origin, the anvil on +z.
+#[derive(Debug, Clone)]
+pub struct Tool {
+    /// Length along the axis from the tip to where the shaft leaves the cavity, plus a margin.
+    pub visible_len: f32,
+    /// `world_from_tool`.
+    pub world_from_tool: Isometry3<f32>,
+    /// `tool_from_world`.
+    pub tool_from_world: Isometry3<f32>,
+}
+
+/// Parts of the tool, for texturing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ToolPart {
+    /// The long round shaft.
+    Shaft,
+    /// The collar between shaft and jaws.
+    Collar,
+    /// The upper jaw.
+    Anvil,
+    /// The lower jaw holding the staples.
+    Cartridge,
+}
+
+/// Jaw length along the axis.
+pub(crate) const JAW_LEN: f32 = 30.0;
+/// Collar length.
+pub(crate) const COLLAR_LEN: f32 = 6.0;
+/// Shaft radius.
+pub(crate) const SHAFT_R: f32 = 5.0;
+/// Collar radius.
+pub(crate) const COLLAR_R: f32 = 5.6;
+/// Shaft length beyond the collar.
+pub(crate) const SHAFT_LEN: f32 = 160.0;
+
+/// Radius of a cylinder about the tool axis that holds every part.
+const BOUND_R: f32 = 7.0;
+
+/// Anvil box in tool coordinates: min and max corners.
+pub(crate) const ANVIL: ([f32; 3], [f32; 3]) = ([0.0, -3.8, 0.7], [JAW_LEN, 3.8, 4.2]);
+/// Cartridge box in tool coordinates.
+pub(crate) const CARTRIDGE: ([f32; 3], [f32; 3]) = ([0.0, -4.3, -5.0], [JAW_LEN, 4.3, -0.7]);
+
+/// A simulated scene, immutable once built; rendering only reads it.
+pub struct Scene {
+    pub(crate) seed: u32,
+    pub(crate) wall: Vec<WallTexel>,
+    /// The radius alone, compact, for the ray cast's inner loop.
+    pub(crate) radius: Vec<f32>,
+    /// Fine detail repeated every `DETAIL_MM` over the wall.
+    pub(crate) detail_tile: Vec<DetailTexel>,
+    pub(crate) breathing: bool,
+    pub(crate) tool: Option<Tool>,
+}
+
+impl std::fmt::Debug for Scene {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Scene").field("seed", &self.seed).field("breathing", &self.breathing).finish()
+    }
+}
+
+impl Scene {
+    /// Builds the cavity and tool for `seed` (about 0.2 s: the wall table is computed here).
+    pub fn new(seed: u64, breathing: bool, with_tool: bool) -> Self {
+        let seed = (seed ^ (seed >> 32)) as u32;
+        let s = crate::noise::hash(seed);
+        // Cavity semi-axes vary a little with the seed.
+        let jitter = |k: u32| (crate::noise::hash(s ^ k) >> 8) as f32 / 16_777_216.0 - 0.5;
+        let axes = [80.0 + 8.0 * jitter(1), 64.0 + 6.0 * jitter(2), 95.0 + 8.0 * jitter(3)];
+        let mut raw = vec![0f32; MAP_W * MAP_H];
+        let mut tint = vec![0f32; MAP_W * MAP_H];
+        let mut vessel = vec![[0f32; 2]; MAP_W * MAP_H];
+        for j in 0..MAP_H {
+            let v = -1.0 + 2.0 * j as f32 / (MAP_H - 1) as f32;
+            let sv = (1.0 - v * v).max(0.0).sqrt();
+            for i in 0..MAP_W {
+                let phi = -PI + 2.0 * PI * i as f32 / MAP_W as f32;
+                let u = [sv * phi.cos(), sv * phi.sin(), v];
+                let e = (u[0] / axes[0]).powi(2) + (u[1] / axes[1]).powi(2) + (u[2] / axes[2]).powi(2);
+                let base = 1.0 / e.sqrt();
+                // Folds: broad undulation plus finer ridges, a few millimetres deep.
+                let p = [u[0] * 75.0, u[1] * 75.0, u[2] * 75.0];
+                let folds = 9.0 * fbm3(s ^ 0xf01d, p, 1.0 / 40.0, 3, 0.5)
+                    + 2.4 * fbm3(s ^ 0x5eed, p, 1.0 / 9.0, 3, 0.55);
+                raw[j * MAP_W + i] = base + folds;
+                tint[j * MAP_W + i] = fbm3(s ^ 0x7147, p, 1.0 / 25.0, 4, 0.55);
+                // Vessels: zero sets of domain-warped gradient noise over the surface
+                // coordinates (φ·75 mm, v·75 mm); periods 18 mm and 6 mm.
+                let (a, b) = (phi * 75.0, v * 75.0);
+                let warp = 3.0 * perlin2(s ^ 0x7a7a, a / 9.0, b / 9.0).0;
+                vessel[j * MAP_W + i] = [
+                    perlin2(s ^ 0x1111, (a + warp) / 18.0, (b - warp) / 18.0).0,
+                    perlin2(s ^ 0x2222, (a - warp) / 6.0, (b + warp) / 6.0).0,
+                ];
+            }
+        }
+        let mut wall = vec![WallTexel::default(); MAP_W * MAP_H];
+        let dphi = 2.0 * PI / MAP_W as f32;
+        let dv = 2.0 / (MAP_H - 1) as f32;
+        for j in 0..MAP_H {
+            for i in 0..MAP_W {
+                let at = |i: usize, j: usize| raw[j * MAP_W + i];
+                let (il, ir) = ((i + MAP_W - 1) % MAP_W, (i + 1) % MAP_W);
+                let (jd, ju) = (j.saturating_sub(1), (j + 1).min(MAP_H - 1));
+                wall[j * MAP_W + i] = WallTexel {
+                    r: at(i, j),
+                    dr_dphi: (at(ir, j) - at(il, j)) / (2.0 * dphi),
+                    dr_dv: (at(i, ju) - at(i, jd)) / ((ju - jd).max(1) as f32 * dv),
+                    tint: tint[j * MAP_W + i],
+                    vessel: vessel[j * MAP_W + i],
+                };
+            }
+        }
+        let radius = wall.iter().map(|t| t.r).collect();
+        let cells = (DETAIL_MM * DETAIL_FREQ) as i32;
+        let mut detail_tile = Vec::with_capacity(DETAIL_TEXELS * DETAIL_TEXELS);
+        for j in 0..DETAIL_TEXELS {
+            for i in 0..DETAIL_TEXELS {
+                let (x, y) = (i as f32 / DETAIL_TEXELS as f32 * DETAIL_MM, j as f32 / DETAIL_TEXELS as f32 * DETAIL_MM);
+                let (fx, fy) = (x * DETAIL_FREQ, y * DETAIL_FREQ);
+                let c = perlin2_periodic(s ^ 0x3333, fx, fy, cells);
+                let b = perlin2_periodic(s ^ 0x0b0b, fx, fy, cells);
+                detail_tile.push(DetailTexel {
+                    capillary: (c.0, c.1 * DETAIL_FREQ, c.2 * DETAIL_FREQ),
+                    bump: (b.1, b.2),
+                    mottle: b.0,
+                });
+            }
+        }
+        let mut scene = Self { seed: s, wall, radius, detail_tile, breathing, tool: None };
+        if with_tool {
+            let mut tool = Tool::new(s);
+            // Where the shaft leaves the cavity (the wall at its largest breathing swell).
+            let mut x = JAW_LEN;
+            while x < JAW_LEN + COLLAR_LEN + SHAFT_LEN {
+                let p = tool.world_from_tool * Point3::new(x, 0.0, 0.0);
+                if scene.wall_residual_at(p.coords, BREATH_AMPLITUDE) > 0.0 {
+                    break;
+                }
+                x += 1.0;
+            }
+            tool.visible_len = (x + 3.0 * BOUND_R).min(JAW_LEN + COLLAR_LEN + SHAFT_LEN);
+            scene.tool = Some(tool);
+        }
+        scene
+    }
+
+    /// The tool, when the scene has one.
+    pub fn tool(&self) -> Option<&Tool> {
+        self.tool.as_ref()
+    }
+
+    /// Phase term of the breathing motion at time `t` (compute once per frame).
+    #[inline]
+    pub(crate) fn breath_phase(&self, t: f32) -> f32 {
+        if !self.breathing {
+            return 0.0;
+        }
+        BREATH_AMPLITUDE * (2.0 * PI * t / BREATH_PERIOD_S).sin()
+    }
+
+    /// Breathing scale of the wall for the phase term `phase` at height `v`.
+    #[inline]
+    pub(crate) fn breath(&self, phase: f32, v: f32) -> f32 {
+        1.0 + phase * (0.6 + 0.4 * v)
+    }
+
+    /// Bilinear sample of the wall radius alone.
+    #[inline]
+    pub(crate) fn sample_r(&self, phi: f32, v: f32) -> f32 {
+        let x = (phi + PI) * (MAP_W as f32 / (2.0 * PI));
+        let y = ((v + 1.0) * 0.5 * (MAP_H - 1) as f32).clamp(0.0, (MAP_H - 1) as f32 - 1e-3);
+        let (xi, yi) = (crate::noise::floor_i(x), crate::noise::floor_i(y));
+        let (tx, ty) = (x - xi as f32, y - yi as f32);
+        let i0 = (xi as usize) & (MAP_W - 1);
+        let i1 = (i0 + 1) & (MAP_W - 1);
+        let j0 = yi.max(0) as usize;
+        let j1 = (j0 + 1).min(MAP_H - 1);
+        let (a, b) = (self.radius[j0 * MAP_W + i0], self.radius[j0 * MAP_W + i1]);
+        let (c, d) = (self.radius[j1 * MAP_W + i0], self.radius[j1 * MAP_W + i1]);
+        let top = a + (b - a) * tx;
+        top + (c + (d - c) * tx - top) * ty
+    }
+
+    /// Bilinear sample of the wall table at longitude `phi` (radians) and height `v`.
+    #[inline]
+    pub(crate) fn sample(&self, phi: f32, v: f32) -> WallSample {
+        let x = (phi + PI) * (MAP_W as f32 / (2.0 * PI));
+        let y = ((v + 1.0) * 0.5 * (MAP_H - 1) as f32).clamp(0.0, (MAP_H - 1) as f32 - 1e-3);
+        let (xi, yi) = (crate::noise::floor_i(x), crate::noise::floor_i(y));
+        let (tx, ty) = (x - xi as f32, y - yi as f32);
+        let i0 = (xi as usize) & (MAP_W - 1);
+        let i1 = (i0 + 1) & (MAP_W - 1);
+        let j0 = yi.max(0) as usize;
+        let j1 = (j0 + 1).min(MAP_H - 1);
+        let a = &self.wall[j0 * MAP_W + i0];
+        let b = &self.wall[j0 * MAP_W + i1];
+        let c = &self.wall[j1 * MAP_W + i0];
+        let d = &self.wall[j1 * MAP_W + i1];
+        let mix = |fa: f32, fb: f32, fc: f32, fd: f32| {
+            let top = fa + (fb - fa) * tx;
+            let bot = fc + (fd - fc) * tx;
+            top + (bot - top) * ty
+        };
+        WallSample {
+            r: mix(a.r, b.r, c.r, d.r),
+            dr_dphi: mix(a.dr_dphi, b.dr_dphi, c.dr_dphi, d.dr_dphi),
+            dr_dv: mix(a.dr_dv, b.dr_dv, c.dr_dv, d.dr_dv),
+            tint: mix(a.tint, b.tint, c.tint, d.tint),
+            vessel: {
+                let f = |k: usize| {
+                let (fa, fb, fc, fd) = (a.vessel[k], b.vessel[k], c.vessel[k], d.vessel[k]);
+                let value = mix(fa, fb, fc, fd);
+                let d_tx = (1.0 - ty) * (fb - fa) + ty * (fd - fc);
+                let d_ty = (1.0 - tx) * (fc - fa) + tx * (fd - fb);
+                (value, d_tx * (MAP_W as f32 / (2.0 * PI)), d_ty * ((MAP_H - 1) as f32 / 2.0))
+                };
+                [f(0), f(1)]
+            },
+        }
+    }
+
+    /// Bilinear sample of the fine-detail tile at surface coordinates `(a, b)` in mm.
+    #[inline]
+    pub(crate) fn detail(&self, a: f32, b: f32) -> DetailTexel {
+        let k = DETAIL_TEXELS as f32 / DETAIL_MM;
+        let (x, y) = (a * k, b * k);
+        let (xi, yi) = (crate::noise::floor_i(x), crate::noise::floor_i(y));
+        let (tx, ty) = (x - xi as f32, y - yi as f32);
+        let m = DETAIL_TEXELS - 1;
+        let (i0, j0) = ((xi as usize) & m, (yi as usize) & m);
+        let (i1, j1) = ((i0 + 1) & m, (j0 + 1) & m);
+        let t = &self.detail_tile;
+        let (p, q, r, s) = (&t[j0 * DETAIL_TEXELS + i0], &t[j0 * DETAIL_TEXELS + i1], &t[j1 * DETAIL_TEXELS + i0], &t[j1 * DETAIL_TEXELS + i1]);
+        let mix = |fa: f32, fb: f32, fc: f32, fd: f32| {
+            let top = fa + (fb - fa) * tx;
+            top + (fc + (fd - fc) * tx - top) * ty
+        };
+        DetailTexel {
+            capillary: (
+                mix(p.capillary.0, q.capillary.0, r.capillary.0, s.capillary.0),
+                mix(p.capillary.1, q.capillary.1, r.capillary.1, s.capillary.1),
+                mix(p.capillary.2, q.capillary.2, r.capillary.2, s.capillary.2),
+            ),
+            bump: (mix(p.bump.0, q.bump.0, r.bump.0, s.bump.0), mix(p.bump.1, q.bump.1, r.bump.1, s.bump.1)),
+            mottle: mix(p.mottle, q.mottle, r.mottle, s.mottle),
+        }
+    }
+
+    /// [`Scene::wall_residual`] for a precomputed breathing phase (inner loops).
+    #[inline]
+    pub(crate) fn wall_residual_at(&self, p: Vector3<f32>, breath_phase: f32) -> f32 {
+        let n = p.norm();
+        let v = (p.z / n).clamp(-1.0, 1.0);
+        n - self.sample_r(fast_atan2(p.y, p.x), v) * self.breath(breath_phase, v)
+    }
+
+    /// Wall radius in the direction of `p` (any non-zero vector) at time `t`.
+    pub fn wall_radius(&self, p: Vector3<f32>, t: f32) -> f32 {
+        let n = p.norm();
+        let v = (p.z / n).clamp(-1.0, 1.0);
+        let phi = fast_atan2(p.y, p.x);
+        self.sample_r(phi, v) * self.breath(self.breath_phase(t), v)
+    }
+
+    /// Signed distance along the radius from the point `p` to the wall at time `t`:
+    /// `|p| - R(p / |p|, t)`; zero on the wall.
+    pub fn wall_residual(&self, p: Vector3<f32>, t: f32) -> f32 {
+        p.norm() - self.wall_radius(p, t)
+    }
+}
+
+impl Tool {
+    fn new(s: u32) -> Self {
+        let jitter = |k: u32| (crate::noise::hash(s ^ k) >> 8) as f32 / 16_777_216.0 - 0.5;
+        // Tip about 45 mm in front of the scope's rest position, a little left of centre; the
+        // shaft leaves the view at its upper right, as a stapler held across the field.
+        let (f0, r0) = crate::motion::heading(crate::motion::REST_YAW_DEG.to_radians(), 0.0);
+        let (f0, r0) = (f0.cast::<f32>(), r0.cast::<f32>());
+        let up = Vector3::z();
+        let eye = Vector3::from(crate::motion::REST_EYE).cast::<f32>();
+        let tip = eye + f0 * (48.0 + 4.0 * jitter(11)) + r0 * (4.0 + 3.0 * jitter(12)) - up * (7.0 + 2.0 * jitter(13));
+        let axis = (-f0 * 0.45 + r0 * 0.7 + up * (0.55 + 0.1 * jitter(14))).normalize();
+        // Jaws opened towards the camera's side: roll the tool about its axis.
+        let rot = UnitQuaternion::rotation_between(&Vector3::x(), &axis).unwrap_or_else(UnitQuaternion::identity);
+        let roll = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.9 + 0.3 * jitter(15));
+        let world_from_tool = Isometry3::from_parts(Translation3::from(tip), rot * roll);
+        Self { tool_from_world: world_from_tool.inverse(), world_from_tool, visible_len: JAW_LEN + COLLAR_LEN + SHAFT_LEN }
+    }
+
+    /// Nearest hit of the ray `o + t d` (world frame, `d` unit) with the tool: distance along
+    /// the ray, the hit in tool coordinates, the outward normal in tool coordinates, the part.
+    pub fn intersect(&self, o: &Point3<f32>, d: &Vector3<f32>) -> Option<(f32, Point3<f32>, Vector3<f32>, ToolPart)> {
+        self.intersect_local(&(self.tool_from_world * o), &(self.tool_from_world.rotation * d))
+    }
+
+    /// [`Tool::intersect`] for a ray already in tool coordinates.
+    #[inline]
+    pub fn intersect_local(&self, lo: &Point3<f32>, ld: &Vector3<f32>) -> Option<(f32, Point3<f32>, Vector3<f32>, ToolPart)> {
+        let (lo, ld) = (*lo, *ld);
+        // Everything lies inside a cylinder of radius BOUND_R about the axis, between x = 0 and
+        // the length inside the cavity: reject rays that miss that bound with one quadratic.
+        let a = ld.y * ld.y + ld.z * ld.z;
+        let b = lo.y * ld.y + lo.z * ld.z;
+        let c = lo.y * lo.y + lo.z * lo.z - BOUND_R * BOUND_R;
+        let disc = b * b - a * c;
+        if disc < 0.0 || a < 1e-12 {
+            return None;
+        }
+        let root = disc.sqrt();
+        let (t0, t1) = (((-b - root) / a).max(0.0), (-b + root) / a);
+        if t1 <= 0.0 {
+            return None;
+        }
+        let (x0, x1) = (lo.x + t0 * ld.x, lo.x + t1 * ld.x);
+        if x0.max(x1) < 0.0 || x0.min(x1) > self.visible_len {
+            return None;
+        }
+        let mut best: Option<(f32, Vector3<f32>, ToolPart)> = None;
+        let mut take = |hit: Option<(f32, Vector3<f32>)>, part: ToolPart| {
+            if let Some((t, n)) = hit {
+                if best.is_none_or(|b| t < b.0) {
+                    best = Some((t, n, part));
+                }
+            }
+        };
+        take(ray_cylinder_x(&lo, &ld, SHAFT_R, JAW_LEN + COLLAR_LEN, JAW_LEN + COLLAR_LEN + SHAFT_LEN), ToolPart::Shaft);
+        take(ray_cylinder_x(&lo, &ld, COLLAR_R, JAW_LEN, JAW_LEN + COLLAR_LEN), ToolPart::Collar);
+        take(ray_box(&lo, &ld, ANVIL.0, ANVIL.1), ToolPart::Anvil);
+        take(ray_box(&lo, &ld, CARTRIDGE.0, CARTRIDGE.1), ToolPart::Cartridge);
+        best.map(|(t, n, part)| (t, lo + ld * t, n, part))
+    }
+
+    /// Signed distance from a world point to the tool's surface (negative inside).
+    pub fn distance(&self, p_world: &Point3<f32>) -> f32 {
+        let p = self.tool_from_world * p_world;
+        let shaft = sd_cylinder_x(&p, SHAFT_R, JAW_LEN + COLLAR_LEN, JAW_LEN + COLLAR_LEN + SHAFT_LEN);
+        let collar = sd_cylinder_x(&p, COLLAR_R, JAW_LEN, JAW_LEN + COLLAR_LEN);
+        let anvil = sd_box(&p, ANVIL.0, ANVIL.1);
+        let cart = sd_box(&p, CARTRIDGE.0, CARTRIDGE.1);
+        shaft.min(collar).min(anvil).min(cart)
+    }
+}
+
+/// Ray against a capped cylinder around the x axis, `x0 <= x <= x1`, radius `r`.
+fn ray_cylinder_x(o: &Point3<f32>, d: &Vector3<f32>, r: f32, x0: f32, x1: f32) -> Option<(f32, Vector3<f32>)> {
+    let mut best: Option<(f32, Vector3<f32>)> = None;
+    let a = d.y * d.y + d.z * d.z;
+    if a > 1e-12 {
+        let b = o.y * d.y + o.z * d.z;
+        let c = o.y * o.y + o.z * o.z - r * r;
+        let disc = b * b - a * c;
+        if disc >= 0.0 {
+            let t = (-b - disc.sqrt()) / a;
+            let x = o.x + t * d.x;
+            if t > 1e-3 && (x0..=x1).contains(&x) {
+                let n = Vector3::new(0.0, o.y + t * d.y, o.z + t * d.z) / r;
+                best = Some((t, n));
+            }
+        }
+    }
+    for (xc, nx) in [(x0, -1.0f32), (x1, 1.0)] {
+        if d.x.abs() > 1e-9 {
+            let t = (xc - o.x) / d.x;
+            let (y, z) = (o.y + t * d.y, o.z + t * d.z);
+            if t > 1e-3 && y * y + z * z <= r * r && best.is_none_or(|b| t < b.0) {
+                best = Some((t, Vector3::new(nx, 0.0, 0.0)));
+            }
+        }
+    }
+    best
+}
+
+/// Ray against an axis-aligned box (slab method), with the normal of the face hit.
+fn ray_box(o: &Point3<f32>, d: &Vector3<f32>, lo: [f32; 3], hi: [f32; 3]) -> Option<(f32, Vector3<f32>)> {
+    let (mut tmin, mut tmax) = (f32::NEG_INFINITY, f32::INFINITY);
+    let mut axis = 0;
+    let mut sign = 0.0;
+    for k in 0..3 {
+        if d[k].abs() < 1e-12 {
+            if o[k] < lo[k] || o[k] > hi[k] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / d[k];
+        let (mut t0, mut t1) = ((lo[k] - o[k]) * inv, (hi[k] - o[k]) * inv);
+        let mut s = -1.0;
+        if t0 > t1 {
+            std::mem::swap(&mut t0, &mut t1);
+            s = 1.0;
+        }
+        if t0 > tmin {
+            tmin = t0;
+            axis = k;
+            sign = s;
+        }
+        tmax = tmax.min(t1);
+    }
+    if tmin > tmax || tmin <= 1e-3 {
+        return None;
+    }
+    let mut n = Vector3::zeros();
+    n[axis] = sign;
+    Some((tmin, n))
+}
+
+fn sd_box(p: &Point3<f32>, lo: [f32; 3], hi: [f32; 3]) -> f32 {
+    let c = Vector3::new((lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0);
+    let h = Vector3::new((hi[0] - lo[0]) / 2.0, (hi[1] - lo[1]) / 2.0, (hi[2] - lo[2]) / 2.0);
+    let q = (p.coords - c).abs() - h;
+    q.map(|v| v.max(0.0)).norm() + q.max().min(0.0)
+}
+
+fn sd_cylinder_x(p: &Point3<f32>, r: f32, x0: f32, x1: f32) -> f32 {
+    let radial = (p.y * p.y + p.z * p.z).sqrt() - r;
+    let axial = (x0 - p.x).max(p.x - x1);
+    let outside = (radial.max(0.0).powi(2) + axial.max(0.0).powi(2)).sqrt();
+    outside + radial.max(axial).min(0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ray_hits_box_and_cylinder_where_expected() {
+        let o = Point3::new(15.0, 0.0, 50.0);
+        let d = Vector3::new(0.0, 0.0, -1.0);
+        let (t, n) = ray_box(&o, &d, ANVIL.0, ANVIL.1).expect("hit");
+        assert!((t - (50.0 - 4.2)).abs() < 1e-4 && n.z == 1.0);
+        let o = Point3::new(100.0, 0.0, 50.0);
+        let (t, n) = ray_cylinder_x(&o, &d, SHAFT_R, 36.0, 196.0).expect("hit");
+        assert!((t - 45.0).abs() < 1e-4 && (n.z - 1.0).abs() < 1e-5);
+        assert!(sd_cylinder_x(&Point3::new(100.0, 0.0, 5.0), SHAFT_R, 36.0, 196.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn wall_is_an_ellipsoid_with_folds() {
+        let scene = Scene::new(1, false, true);
+        for dir in [Vector3::x(), Vector3::y(), -Vector3::x()] {
+            let r = scene.wall_radius(dir, 0.0);
+            assert!((45.0..110.0).contains(&r), "{r}");
+        }
+    }
+}

@@ -1,0 +1,136 @@
+//! Frames, the ground truth a simulator attaches to them, and camera intrinsics.
+
+use crate::image::RgbImage;
+use nalgebra::Isometry3;
+use std::time::Instant;
+
+/// Pinhole intrinsics in pixels (OpenCV convention: pixel centres at integer coordinates).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Intrinsics {
+    /// Focal length along x.
+    pub fx: f64,
+    /// Focal length along y.
+    pub fy: f64,
+    /// Principal point x.
+    pub cx: f64,
+    /// Principal point y.
+    pub cy: f64,
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+}
+
+impl Intrinsics {
+    /// The intrinsics of the same camera sampled `s` times more densely.
+    pub fn scaled(&self, s: u32) -> Self {
+        let k = f64::from(s);
+        Self {
+            fx: self.fx * k,
+            fy: self.fy * k,
+            cx: (self.cx + 0.5) * k - 0.5,
+            cy: (self.cy + 0.5) * k - 0.5,
+            width: self.width * s,
+            height: self.height * s,
+        }
+    }
+    /// The intrinsics of a crop whose top-left pixel is `(x0, y0)` of this image.
+    pub fn cropped(&self, x0: u32, y0: u32, width: u32, height: u32) -> Self {
+        Self { cx: self.cx - f64::from(x0), cy: self.cy - f64::from(y0), width, height, ..*self }
+    }
+}
+
+/// What a simulator knows about a frame. Buffers are preallocated with the frame.
+#[derive(Debug, Clone)]
+pub struct GroundTruth {
+    /// True when the fields below describe the frame they travel with.
+    pub valid: bool,
+    /// Camera pose, `world_from_camera`, millimetres.
+    pub world_from_camera: Isometry3<f64>,
+    /// Intrinsics of the raw frame.
+    pub intrinsics: Intrinsics,
+    /// Metric z-depth in millimetres per raw pixel, row-major; 0 = no surface.
+    pub depth_mm: Vec<f32>,
+    /// 255 where the surgical tool is seen, else 0.
+    pub tool_mask: Vec<u8>,
+}
+
+impl GroundTruth {
+    /// Buffers for frames of up to `max_pixels` pixels.
+    pub fn with_capacity(max_pixels: usize) -> Self {
+        Self {
+            valid: false,
+            world_from_camera: Isometry3::identity(),
+            intrinsics: Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, width: 0, height: 0 },
+            depth_mm: Vec::with_capacity(max_pixels),
+            tool_mask: Vec::with_capacity(max_pixels),
+        }
+    }
+}
+
+/// Where the preprocessed image lies in the raw one, and the optics' circle inside it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CropInfo {
+    /// Left column of the crop in the raw frame.
+    pub x0: u32,
+    /// Top row of the crop in the raw frame.
+    pub y0: u32,
+    /// Circle centre x in crop coordinates (0 when no circle is known).
+    pub cx: f32,
+    /// Circle centre y in crop coordinates.
+    pub cy: f32,
+    /// Circle radius in pixels; 0 when the whole crop is valid.
+    pub radius: f32,
+}
+
+/// One frame and everything the stages write about it, in one pooled slot.
+#[derive(Debug)]
+pub struct Frame {
+    /// Sequence number from the source, from 0, without gaps except for frames the source lost.
+    pub seq: u64,
+    /// When the frame was captured (monotonic clock of this process).
+    pub t_capture: Instant,
+    /// Source clock in seconds since the first frame (the simulator's time, the recording's).
+    pub t_source_s: f64,
+    /// The frame as captured.
+    pub raw: RgbImage,
+    /// After preprocessing: cropped to the field of view, brightness normalised.
+    pub pre: RgbImage,
+    /// Preprocessing details.
+    pub crop: CropInfo,
+    /// Brightness gain applied by preprocessing.
+    pub gain: f32,
+    /// Output of the enhancer; empty when this frame was not enhanced.
+    pub enhanced: RgbImage,
+    /// Ground truth when the source is a simulator, else `valid == false`.
+    pub truth: GroundTruth,
+}
+
+impl Frame {
+    /// A frame with buffers for raw frames up to `max_w × max_h` and enhancement by `max_scale`.
+    pub fn with_capacity(max_w: u32, max_h: u32, max_scale: u32, ground_truth: bool) -> Self {
+        let px = max_w as usize * max_h as usize;
+        let s = max_scale.max(1) as usize;
+        Self {
+            seq: 0,
+            t_capture: Instant::now(),
+            t_source_s: 0.0,
+            raw: RgbImage::with_capacity(px),
+            pre: RgbImage::with_capacity(px),
+            crop: CropInfo::default(),
+            gain: 1.0,
+            enhanced: RgbImage::with_capacity(px * s * s),
+            truth: GroundTruth::with_capacity(if ground_truth { px } else { 0 }),
+        }
+    }
+
+    /// Clears the per-frame results before the slot is filled again.
+    pub fn reset(&mut self) {
+        self.crop = CropInfo::default();
+        self.gain = 1.0;
+        // Unwrap-free: a zero size always fits.
+        let _ = self.enhanced.set_size(0, 0);
+        let _ = self.pre.set_size(0, 0);
+        self.truth.valid = false;
+    }
+}

@@ -1,0 +1,79 @@
+//! The one interface every frame source implements: the simulator, replay, and V4L2 devices.
+
+use crate::frame::Frame;
+
+/// How a source is timed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pacing {
+    /// The pipeline paces the source at this rate in real-time mode (simulator, replay); in
+    /// lockstep mode it runs as fast as the stages allow.
+    Rate(f64),
+    /// The source waits for its device and stamps frames itself (V4L2).
+    Device,
+}
+
+/// What [`FrameSource::fill`] delivered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Filled {
+    /// The frame's `raw` image (and ground truth, if any) now holds a new frame.
+    Frame,
+    /// The source has no more frames.
+    End,
+}
+
+/// Why a source could not deliver a frame.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// This frame is lost but the source goes on (a corrupt file, a bad JPEG from a device).
+    #[error("{input}: {reason}")]
+    Skipped {
+        /// The file, device or frame that failed.
+        input: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// The source cannot go on.
+    #[error("{input}: {reason}")]
+    Fatal {
+        /// The file, device or directory that failed.
+        input: String,
+        /// What went wrong.
+        reason: String,
+    },
+}
+
+/// A producer of frames. Implementations write into the pooled frame they are given and must
+/// not allocate per frame in steady state where they can avoid it.
+pub trait FrameSource: Send {
+    /// A short name for logs and reports.
+    fn name(&self) -> &str;
+    /// Largest frame this source delivers, `(width, height)`, to size the pool.
+    fn max_frame_size(&self) -> (u32, u32);
+    /// Whether frames carry ground truth (pool slots then hold depth and masks).
+    fn provides_ground_truth(&self) -> bool {
+        false
+    }
+    /// How this source is timed.
+    fn pacing(&self) -> Pacing;
+    /// Writes frame number `seq` into `frame.raw` (sized by the source) and sets
+    /// `frame.t_source_s`. Sources timed by [`Pacing::Device`] also set `frame.t_capture`.
+    fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError>;
+}
+
+impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn max_frame_size(&self) -> (u32, u32) {
+        (**self).max_frame_size()
+    }
+    fn provides_ground_truth(&self) -> bool {
+        (**self).provides_ground_truth()
+    }
+    fn pacing(&self) -> Pacing {
+        (**self).pacing()
+    }
+    fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
+        (**self).fill(seq, frame)
+    }
+}

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Installs the system packages endo-edge needs to build and test on Debian, when missing.
+# Idempotent; needs root (or sudo) only when something is missing. The Rust toolchain itself
+# (cargo, rustc >= 1.95) must already be installed.
+set -euo pipefail
+
+# cc: the linker Rust uses on Linux.
+need=()
+command -v cc >/dev/null 2>&1 || need+=(gcc libc6-dev)
+
+if ! command -v cargo >/dev/null 2>&1; then
+    echo "setup: cargo not found; install the Rust toolchain (rustup) first" >&2
+    exit 1
+fi
+
+if [ ${#need[@]} -gt 0 ]; then
+    echo "setup: installing ${need[*]}"
+    sudo_cmd=()
+    [ "$(id -u)" -eq 0 ] || sudo_cmd=(sudo)
+    "${sudo_cmd[@]}" apt-get update -q
+    DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y -q --no-install-recommends "${need[@]}"
+fi
+echo "setup: system packages present"

@@ -1,0 +1,47 @@
+//! End-to-end tests of endo-edge across crates, and the helpers they share.
+#![forbid(unsafe_code)]
+
+use pipeline::prelude::*;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// The shared data folder beside the repository (`../shared/data`), if present.
+pub fn shared_data() -> Option<PathBuf> {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
+    p.is_dir().then_some(p)
+}
+
+/// The real phantom sequence shipped in the shared data folder.
+pub fn phantom_dir() -> Option<PathBuf> {
+    shared_data().map(|d| d.join("phantom-bowel-320x240")).filter(|d| d.is_dir())
+}
+
+/// A default configuration with a small simulated frame, for fast tests.
+pub fn small_sim_config(width: u32, height: u32) -> config::Config {
+    let mut cfg = config::Config::default();
+    cfg.source.width = width;
+    cfg.source.height = height;
+    cfg
+}
+
+/// A simulator source for `cfg`.
+pub fn sim_source(cfg: &config::Config) -> Box<dyn FrameSource> {
+    let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
+    Box::new(hil_sim::SimSource::with_threads(sim, cfg.sim.render_threads as usize))
+}
+
+/// A stage that takes a fixed time per frame, to overload a pipeline on purpose.
+pub struct SlowStage {
+    /// Time spent per frame.
+    pub per_frame: Duration,
+}
+
+impl Stage for SlowStage {
+    fn name(&self) -> &'static str {
+        "slow"
+    }
+    fn process(&mut self, _frame: &mut Frame) -> Result<(), StageError> {
+        std::thread::sleep(self.per_frame);
+        Ok(())
+    }
+}

@@ -1,0 +1,84 @@
+//! Rings and pool under overload: drops are counted, memory does not grow, nothing deadlocks;
+//! lockstep mode processes every frame in order.
+
+use pipeline::prelude::*;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tests::{SlowStage, sim_source, small_sim_config};
+
+#[test]
+fn real_time_overload_drops_and_counts_without_blocking_capture() {
+    let mut cfg = small_sim_config(96, 72);
+    cfg.source.fps = 200.0;
+    cfg.sim.render_threads = 1;
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let sink_seen = Arc::clone(&seen);
+    let pool_frames = 8;
+    let report = PipelineBuilder::new(sim_source(&cfg))
+        .pool_frames(pool_frames)
+        .stage("capture", 2, WhenFull::OverwriteOldest, Box::new(SlowStage { per_frame: Duration::from_millis(20) }))
+        .stage("next", 1, WhenFull::DropNewest, Box::new(SlowStage { per_frame: Duration::from_millis(1) }))
+        .max_frames(Some(200))
+        .sink(Box::new(move |f: &Frame| {
+            if let Ok(mut s) = sink_seen.lock() {
+                s.push(f.seq);
+            }
+        }))
+        .start()
+        .expect("starts")
+        .join();
+    let seen = seen.lock().expect("lock").clone();
+    assert_eq!(report.source.captured + report.source.late + report.source.pool_exhausted, 200, "{report:#?}");
+    let capture = &report.rings[0];
+    assert!(capture.overwritten > 50, "a 50 fps stage behind a 200 fps source must overwrite: {capture:?}");
+    // Every captured frame is accounted for: completed, or dropped by a ring.
+    let dropped: u64 = report.rings.iter().map(|r| r.overwritten + r.dropped_newest).sum();
+    assert_eq!(report.completed + dropped, report.source.captured, "{report:#?}");
+    assert_eq!(report.completed as usize, seen.len());
+    // Overwrite-oldest keeps the freshest frames: what gets through is in order.
+    assert!(seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+    assert_eq!(report.pool_slots, pool_frames, "the pool never grows");
+    assert_eq!(report.source.pool_exhausted, 0, "rings hand evicted frames back to the pool");
+}
+
+#[test]
+fn lockstep_processes_every_frame_in_order() {
+    let mut cfg = small_sim_config(96, 72);
+    cfg.pipeline.lockstep = true;
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let sink_seen = Arc::clone(&seen);
+    let report = pipeline::standard_pipeline(&cfg, sim_source(&cfg))
+        .stage("slow", 1, WhenFull::DropNewest, Box::new(SlowStage { per_frame: Duration::from_millis(2) }))
+        .max_frames(Some(150))
+        .sink(Box::new(move |f: &Frame| {
+            if let Ok(mut s) = sink_seen.lock() {
+                s.push(f.seq);
+            }
+        }))
+        .start()
+        .expect("starts")
+        .join();
+    let seen = seen.lock().expect("lock").clone();
+    assert_eq!(seen, (0..150).collect::<Vec<u64>>());
+    assert_eq!(report.dropped_total, 0);
+    assert_eq!(report.completed, 150);
+    for s in &report.stages {
+        assert_eq!(s.processed, 150, "{}", s.name);
+    }
+}
+
+#[test]
+fn stopping_mid_run_drains_and_reports() {
+    let cfg = small_sim_config(96, 72);
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let running = pipeline::standard_pipeline(&cfg, sim_source(&cfg))
+        .stop_flag(Arc::clone(&stop))
+        .start()
+        .expect("starts");
+    std::thread::sleep(Duration::from_millis(400));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let report = running.join();
+    assert!(report.completed > 0);
+    let dropped: u64 = report.rings.iter().map(|r| r.overwritten + r.dropped_newest).sum();
+    assert_eq!(report.completed + dropped, report.source.captured, "nothing in flight is lost: {report:#?}");
+}

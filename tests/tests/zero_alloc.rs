@@ -1,0 +1,46 @@
+//! No heap allocation per frame in steady state: a counting global allocator watches 1,000
+//! frames after warm-up through the whole simulated pipeline (render helpers, preprocessing,
+//! bicubic enhancer, rings, pool, statistics).
+
+use stats_alloc::{INSTRUMENTED_SYSTEM, StatsAlloc};
+use std::alloc::System;
+use std::sync::{Arc, Mutex};
+
+#[global_allocator]
+static GLOBAL: &StatsAlloc<System> = &INSTRUMENTED_SYSTEM;
+
+/// Allocations and reallocations so far, in every thread.
+fn allocations() -> u64 {
+    let s = GLOBAL.stats();
+    (s.allocations + s.reallocations) as u64
+}
+
+const WARMUP: u64 = 50;
+const MEASURED: u64 = 1000;
+
+#[test]
+fn steady_state_frames_do_not_allocate() {
+    let mut cfg = tests::small_sim_config(160, 120);
+    cfg.pipeline.lockstep = true;
+    cfg.sim.render_threads = 2;
+    let marks = Arc::new(Mutex::new((0u64, 0u64)));
+    let sink_marks = Arc::clone(&marks);
+    let report = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg))
+        .max_frames(Some(WARMUP + MEASURED + 10))
+        .sink(Box::new(move |f| {
+            if f.seq == WARMUP || f.seq == WARMUP + MEASURED {
+                let n = allocations();
+                if let Ok(mut m) = sink_marks.lock() {
+                    if f.seq == WARMUP { m.0 = n } else { m.1 = n }
+                }
+            }
+        }))
+        .start()
+        .expect("starts")
+        .join();
+    assert_eq!(report.completed, WARMUP + MEASURED + 10);
+    assert!(report.stages.iter().all(|s| s.errors == 0));
+    let (a, b) = *marks.lock().expect("lock");
+    assert!(b > 0, "both marks were taken");
+    assert_eq!(b - a, 0, "{} allocations in {MEASURED} steady-state frames", b - a);
+}
