@@ -77,6 +77,13 @@ pub fn export_sequence(sim: &Simulator, opts: &ExportOptions) -> Result<ExportSu
     if let Some(bad) = opts.hr_scales.iter().find(|s| **s != 2 && **s != 4) {
         return Err(ExportError::Options(format!("HR scale {bad} is not supported; allowed: 2, 4")));
     }
+    let widest = opts.hr_scales.iter().max().copied().unwrap_or(1) * sim.intrinsics().width;
+    if widest as usize > crate::render::MAX_WIDTH {
+        return Err(ExportError::Options(format!(
+            "views {widest} pixels wide are not supported; the renderer's limit is {}",
+            crate::render::MAX_WIDTH
+        )));
+    }
     let mut dirs = vec!["rgb".to_string(), "depth".into(), "mask".into()];
     dirs.extend(opts.hr_scales.iter().map(|s| format!("hr{s}")));
     for d in &dirs {

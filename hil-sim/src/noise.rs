@@ -211,29 +211,31 @@ mod tests {
         assert!(worst < 1e-4, "{worst}");
     }
 
-    #[test]
-    fn noise_derivatives_match_finite_differences() {
+    /// Checks a noise's analytic derivatives against central differences; returns the largest
+    /// magnitude of the noise seen.
+    fn check_derivatives(f: impl Fn(f32, f32) -> (f32, f32, f32), tol: f32) -> f32 {
         let e = 1e-3;
+        let mut peak = 0f32;
         for i in 0..50 {
             let (x, y) = (i as f32 * 0.37 + 0.1, i as f32 * 0.21 - 3.3);
-            let (_, dx, dy) = value2(3, x, y);
-            let fx = (value2(3, x + e, y).0 - value2(3, x - e, y).0) / (2.0 * e);
-            let fy = (value2(3, x, y + e).0 - value2(3, x, y - e).0) / (2.0 * e);
-            assert!((dx - fx).abs() < 1e-2 && (dy - fy).abs() < 1e-2, "{dx} {fx} {dy} {fy}");
+            let (n, dx, dy) = f(x, y);
+            peak = peak.max(n.abs());
+            let fx = (f(x + e, y).0 - f(x - e, y).0) / (2.0 * e);
+            let fy = (f(x, y + e).0 - f(x, y - e).0) / (2.0 * e);
+            assert!((dx - fx).abs() < tol && (dy - fy).abs() < tol, "{dx} {fx} {dy} {fy}");
         }
+        peak
     }
 
     #[test]
-    fn perlin_derivatives_match_finite_differences() {
-        let e = 1e-3;
-        for i in 0..50 {
-            let (x, y) = (i as f32 * 0.37 + 0.1, i as f32 * 0.21 - 3.3);
-            let (n, dx, dy) = perlin2(9, x, y);
-            assert!(n.abs() <= 1.05, "{n}");
-            let fx = (perlin2(9, x + e, y).0 - perlin2(9, x - e, y).0) / (2.0 * e);
-            let fy = (perlin2(9, x, y + e).0 - perlin2(9, x, y - e).0) / (2.0 * e);
-            assert!((dx - fx).abs() < 2e-2 && (dy - fy).abs() < 2e-2, "{dx} {fx} {dy} {fy}");
-        }
+    fn noise_derivatives_match_finite_differences() {
+        check_derivatives(|x, y| value2(3, x, y), 1e-2);
+        let peak = check_derivatives(|x, y| perlin2(9, x, y), 2e-2);
+        assert!(peak <= 1.05, "{peak}");
+        check_derivatives(|x, y| perlin2_periodic(9, x, y, 10), 2e-2);
+        // The periodic variant repeats.
+        let (a, b) = (perlin2_periodic(9, 1.3, 2.7, 10), perlin2_periodic(9, 11.3, 12.7, 10));
+        assert!((a.0 - b.0).abs() < 1e-4 && (a.1 - b.1).abs() < 1e-3, "{a:?} {b:?}");
     }
 
     #[test]

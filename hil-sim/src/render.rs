@@ -6,7 +6,7 @@
 //! at 2× or 4× shows real finer detail rather than an interpolated copy.
 
 use crate::noise::{RowRng, fast_atan2, hash, value2};
-use crate::scene::{DETAIL_FREQ, DetailTexel, JAW_LEN, Scene, ToolPart, WallSample};
+use crate::scene::{DETAIL_FREQ, DetailTexel, JAW_LEN, Scene, ToolPart};
 use nalgebra::{Isometry3, Point3, Vector3};
 use pipeline::frame::Intrinsics;
 use std::f32::consts::PI;
@@ -155,6 +155,23 @@ fn map3<T>(f: impl Fn(usize) -> T) -> [T; 3] {
     [f(0), f(1), f(2)]
 }
 
+/// Four lanes of [`fast_atan2`].
+#[inline]
+fn atan2_4(y: F4, x: F4) -> F4 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (mn, mx) = (ax.min(ay), ax.max(ay));
+    let a = mn / mx.max(F4::splat(1e-30));
+    let s = a * a;
+    let c = |v: f32| F4::splat(v);
+    let mut r = ((((c(-0.004_054_058) * s + c(0.021_867_76)) * s - c(0.055_909_887)) * s + c(0.096_488_25)) * s
+        - c(0.139_085_34))
+        * s;
+    r = ((r + c(0.199_465_36)) * s - c(0.333_298_6)) * s * a + a;
+    r = ay.simd_gt(ax).select(c(std::f32::consts::FRAC_PI_2) - r, r);
+    r = x.simd_lt(F4::ZERO).select(c(std::f32::consts::PI) - r, r);
+    y.simd_lt(F4::ZERO).select(-r, r)
+}
+
 /// Four lanes from a per-lane function.
 #[inline(always)]
 fn lane(f: impl Fn(usize) -> f32) -> F4 {
@@ -210,10 +227,15 @@ impl<'s> Renderer<'s> {
     }
 
     /// Renders rows `y0 .. y0 + rows` of `view` into `target` (sized for those rows), with the
-    /// camera rays of `rays` (made for `view.intrinsics` and `view.fov_radius_px`).
+    /// camera rays of `rays` (made for `view.intrinsics` and `view.fov_radius_px`). Images wider
+    /// than [`MAX_WIDTH`] are not rendered (the target is left black).
     pub fn render_rows(&self, view: &View, rays: &RayTable, y0: u32, rows: u32, target: &mut Target<'_>) {
         let k = &view.intrinsics;
-        let w = (k.width as usize).min(MAX_WIDTH);
+        if k.width as usize > MAX_WIDTH {
+            target.rgb.fill(0);
+            return;
+        }
+        let w = k.width as usize;
         let rot = view.world_from_camera.rotation.cast::<f32>().to_rotation_matrix();
         let eye: Point3<f32> = view.world_from_camera.translation.vector.cast::<f32>().into();
         let breath = self.scene.breath_phase(view.time_s as f32);
@@ -229,13 +251,14 @@ impl<'s> Renderer<'s> {
         // the pixels of a row independent of each other (the CPU overlaps their casts).
         let mut above = [0f32; MAX_WIDTH];
         let mut above2 = [0f32; MAX_WIDTH];
+        // Points nearer the centre than this are inside the cavity whatever the direction.
+        let min_wall_sq = (self.scene.min_wall_radius * (1.0 - breath.abs())).powi(2);
         // Per-row scratch: what each pixel shows, and the wall hits waiting for shading.
         let mut radiance = [[0f32; 3]; MAX_WIDTH];
         let mut vigs = [0f32; MAX_WIDTH];
         let mut wall_x = [0u16; MAX_WIDTH];
-        let mut wall_hit = [WallHit::default(); MAX_WIDTH];
+        let mut wall_guess = [0f32; MAX_WIDTH];
         let mut wall_dir = [Vector3::<f32>::zeros(); MAX_WIDTH];
-        let mut wall_fp = [0f32; MAX_WIDTH];
         for row in 0..rows {
             let y = y0 + row;
             if y % GUESS_BLOCK == 0 {
@@ -244,8 +267,8 @@ impl<'s> Renderer<'s> {
                 above.fill(0.0);
                 above2.fill(0.0);
             }
-            let mut left = 0.0f32;
-            let mut rng = RowRng::new(view.noise_key ^ hash(y));
+            // One noise stream per channel: three independent chains run in parallel.
+            let mut rng = [0u32, 1, 2].map(|c| RowRng::new(view.noise_key ^ hash(y * 3 + c)));
             let mut walls = 0usize;
             // Pass 1: geometry (ray casts) and the tool, pixel by pixel.
             for x in 0..w {
@@ -264,32 +287,27 @@ impl<'s> Renderer<'s> {
                     // cavity through the wall, and beyond it the wall is in front.
                     let tool_seen = tool_hit.filter(|h| {
                         let p = eye.coords + d * h.0;
-                        self.scene.wall_residual_at(p, breath) < 0.0
+                        p.norm_squared() < min_wall_sq || self.scene.wall_residual_at(p, breath) < 0.0
                     });
                     match tool_seen {
                         Some((th, lp, ln, part)) => {
                             tool = true;
-                            above2[x] = above[x];
+                            above2[x] = 0.0;
                             above[x] = 0.0;
                             radiance[x] = self.shade_tool(&lp, &ln, part, &d, th, th * inv * fp_per_mm).map(|c| c * vig);
                             depth = th * inv;
                         }
                         None => {
+                            // Cast later, four at a time, from a guess extrapolated from the two
+                            // rows above (0: none, start from a sphere).
                             let (a1, a2) = (above[x], above2[x]);
-                            let guess = match (a1 > 0.0, a2 > 0.0) {
+                            wall_guess[walls] = match (a1 > 0.0, a2 > 0.0) {
                                 (true, true) => 2.0 * a1 - a2,
                                 (true, false) => a1,
-                                _ => left,
+                                _ => 0.0,
                             };
-                            let hit = self.cast_wall(&eye, &d, breath, guess);
-                            above2[x] = a1;
-                            above[x] = hit.s;
-                            left = hit.s;
-                            depth = hit.s * inv;
                             wall_x[walls] = x as u16;
-                            wall_fp[walls] = hit.s * inv * fp_per_mm;
                             wall_dir[walls] = d;
-                            wall_hit[walls] = hit;
                             walls += 1;
                         }
                     }
@@ -301,83 +319,110 @@ impl<'s> Renderer<'s> {
                     m[i] = if tool { 255 } else { 0 };
                 }
             }
-            // Pass 2: shade the wall hits four at a time (the last group padded).
+            // Pass 2: cast and shade the wall four pixels at a time (the last group padded).
+            let depth_row = target.depth.as_deref_mut().map(|d| &mut d[row as usize * w..(row as usize + 1) * w]);
+            let mut depth_row = depth_row;
             let mut j = 0;
             while j < walls {
                 let lanes: [usize; 4] = map4(|l| (j + l).min(walls - 1));
-                let out = self.shade_wall4(
-                    &lanes.map(|k| wall_dir[k]),
-                    &lanes.map(|k| wall_hit[k]),
-                    breath,
-                    &lanes.map(|k| wall_fp[k]),
-                );
-                for (l, rgb) in out.iter().enumerate().take((walls - j).min(4)) {
+                let dirs = map4(|l| wall_dir[lanes[l]]);
+                let hits = self.cast_wall4(&eye, &dirs, &map4(|l| wall_guess[lanes[l]]), breath);
+                let fps = map4(|l| {
+                    let x = wall_x[lanes[l]] as usize;
+                    hits[l].s * rays.rays[y as usize * w + x][2] * fp_per_mm
+                });
+                let out = self.shade_wall4(&dirs, &hits, breath, &fps);
+                for l in 0..(walls - j).min(4) {
                     let x = wall_x[j + l] as usize;
-                    radiance[x] = rgb.map(|c| c * vigs[x]);
+                    radiance[x] = out[l].map(|c| c * vigs[x]);
+                    above2[x] = above[x];
+                    above[x] = hits[l].s;
+                    if let Some(d) = depth_row.as_deref_mut() {
+                        d[x] = hits[l].s * rays.rays[y as usize * w + x][2];
+                    }
                 }
                 j += 4;
             }
             // Pass 3: tone, sensor noise, 8-bit output.
-            for x in 0..w {
-                let i = row as usize * w + x;
-                let inside = vigs[x] > 0.0;
-                let out = &mut target.rgb[i * 3..i * 3 + 3];
-                for c in 0..3 {
-                    let mut v = if inside { self.tone.map(radiance[x][c]) } else { 0.0 };
-                    if view.noise_sigma > 0.0 {
-                        let sigma = view.noise_sigma * (0.5 + 0.5 * v / 255.0) * if inside { 1.0 } else { 0.5 };
-                        v += sigma * rng.noise();
+            let sigma = view.noise_sigma;
+            let out_row = &mut target.rgb[row as usize * w * 3..(row as usize + 1) * w * 3];
+            for ((out, rad), &vig) in out_row.chunks_exact_mut(3).zip(&radiance[..w]).zip(&vigs[..w]) {
+                if vig > 0.0 {
+                    for c in 0..3 {
+                        let v = self.tone.map(rad[c]);
+                        let n = if sigma > 0.0 { sigma * (0.5 + v * (0.5 / 255.0)) * rng[c].noise() } else { 0.0 };
+                        out[c] = (v + n + 0.5).clamp(0.0, 255.0) as u8;
                     }
-                    out[c] = (v + 0.5).clamp(0.0, 255.0) as u8;
+                } else {
+                    for (c, o) in out.iter_mut().enumerate() {
+                        let n = if sigma > 0.0 { 0.25 * sigma * rng[c].noise() } else { 0.0 };
+                        *o = (n + 0.5).clamp(0.0, 255.0) as u8;
+                    }
                 }
             }
         }
     }
 
-    /// The wall along the unit ray `o + s d`, from inside the cavity.
-    #[inline]
-    fn cast_wall(&self, o: &Point3<f32>, d: &Vector3<f32>, breath: f32, guess: f32) -> WallHit {
-        let b = o.coords.dot(d);
-        let oo = o.coords.norm_squared();
+    /// The wall along four unit rays `o + s d`, from inside the cavity, each from its guess
+    /// (0: start from a sphere): a fixed-point iteration on the wall radius with secant steps,
+    /// lanes finishing as each converges.
+    fn cast_wall4(&self, o: &Point3<f32>, d: &[Vector3<f32>; 4], guess: &[f32; 4], breath: f32) -> [WallHit; 4] {
         let scene = self.scene;
+        let (ox, oy, oz) = (F4::splat(o.x), F4::splat(o.y), F4::splat(o.z));
+        let (dx, dy, dz) = (lane(|i| d[i].x), lane(|i| d[i].y), lane(|i| d[i].z));
+        let b = ox * dx + oy * dy + oz * dz;
+        let c0 = F4::splat(o.coords.norm_squared());
         // Sphere hit for radius rho, from inside.
-        let hit = |rho: f32| -b + (b * b - (oo - rho * rho)).max(0.0).sqrt();
-        let mut at = (0.0f32, 0.0f32, Vector3::zeros());
-        let mut step = |s: f32| {
-            let p = o.coords + d * s;
-            let n = p.norm().max(1e-6);
-            let v = (p.z / n).clamp(-1.0, 1.0);
-            let phi = fast_atan2(p.y, p.x);
-            at = (phi, v, p);
-            hit(scene.sample_r(phi, v) * scene.breath(breath, v))
+        let hit = |rho: F4| -b + (b * b - (c0 - rho * rho)).max(F4::ZERO).sqrt();
+        let (k0, k1) = (F4::splat(0.6 * breath), F4::splat(0.4 * breath));
+        // One fixed-point step: the sphere hit for the wall radius at the current point.
+        let step = |s: F4| {
+            let (px, py, pz) = (ox + dx * s, oy + dy * s, oz + dz * s);
+            let n = (px * px + py * py + pz * pz).sqrt().max(F4::splat(1e-6));
+            let v = (pz / n).max(-F4::ONE).min(F4::ONE);
+            let phi = atan2_4(py, px);
+            let r = scene.sample_r4(phi, v) * (F4::ONE + k0 + k1 * v);
+            (hit(r), phi, v, [px, py, pz])
         };
-        let mut s0 = if guess > 0.0 { guess } else { hit(75.0) };
-        let mut g0 = step(s0) - s0;
+        let g = F4::new(*guess);
+        let mut s0 = g.simd_gt(F4::ZERO).select(g, hit(F4::splat(75.0)));
+        let (t, mut phi, mut v, mut p) = step(s0);
+        let mut g0 = t - s0;
         let mut s1 = s0 + g0;
-        if g0.abs() >= TOL {
-            for _ in 0..12 {
-                let g1 = step(s1) - s1;
-                if g1.abs() < TOL {
-                    s1 += g1;
-                    break;
-                }
-                // Secant on the fixed-point residual, falling back to a plain step.
-                let denom = g1 - g0;
-                let next = if denom.abs() > 1e-9 { s1 - g1 * (s1 - s0) / denom } else { s1 + g1 };
-                let next = if next.is_finite() && next > 0.0 { next } else { s1 + g1 };
-                s0 = s1;
-                g0 = g1;
-                s1 = next;
+        let tol = F4::splat(TOL);
+        let mut done = g0.abs().simd_lt(tol);
+        for _ in 0..12 {
+            if done.all() {
+                break;
             }
+            let (t, phi1, v1, p1) = step(s1);
+            let g1 = t - s1;
+            let conv = g1.abs().simd_lt(tol);
+            // Secant on the fixed-point residual, falling back to a plain step.
+            let denom = g1 - g0;
+            let secant = s1 - g1 * (s1 - s0) / denom;
+            let ok = denom.abs().simd_gt(F4::splat(1e-9)) & secant.simd_gt(F4::ZERO) & secant.simd_lt(F4::splat(1e4));
+            let next = conv.select(s1 + g1, ok.select(secant, s1 + g1));
+            // Lanes already done keep their result and the wall coordinates it came from.
+            let live = !done;
+            phi = live.select(phi1, phi);
+            v = live.select(v1, v);
+            p = [0, 1, 2].map(|c| live.select(p1[c], p[c]));
+            s0 = live.select(s1, s0);
+            g0 = live.select(g1, g0);
+            s1 = live.select(next, s1);
+            done = done | conv;
         }
-        WallHit { s: s1, phi: at.0, v: at.1, p: at.2 }
+        let (s, phi, v) = (s1.to_array(), phi.to_array(), v.to_array());
+        let p = p.map(|c| c.to_array());
+        map4(|i| WallHit { s: s[i], phi: phi[i], v: v[i], p: Vector3::new(p[0][i], p[1][i], p[2][i]) })
     }
 
     /// Shades four wall hits at once (SIMD lanes); the table look-ups are per lane.
     fn shade_wall4(&self, d: &[Vector3<f32>; 4], hit: &[WallHit; 4], breath: f32, fp: &[f32; 4]) -> [[f32; 3]; 4] {
         let scene = self.scene;
         let v_s = map4(|i| hit[i].v.clamp(-0.999, 0.999));
-        let smp: [WallSample; 4] = map4(|i| scene.sample(hit[i].phi, v_s[i]));
+        let smp = scene.sample4(lane(|i| hit[i].phi), F4::new(v_s));
         let det: [DetailTexel; 4] = map4(|i| scene.detail(hit[i].phi * 75.0, v_s[i] * 75.0));
         let v = F4::new(v_s);
         let s = lane(|i| hit[i].s);
@@ -386,8 +431,8 @@ impl<'s> Renderer<'s> {
         let (dx, dy, dz) = (lane(|i| d[i].x), lane(|i| d[i].y), lane(|i| d[i].z));
         let one = F4::splat(1.0);
         let k = one + F4::splat(breath) * (F4::splat(0.6) + F4::splat(0.4) * v);
-        let r = lane(|i| smp[i].r) * k;
-        let (rp, rv) = (lane(|i| smp[i].dr_dphi) * k, lane(|i| smp[i].dr_dv) * k);
+        let r = smp.r * k;
+        let (rp, rv) = (smp.dr_dphi * k, smp.dr_dv * k);
         let sv = (one - v * v).sqrt();
         let inv_sv = one / sv;
         let inv_rxy = one / (px * px + py * py).sqrt().max(F4::splat(1e-6));
@@ -414,7 +459,7 @@ impl<'s> Renderer<'s> {
 
         // Albedo: tissue tint, mottling, three calibres of vessels (contours of smooth noise
         // fields, drawn with box-filtered edges so any resolution shows them sharp).
-        let tint_raw = lane(|i| smp[i].tint);
+        let tint_raw = smp.tint;
         let tint = smoothstep4(-0.35, 0.55, tint_raw);
         let mottle = one + F4::splat(0.12) * lane(|i| det[i].mottle);
         let mut alb: [F4; 3] = map3(|c| {
@@ -423,7 +468,7 @@ impl<'s> Renderer<'s> {
         });
         // Vessel fields: gradients per mm along φ (arc r·sv) and v (arc r/sv).
         let field = |k: usize| {
-            (lane(|i| smp[i].vessel[k].0), lane(|i| smp[i].vessel[k].1) * ktp, lane(|i| smp[i].vessel[k].2) * ktv)
+            (smp.vessel[k].0, smp.vessel[k].1 * ktp, smp.vessel[k].2 * ktv)
         };
         let n1 = field(0);
         let region = smoothstep4(-0.15, 0.2, tint_raw + F4::splat(0.25 * 18.0) * n1.1);

@@ -31,17 +31,6 @@ pub(crate) struct WallTexel {
     pub vessel: [f32; 2],
 }
 
-/// A bilinear sample of the wall table.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct WallSample {
-    pub r: f32,
-    pub dr_dphi: f32,
-    pub dr_dv: f32,
-    pub tint: f32,
-    /// Vessel fields `(value, d/dφ, d/dv)`, gradients of the bilinear interpolant.
-    pub vessel: [(f32, f32, f32); 2],
-}
-
 /// Side of the fine-detail tile in texels, and in millimetres of wall.
 pub(crate) const DETAIL_TEXELS: usize = 256;
 pub(crate) const DETAIL_MM: f32 = 20.0;
@@ -55,6 +44,16 @@ pub(crate) struct DetailTexel {
     pub capillary: (f32, f32, f32),
     pub bump: (f32, f32),
     pub mottle: f32,
+}
+
+/// Four lanes of the wall table, interpolated; vessel fields with their gradients in φ and v.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct WallSample4 {
+    pub r: wide::f32x4,
+    pub dr_dphi: wide::f32x4,
+    pub dr_dv: wide::f32x4,
+    pub tint: wide::f32x4,
+    pub vessel: [(wide::f32x4, wide::f32x4, wide::f32x4); 2],
 }
 
 /// The surgical tool: a shaft, a joint collar and two jaws (anvil and staple cartridge),
@@ -107,6 +106,8 @@ pub struct Scene {
     pub(crate) wall: Vec<WallTexel>,
     /// The radius alone, compact, for the ray cast's inner loop.
     pub(crate) radius: Vec<f32>,
+    /// Smallest radius in the table (before breathing).
+    pub(crate) min_wall_radius: f32,
     /// Fine detail repeated every `DETAIL_MM` over the wall.
     pub(crate) detail_tile: Vec<DetailTexel>,
     pub(crate) breathing: bool,
@@ -171,7 +172,7 @@ impl Scene {
                 };
             }
         }
-        let radius = wall.iter().map(|t| t.r).collect();
+        let radius: Vec<f32> = wall.iter().map(|t| t.r).collect();
         let cells = (DETAIL_MM * DETAIL_FREQ) as i32;
         let mut detail_tile = Vec::with_capacity(DETAIL_TEXELS * DETAIL_TEXELS);
         for j in 0..DETAIL_TEXELS {
@@ -187,7 +188,8 @@ impl Scene {
                 });
             }
         }
-        let mut scene = Self { seed: s, wall, radius, detail_tile, breathing, tool: None };
+        let min_wall_radius = radius.iter().copied().fold(f32::INFINITY, f32::min);
+        let mut scene = Self { seed: s, wall, radius, min_wall_radius, detail_tile, breathing, tool: None };
         if with_tool {
             let mut tool = Tool::new(s);
             // Where the shaft leaves the cavity (the wall at its largest breathing swell).
@@ -242,41 +244,78 @@ impl Scene {
         top + (c + (d - c) * tx - top) * ty
     }
 
-    /// Bilinear sample of the wall table at longitude `phi` (radians) and height `v`.
+    /// Table indices of the four bilinear corners (top-left, top-right, bottom-left,
+    /// bottom-right) of four lanes, and the fractions between them.
     #[inline]
-    pub(crate) fn sample(&self, phi: f32, v: f32) -> WallSample {
-        let x = (phi + PI) * (MAP_W as f32 / (2.0 * PI));
-        let y = ((v + 1.0) * 0.5 * (MAP_H - 1) as f32).clamp(0.0, (MAP_H - 1) as f32 - 1e-3);
-        let (xi, yi) = (crate::noise::floor_i(x), crate::noise::floor_i(y));
-        let (tx, ty) = (x - xi as f32, y - yi as f32);
-        let i0 = (xi as usize) & (MAP_W - 1);
-        let i1 = (i0 + 1) & (MAP_W - 1);
-        let j0 = yi.max(0) as usize;
-        let j1 = (j0 + 1).min(MAP_H - 1);
-        let a = &self.wall[j0 * MAP_W + i0];
-        let b = &self.wall[j0 * MAP_W + i1];
-        let c = &self.wall[j1 * MAP_W + i0];
-        let d = &self.wall[j1 * MAP_W + i1];
-        let mix = |fa: f32, fb: f32, fc: f32, fd: f32| {
-            let top = fa + (fb - fa) * tx;
-            let bot = fc + (fd - fc) * tx;
-            top + (bot - top) * ty
+    fn corners4(phi: wide::f32x4, v: wide::f32x4) -> ([[usize; 4]; 4], wide::f32x4, wide::f32x4) {
+        use wide::f32x4;
+        let x = (phi + f32x4::splat(PI)) * f32x4::splat(MAP_W as f32 / (2.0 * PI));
+        let y = ((v + f32x4::ONE) * f32x4::splat(0.5 * (MAP_H - 1) as f32))
+            .max(f32x4::ZERO)
+            .min(f32x4::splat((MAP_H - 1) as f32 - 1e-3));
+        let (xa, ya) = (x.to_array(), y.to_array());
+        let mut idx = [[0usize; 4]; 4];
+        let mut frac = [[0f32; 4]; 2];
+        for l in 0..4 {
+            // Both coordinates are non-negative here: truncation is the floor.
+            let (xi, yi) = (xa[l] as usize, ya[l] as usize);
+            frac[0][l] = xa[l] - xi as f32;
+            frac[1][l] = ya[l] - yi as f32;
+            let i0 = xi & (MAP_W - 1);
+            let i1 = (i0 + 1) & (MAP_W - 1);
+            let j0 = yi.min(MAP_H - 1);
+            let j1 = (j0 + 1).min(MAP_H - 1);
+            idx[0][l] = j0 * MAP_W + i0;
+            idx[1][l] = j0 * MAP_W + i1;
+            idx[2][l] = j1 * MAP_W + i0;
+            idx[3][l] = j1 * MAP_W + i1;
+        }
+        (idx, f32x4::new(frac[0]), f32x4::new(frac[1]))
+    }
+
+    /// Four lanes of [`Scene::sample_r`].
+    #[inline]
+    pub(crate) fn sample_r4(&self, phi: wide::f32x4, v: wide::f32x4) -> wide::f32x4 {
+        let (idx, tx, ty) = Self::corners4(phi, v);
+        let r = &self.radius;
+        let [a, b, c, d] = idx.map(|k| wide::f32x4::new([r[k[0]], r[k[1]], r[k[2]], r[k[3]]]));
+        let top = a + (b - a) * tx;
+        top + (c + (d - c) * tx - top) * ty
+    }
+
+    /// Bilinear sample of every field of the wall table at longitudes `phi` (radians) and heights
+    /// `v`, four lanes: corners gathered per lane, interpolated in SIMD.
+    #[inline]
+    pub(crate) fn sample4(&self, phi: wide::f32x4, v: wide::f32x4) -> WallSample4 {
+        use wide::f32x4;
+        let (idx, tx, ty) = Self::corners4(phi, v);
+        let w = &self.wall;
+        let row = |c: usize| [&w[idx[c][0]], &w[idx[c][1]], &w[idx[c][2]], &w[idx[c][3]]];
+        let t: [[&WallTexel; 4]; 4] = [row(0), row(1), row(2), row(3)];
+        macro_rules! field {
+            ($($f:tt)+) => {{
+                let c = |k: usize| f32x4::new([t[k][0].$($f)+, t[k][1].$($f)+, t[k][2].$($f)+, t[k][3].$($f)+]);
+                [c(0), c(1), c(2), c(3)]
+            }};
+        }
+        let mix = |[a, b, c, d]: [f32x4; 4]| {
+            let top = a + (b - a) * tx;
+            top + (c + (d - c) * tx - top) * ty
         };
-        WallSample {
-            r: mix(a.r, b.r, c.r, d.r),
-            dr_dphi: mix(a.dr_dphi, b.dr_dphi, c.dr_dphi, d.dr_dphi),
-            dr_dv: mix(a.dr_dv, b.dr_dv, c.dr_dv, d.dr_dv),
-            tint: mix(a.tint, b.tint, c.tint, d.tint),
-            vessel: {
-                let f = |k: usize| {
-                let (fa, fb, fc, fd) = (a.vessel[k], b.vessel[k], c.vessel[k], d.vessel[k]);
-                let value = mix(fa, fb, fc, fd);
-                let d_tx = (1.0 - ty) * (fb - fa) + ty * (fd - fc);
-                let d_ty = (1.0 - tx) * (fc - fa) + tx * (fd - fb);
-                (value, d_tx * (MAP_W as f32 / (2.0 * PI)), d_ty * ((MAP_H - 1) as f32 / 2.0))
-                };
-                [f(0), f(1)]
-            },
+        let (sx, sy) = (f32x4::splat(MAP_W as f32 / (2.0 * PI)), f32x4::splat((MAP_H - 1) as f32 / 2.0));
+        let grad = |[a, b, c, d]: [f32x4; 4]| {
+            let top = a + (b - a) * tx;
+            let value = top + (c + (d - c) * tx - top) * ty;
+            let d_tx = (f32x4::ONE - ty) * (b - a) + ty * (d - c);
+            let d_ty = (f32x4::ONE - tx) * (c - a) + tx * (d - b);
+            (value, d_tx * sx, d_ty * sy)
+        };
+        WallSample4 {
+            r: mix(field!(r)),
+            dr_dphi: mix(field!(dr_dphi)),
+            dr_dv: mix(field!(dr_dv)),
+            tint: mix(field!(tint)),
+            vessel: [grad(field!(vessel[0])), grad(field!(vessel[1]))],
         }
     }
 

@@ -58,12 +58,19 @@ pub struct GroundTruth {
 impl GroundTruth {
     /// Buffers for frames of up to `max_pixels` pixels.
     pub fn with_capacity(max_pixels: usize) -> Self {
+        // Touch every page now, so the first frames do not stall on page faults.
+        let mut depth_mm = Vec::with_capacity(max_pixels);
+        depth_mm.resize(max_pixels, 0.0);
+        depth_mm.clear();
+        let mut tool_mask = Vec::with_capacity(max_pixels);
+        tool_mask.resize(max_pixels, 0);
+        tool_mask.clear();
         Self {
             valid: false,
             world_from_camera: Isometry3::identity(),
             intrinsics: Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, width: 0, height: 0 },
-            depth_mm: Vec::with_capacity(max_pixels),
-            tool_mask: Vec::with_capacity(max_pixels),
+            depth_mm,
+            tool_mask,
         }
     }
 }

@@ -25,7 +25,11 @@ pub struct RgbImage {
 impl RgbImage {
     /// An empty image able to hold `max_pixels` pixels without allocating again.
     pub fn with_capacity(max_pixels: usize) -> Self {
-        Self { width: 0, height: 0, data: Vec::with_capacity(max_pixels * 3), capacity_px: max_pixels }
+        let mut data = Vec::with_capacity(max_pixels * 3);
+        // Touch every page now, so the first frames do not stall on page faults.
+        data.resize(max_pixels * 3, 0);
+        data.clear();
+        Self { width: 0, height: 0, data, capacity_px: max_pixels }
     }
 
     /// A black image of the given size, exactly that large.

@@ -6,24 +6,31 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tests::{SlowStage, sim_source, small_sim_config};
 
+/// A sink that records the sequence numbers it sees, and the list it fills.
+fn recording_sink() -> (Arc<Mutex<Vec<u64>>>, Sink) {
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let sink_seen = Arc::clone(&seen);
+    let sink: Sink = Box::new(move |f: &Frame| {
+        if let Ok(mut s) = sink_seen.lock() {
+            s.push(f.seq);
+        }
+    });
+    (seen, sink)
+}
+
 #[test]
 fn real_time_overload_drops_and_counts_without_blocking_capture() {
     let mut cfg = small_sim_config(96, 72);
     cfg.source.fps = 200.0;
     cfg.sim.render_threads = 1;
-    let seen = Arc::new(Mutex::new(Vec::new()));
-    let sink_seen = Arc::clone(&seen);
+    let (seen, sink) = recording_sink();
     let pool_frames = 8;
     let report = PipelineBuilder::new(sim_source(&cfg))
         .pool_frames(pool_frames)
         .stage("capture", 2, WhenFull::OverwriteOldest, Box::new(SlowStage { per_frame: Duration::from_millis(20) }))
         .stage("next", 1, WhenFull::DropNewest, Box::new(SlowStage { per_frame: Duration::from_millis(1) }))
         .max_frames(Some(200))
-        .sink(Box::new(move |f: &Frame| {
-            if let Ok(mut s) = sink_seen.lock() {
-                s.push(f.seq);
-            }
-        }))
+        .sink(sink)
         .start()
         .expect("starts")
         .join();
@@ -45,16 +52,11 @@ fn real_time_overload_drops_and_counts_without_blocking_capture() {
 fn lockstep_processes_every_frame_in_order() {
     let mut cfg = small_sim_config(96, 72);
     cfg.pipeline.lockstep = true;
-    let seen = Arc::new(Mutex::new(Vec::new()));
-    let sink_seen = Arc::clone(&seen);
+    let (seen, sink) = recording_sink();
     let report = pipeline::standard_pipeline(&cfg, sim_source(&cfg))
         .stage("slow", 1, WhenFull::DropNewest, Box::new(SlowStage { per_frame: Duration::from_millis(2) }))
         .max_frames(Some(150))
-        .sink(Box::new(move |f: &Frame| {
-            if let Ok(mut s) = sink_seen.lock() {
-                s.push(f.seq);
-            }
-        }))
+        .sink(sink)
         .start()
         .expect("starts")
         .join();
