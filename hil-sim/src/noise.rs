@@ -145,31 +145,31 @@ pub fn fbm3(seed: u32, p: [f32; 3], freq: f32, octaves: u32, gain: f32) -> f32 {
     sum / norm
 }
 
-/// A small, fast generator (xorshift32) for streams of noise along an image row.
+/// Four streams of a small, fast generator (xorshift32) in SIMD lanes, for the sensor noise
+/// along an image row.
 #[derive(Debug, Clone, Copy)]
-pub struct RowRng(u32);
+pub struct RowRng4(wide::u32x4);
 
-impl RowRng {
-    /// A stream for `key`; the same key gives the same stream.
+impl RowRng4 {
+    /// Four streams for `key`; the same key gives the same streams.
     pub fn new(key: u32) -> Self {
-        Self(hash(key) | 1)
+        Self(wide::u32x4::new([0u32, 1, 2, 3].map(|l| hash(key ^ hash(l)) | 1)))
     }
+
+    /// Zero-mean, unit-variance noise with a triangular distribution (two 16-bit uniforms
+    /// from one draw, summed and rescaled), one value per lane: close enough to Gaussian for
+    /// sensor noise.
     #[inline]
-    fn next(&mut self) -> u32 {
+    pub fn noise4(&mut self) -> wide::f32x4 {
         let mut x = self.0;
         x ^= x << 13;
         x ^= x >> 17;
         x ^= x << 5;
         self.0 = x;
-        x
-    }
-    /// Zero-mean, unit-variance noise with a triangular distribution (two 16-bit uniforms
-    /// from one draw, summed and rescaled): close enough to Gaussian for sensor noise.
-    #[inline]
-    pub fn noise(&mut self) -> f32 {
-        let a = self.next();
-        let sum = (a & 0xffff) + (a >> 16);
-        (sum as f32 * (1.0 / 65_536.0) - 1.0) * 2.449_489_7
+        let lo = (x & wide::u32x4::splat(0xffff)).to_array();
+        let hi = (x >> 16u32).to_array();
+        let sum = wide::f32x4::new([0, 1, 2, 3].map(|l| (lo[l] + hi[l]) as f32));
+        (sum * wide::f32x4::splat(1.0 / 65_536.0) - wide::f32x4::ONE) * wide::f32x4::splat(2.449_489_7)
     }
 }
 
@@ -242,9 +242,9 @@ mod tests {
     fn row_noise_has_zero_mean_and_unit_variance() {
         let n = 100_000u32;
         let (mut s, mut s2) = (0f64, 0f64);
-        let mut rng = RowRng::new(42);
+        let mut rng = RowRng4::new(42);
         for _ in 0..n {
-            let g = f64::from(rng.noise());
+            let g = f64::from(rng.noise4().to_array()[1]);
             s += g;
             s2 += g * g;
         }

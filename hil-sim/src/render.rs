@@ -5,8 +5,8 @@
 //! Texture detail is procedural and band-limited by each pixel's footprint, so a frame rendered
 //! at 2× or 4× shows real finer detail rather than an interpolated copy.
 
-use crate::noise::{RowRng, fast_atan2, hash, value2};
-use crate::scene::{DETAIL_FREQ, DetailTexel, JAW_LEN, Scene, ToolPart};
+use crate::noise::{RowRng4, fast_atan2, hash, value2};
+use crate::scene::{DETAIL_FREQ, JAW_LEN, Scene, ToolPart};
 use nalgebra::{Isometry3, Point3, Vector3};
 use pipeline::frame::Intrinsics;
 use std::f32::consts::PI;
@@ -18,7 +18,7 @@ pub const GUESS_BLOCK: u32 = 16;
 /// Widest image rendered (4× of 1024 columns).
 pub const MAX_WIDTH: usize = 4096;
 /// Wall distance tolerance of the ray cast, mm.
-const TOL: f32 = 4e-3;
+const TOL: f32 = 1e-2;
 /// Light scattered back from the rest of the cavity.
 const AMBIENT: f32 = 0.05;
 
@@ -67,11 +67,6 @@ impl Tone {
             })
             .collect();
         Self { lut }
-    }
-    #[inline]
-    fn map(&self, x: f32) -> f32 {
-        let i = (x * ((TONE_STEPS - 1) as f32 / TONE_MAX)).clamp(0.0, (TONE_STEPS - 1) as f32) as usize;
-        f32::from(self.lut[i])
     }
 }
 
@@ -267,8 +262,7 @@ impl<'s> Renderer<'s> {
                 above.fill(0.0);
                 above2.fill(0.0);
             }
-            // One noise stream per channel: three independent chains run in parallel.
-            let mut rng = [0u32, 1, 2].map(|c| RowRng::new(view.noise_key ^ hash(y * 3 + c)));
+            let mut rng = RowRng4::new(view.noise_key ^ hash(y));
             let mut walls = 0usize;
             // Pass 1: geometry (ray casts) and the tool, pixel by pixel.
             for x in 0..w {
@@ -343,21 +337,29 @@ impl<'s> Renderer<'s> {
                 }
                 j += 4;
             }
-            // Pass 3: tone, sensor noise, 8-bit output.
-            let sigma = view.noise_sigma;
+            // Pass 3: tone, sensor noise, 8-bit output, four values at a time (the row's
+            // 3·w channel values are contiguous).
+            let sigma = F4::splat(view.noise_sigma);
+            let noisy = view.noise_sigma > 0.0;
             let out_row = &mut target.rgb[row as usize * w * 3..(row as usize + 1) * w * 3];
-            for ((out, rad), &vig) in out_row.chunks_exact_mut(3).zip(&radiance[..w]).zip(&vigs[..w]) {
-                if vig > 0.0 {
-                    for c in 0..3 {
-                        let v = self.tone.map(rad[c]);
-                        let n = if sigma > 0.0 { sigma * (0.5 + v * (0.5 / 255.0)) * rng[c].noise() } else { 0.0 };
-                        out[c] = (v + n + 0.5).clamp(0.0, 255.0) as u8;
-                    }
-                } else {
-                    for (c, o) in out.iter_mut().enumerate() {
-                        let n = if sigma > 0.0 { 0.25 * sigma * rng[c].noise() } else { 0.0 };
-                        *o = (n + 0.5).clamp(0.0, 255.0) as u8;
-                    }
+            let flat = radiance[..w].as_flattened();
+            let scale = F4::splat((TONE_STEPS - 1) as f32 / TONE_MAX);
+            let top = F4::splat((TONE_STEPS - 1) as f32);
+            for (k, (out, rad)) in out_row.chunks_mut(4).zip(flat.chunks(4)).enumerate() {
+                let n = rad.len();
+                let lanes = map4(|l| if l < n { rad[l] } else { 0.0 });
+                let inside = map4(|l| if l < n && vigs[(k * 4 + l) / 3] > 0.0 { 1.0f32 } else { 0.0 });
+                let idx = (F4::new(lanes) * scale).max(F4::ZERO).min(top).to_array();
+                let v = F4::new(map4(|l| f32::from(self.tone.lut[idx[l] as usize]))) * F4::new(inside);
+                let mut x = v + F4::splat(0.5);
+                if noisy {
+                    // Inside the optics the noise grows with the signal; outside, a dark floor.
+                    let amp = F4::new(inside).simd_gt(F4::ZERO).select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
+                    x += sigma * amp * rng.noise4();
+                }
+                let x = x.max(F4::ZERO).min(F4::splat(255.0)).to_array();
+                for l in 0..n {
+                    out[l] = x[l] as u8;
                 }
             }
         }
@@ -423,7 +425,7 @@ impl<'s> Renderer<'s> {
         let scene = self.scene;
         let v_s = map4(|i| hit[i].v.clamp(-0.999, 0.999));
         let smp = scene.sample4(lane(|i| hit[i].phi), F4::new(v_s));
-        let det: [DetailTexel; 4] = map4(|i| scene.detail(hit[i].phi * 75.0, v_s[i] * 75.0));
+        let det = scene.detail4(lane(|i| hit[i].phi) * F4::splat(75.0), F4::new(v_s) * F4::splat(75.0));
         let v = F4::new(v_s);
         let s = lane(|i| hit[i].s);
         let fp = F4::new(*fp);
@@ -452,7 +454,7 @@ impl<'s> Renderer<'s> {
         let inv_r = one / r;
         let (ktp, ktv) = (inv_r * inv_sv, inv_r * sv);
         let bump_w = one - smoothstep4(0.3, 1.2, fp * F4::splat(DETAIL_FREQ * 4.0));
-        let (b0, b1) = (lane(|i| det[i].bump.0), lane(|i| det[i].bump.1));
+        let (b0, b1) = det.bump;
         let amp = F4::splat(0.09) * bump_w;
         let nb: [F4; 3] = map3(|c| n[c] - (x_phi[c] * ktp * b0 + x_v[c] * ktv * b1) * amp);
         let nb_inv = one / norm(&nb);
@@ -461,7 +463,7 @@ impl<'s> Renderer<'s> {
         // fields, drawn with box-filtered edges so any resolution shows them sharp).
         let tint_raw = smp.tint;
         let tint = smoothstep4(-0.35, 0.55, tint_raw);
-        let mottle = one + F4::splat(0.12) * lane(|i| det[i].mottle);
+        let mottle = one + F4::splat(0.12) * det.mottle;
         let mut alb: [F4; 3] = map3(|c| {
             let (p0, p1) = ([0.78, 0.30, 0.27][c], [0.86, 0.50, 0.42][c]);
             (F4::splat(p0) + F4::splat(p1 - p0) * tint) * mottle
@@ -475,7 +477,7 @@ impl<'s> Renderer<'s> {
         let c1 = line4(contour4(n1), 0.8, fp) * region;
         let n2 = field(1);
         let c2 = line4(contour4(n2), 0.28, fp) * (F4::splat(0.25) + F4::splat(0.75) * region);
-        let cap = (lane(|i| det[i].capillary.0), lane(|i| det[i].capillary.1), lane(|i| det[i].capillary.2));
+        let cap = det.capillary;
         let c3 = line4(contour4(cap), 0.09, fp) * (one - smoothstep4(0.25, 0.5, fp));
         for (cov, col) in [
             ((c3 * F4::splat(0.35)).min(one), [0.60, 0.12, 0.13]),

@@ -56,6 +56,14 @@ pub(crate) struct WallSample4 {
     pub vessel: [(wide::f32x4, wide::f32x4, wide::f32x4); 2],
 }
 
+/// Four lanes of [`DetailTexel`], interpolated.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Detail4 {
+    pub capillary: (wide::f32x4, wide::f32x4, wide::f32x4),
+    pub bump: (wide::f32x4, wide::f32x4),
+    pub mottle: wide::f32x4,
+}
+
 /// The surgical tool: a shaft, a joint collar and two jaws (anvil and staple cartridge),
 /// described in its own frame: the axis is +x from the tip at the origin, the anvil on +z.
 #[derive(Debug, Clone)]
@@ -319,30 +327,43 @@ impl Scene {
         }
     }
 
-    /// Bilinear sample of the fine-detail tile at surface coordinates `(a, b)` in mm.
+    /// Bilinear sample of the fine-detail tile at surface coordinates `(a, b)` in mm, four
+    /// lanes: corners gathered per lane, interpolated in SIMD.
     #[inline]
-    pub(crate) fn detail(&self, a: f32, b: f32) -> DetailTexel {
-        let k = DETAIL_TEXELS as f32 / DETAIL_MM;
-        let (x, y) = (a * k, b * k);
-        let (xi, yi) = (crate::noise::floor_i(x), crate::noise::floor_i(y));
-        let (tx, ty) = (x - xi as f32, y - yi as f32);
+    pub(crate) fn detail4(&self, a: wide::f32x4, b: wide::f32x4) -> Detail4 {
+        use wide::f32x4;
+        let k = f32x4::splat(DETAIL_TEXELS as f32 / DETAIL_MM);
+        let (xa, ya) = ((a * k).to_array(), (b * k).to_array());
         let m = DETAIL_TEXELS - 1;
-        let (i0, j0) = ((xi as usize) & m, (yi as usize) & m);
-        let (i1, j1) = ((i0 + 1) & m, (j0 + 1) & m);
+        let mut idx = [[0usize; 4]; 4];
+        let mut frac = [[0f32; 4]; 2];
+        for l in 0..4 {
+            let (xi, yi) = (crate::noise::floor_i(xa[l]), crate::noise::floor_i(ya[l]));
+            frac[0][l] = xa[l] - xi as f32;
+            frac[1][l] = ya[l] - yi as f32;
+            let (i0, j0) = ((xi as usize) & m, (yi as usize) & m);
+            let (i1, j1) = ((i0 + 1) & m, (j0 + 1) & m);
+            idx[0][l] = j0 * DETAIL_TEXELS + i0;
+            idx[1][l] = j0 * DETAIL_TEXELS + i1;
+            idx[2][l] = j1 * DETAIL_TEXELS + i0;
+            idx[3][l] = j1 * DETAIL_TEXELS + i1;
+        }
+        let (tx, ty) = (f32x4::new(frac[0]), f32x4::new(frac[1]));
         let t = &self.detail_tile;
-        let (p, q, r, s) = (&t[j0 * DETAIL_TEXELS + i0], &t[j0 * DETAIL_TEXELS + i1], &t[j1 * DETAIL_TEXELS + i0], &t[j1 * DETAIL_TEXELS + i1]);
-        let mix = |fa: f32, fb: f32, fc: f32, fd: f32| {
-            let top = fa + (fb - fa) * tx;
-            top + (fc + (fd - fc) * tx - top) * ty
-        };
-        DetailTexel {
-            capillary: (
-                mix(p.capillary.0, q.capillary.0, r.capillary.0, s.capillary.0),
-                mix(p.capillary.1, q.capillary.1, r.capillary.1, s.capillary.1),
-                mix(p.capillary.2, q.capillary.2, r.capillary.2, s.capillary.2),
-            ),
-            bump: (mix(p.bump.0, q.bump.0, r.bump.0, s.bump.0), mix(p.bump.1, q.bump.1, r.bump.1, s.bump.1)),
-            mottle: mix(p.mottle, q.mottle, r.mottle, s.mottle),
+        let row = |c: usize| [&t[idx[c][0]], &t[idx[c][1]], &t[idx[c][2]], &t[idx[c][3]]];
+        let tex: [[&DetailTexel; 4]; 4] = [row(0), row(1), row(2), row(3)];
+        macro_rules! field {
+            ($($f:tt)+) => {{
+                let c = |k: usize| f32x4::new([tex[k][0].$($f)+, tex[k][1].$($f)+, tex[k][2].$($f)+, tex[k][3].$($f)+]);
+                let (a, b, c, d) = (c(0), c(1), c(2), c(3));
+                let top = a + (b - a) * tx;
+                top + (c + (d - c) * tx - top) * ty
+            }};
+        }
+        Detail4 {
+            capillary: (field!(capillary.0), field!(capillary.1), field!(capillary.2)),
+            bump: (field!(bump.0), field!(bump.1)),
+            mottle: field!(mottle),
         }
     }
 

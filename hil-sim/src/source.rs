@@ -81,11 +81,12 @@ impl SimSource {
                 .name(format!("hil-sim-render-{t}"))
                 .spawn(move || helper_loop(&worker_sim, &worker_band))
                 .ok();
-            if thread.is_none() {
-                tracing::warn!("cannot start a render helper thread; rendering on fewer threads");
-                break;
-            }
             helpers.push(Helper { band, thread });
+        }
+        if helpers.iter().any(|h| h.thread.is_none()) {
+            tracing::warn!("cannot start the render helper threads; rendering on the source thread alone");
+            stop_helpers(&mut helpers);
+            helpers.clear();
         }
         let own_rows = helpers.first().map_or(k.height, |h| h.band.0.lock().map_or(k.height, |b| b.y0));
         Self { sim, name, own_rows, helpers }
@@ -119,17 +120,21 @@ fn helper_loop(sim: &Simulator, band: &(Mutex<Band>, Condvar)) {
     }
 }
 
+fn stop_helpers(helpers: &mut [Helper]) {
+    for h in helpers {
+        if let Ok(mut b) = h.band.0.lock() {
+            b.quit = true;
+        }
+        h.band.1.notify_all();
+        if let Some(t) = h.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 impl Drop for SimSource {
     fn drop(&mut self) {
-        for h in &mut self.helpers {
-            if let Ok(mut b) = h.band.0.lock() {
-                b.quit = true;
-            }
-            h.band.1.notify_all();
-            if let Some(t) = h.thread.take() {
-                let _ = t.join();
-            }
-        }
+        stop_helpers(&mut self.helpers);
     }
 }
 

@@ -224,7 +224,6 @@ fn run_source(mut source: Box<dyn FrameSource>, tx: RingSender, ctx: SourceCtx) 
         Pacing::Rate(fps) if !ctx.lockstep && fps > 0.0 => Some(Duration::from_secs_f64(1.0 / fps)),
         _ => None,
     };
-    let device_timed = source.pacing() == Pacing::Device;
     let epoch = Instant::now();
     let mut seq: u64 = 0;
     while !ctx.stop.load(Ordering::Relaxed) && ctx.max_frames.is_none_or(|m| seq < m) {
@@ -250,12 +249,11 @@ fn run_source(mut source: Box<dyn FrameSource>, tx: RingSender, ctx: SourceCtx) 
         };
         let t0 = Instant::now();
         frame.seq = seq;
+        // Paced sources were captured at their due time; device-timed sources overwrite this
+        // with the device's own timestamp in `fill`.
         frame.t_capture = due.unwrap_or(t0);
         match source.fill(seq, &mut frame) {
             Ok(Filled::Frame) => {
-                if device_timed && frame.t_capture < t0 - Duration::from_secs(3600) {
-                    frame.t_capture = t0;
-                }
                 ctx.stats.record(since(t0), since(frame.t_capture));
                 ctx.counters.captured.fetch_add(1, Ordering::Relaxed);
                 tx.push(frame);
