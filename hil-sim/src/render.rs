@@ -357,7 +357,8 @@ impl<'s> Renderer<'s> {
                     let amp = F4::new(inside).simd_gt(F4::ZERO).select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
                     x += sigma * amp * rng.noise4();
                 }
-                let x = x.max(F4::ZERO).min(F4::splat(255.0)).to_array();
+                // Clamped to [0.5, 255.5): truncation then gives the rounded byte.
+                let x = x.max(F4::splat(0.5)).min(F4::splat(255.5)).trunc_int().to_array();
                 for l in 0..n {
                     out[l] = x[l] as u8;
                 }
