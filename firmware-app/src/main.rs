@@ -157,7 +157,7 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
     let started = Instant::now();
     let interval = Duration::from_secs_f64(cfg.stats.status_interval_s);
     let mut next_status = started + interval;
-    let mut prev = (started, 0);
+    let mut prev = StatusCursor::new();
     while !running.is_finished() {
         std::thread::sleep(Duration::from_millis(20));
         if args.seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {

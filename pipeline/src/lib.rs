@@ -47,7 +47,7 @@ pub mod prelude {
     pub use crate::preprocess::Preprocess;
     pub use crate::replay::ReplaySource;
     pub use crate::ring::WhenFull;
-    pub use crate::runner::{Monitor, PipelineBuilder, PipelineError, RunningPipeline, Sink};
+    pub use crate::runner::{Monitor, PipelineBuilder, PipelineError, RunningPipeline, Sink, StatusCursor};
     pub use crate::source::{Filled, FrameSource, Pacing, SourceError};
     pub use crate::stage::{Stage, StageError};
     pub use crate::stats::PipelineReport;

@@ -177,6 +177,10 @@ impl PipelineBuilder {
             max_frames,
         };
         let source_name = source.name().to_string();
+        let nominal_fps = match source.pacing() {
+            Pacing::Rate(fps) => Some(fps),
+            Pacing::Device => None,
+        };
         let handle = std::thread::Builder::new()
             .name("source".into())
             .spawn(move || run_source(source, tx, ctx))
@@ -188,6 +192,7 @@ impl PipelineBuilder {
             monitor: Monitor {
                 started,
                 lockstep,
+                nominal_fps,
                 source_name,
                 capture: capture_stats,
                 source: source_counters,
@@ -322,10 +327,32 @@ fn run_stage(
     }
 }
 
+/// Where the previous status line left off, for rates between status lines.
+#[derive(Debug, Clone, Copy)]
+pub struct StatusCursor {
+    at: Instant,
+    completed: u64,
+    captured: u64,
+}
+
+impl StatusCursor {
+    /// A cursor starting now, at zero frames.
+    pub fn new() -> Self {
+        Self { at: Instant::now(), completed: 0, captured: 0 }
+    }
+}
+
+impl Default for StatusCursor {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// Live view of a running pipeline's statistics.
 pub struct Monitor {
     started: Instant,
     lockstep: bool,
+    nominal_fps: Option<f64>,
     source_name: String,
     capture: Arc<StageStats>,
     source: Arc<SourceCounters>,
@@ -358,12 +385,21 @@ impl Monitor {
     }
 
     /// A one-line status: throughput since `prev`, end-to-end latency, drops, pool use.
-    pub fn status_line(&self, prev: &mut (Instant, u64)) -> String {
+    pub fn status_line(&self, prev: &mut StatusCursor) -> String {
         let now = Instant::now();
         let done = self.completed();
-        let dt = now.saturating_duration_since(prev.0).as_secs_f64().max(1e-9);
-        let fps = (done - prev.1.min(done)) as f64 / dt;
-        *prev = (now, done);
+        let captured = self.source.captured.load(Ordering::Relaxed);
+        let dt = now.saturating_duration_since(prev.at).as_secs_f64().max(1e-9);
+        let fps = (done - prev.completed.min(done)) as f64 / dt;
+        let source_fps = (captured - prev.captured.min(captured)) as f64 / dt;
+        *prev = StatusCursor { at: now, completed: done, captured };
+        let source = match self.nominal_fps {
+            Some(nominal) if !self.lockstep && source_fps < 0.9 * nominal => {
+                format!("source {source_fps:.1} fps, SLOWER than the configured {nominal:.1}")
+            }
+            Some(nominal) if !self.lockstep => format!("source {source_fps:.1}/{nominal:.1} fps"),
+            _ => format!("source {source_fps:.1} fps"),
+        };
         let last = self.stages.last().map(|s| s.report());
         let (p50, p99) = last.map_or((0, 0), |r| (r.since_capture_us.p50, r.since_capture_us.p99));
         let drops: Vec<String> = self
@@ -379,7 +415,7 @@ impl Monitor {
             })
             .collect();
         format!(
-            "frames {done} ({fps:.1} fps) | capture->end p50 {:.1} ms p99 {:.1} ms | drops: {}, pool {} | late {} | errors {} | pool free {}/{}",
+            "frames {done} ({fps:.1} fps) | {source} | capture->end p50 {:.1} ms p99 {:.1} ms | drops: {}, pool {} | late {} | errors {} | pool free {}/{}",
             p50 as f64 / 1000.0,
             p99 as f64 / 1000.0,
             drops.join(", "),
