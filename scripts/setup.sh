@@ -4,9 +4,10 @@
 # (cargo, rustc >= 1.95) must already be installed.
 set -euo pipefail
 
-# cc: the linker Rust uses on Linux.
+# cc: the linker Rust uses on Linux. libclang-dev: bindgen builds the V4L2 kernel bindings.
 need=()
 command -v cc >/dev/null 2>&1 || need+=(gcc libc6-dev)
+dpkg-query -W -f='${Status}' libclang-dev 2>/dev/null | grep -q "ok installed" || need+=(libclang-dev)
 
 if ! command -v cargo >/dev/null 2>&1; then
     echo "setup: cargo not found; install the Rust toolchain (rustup) first" >&2

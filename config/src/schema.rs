@@ -17,6 +17,8 @@ pub struct Config {
     pub replay: ReplayConfig,
     /// `[v4l2]`: a live video device, used when `source.kind = "v4l2"`.
     pub v4l2: V4l2Config,
+    /// `[record]`: recording of the captured frames.
+    pub record: RecordConfig,
     /// `[pipeline]`: pool, rings and scheduling mode.
     pub pipeline: PipelineConfig,
     /// `[preprocess]`: field-of-view crop and brightness normalisation.
@@ -164,6 +166,53 @@ pub struct ReplayConfig {
     /// Start again from the first frame after the last. Default false.
     #[serde(rename = "loop")]
     pub looping: bool,
+    /// For a recording (a directory with `index.tsv`): `recorded` plays at the recorded capture
+    /// times, `fps` at `source.fps`. Plain directories always play at `source.fps`. Lockstep
+    /// mode plays as fast as the stages allow. Default `recorded`.
+    pub timing: ReplayTiming,
+}
+
+/// How a recording is paced on replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReplayTiming {
+    /// At the recorded capture times.
+    #[default]
+    Recorded,
+    /// At `source.fps`.
+    Fps,
+}
+
+/// How recorded frames are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RecordFormatConfig {
+    /// Lossless PNG.
+    #[default]
+    Png,
+    /// The device's MJPEG frames as delivered (PNG for sources without compressed frames).
+    AsDelivered,
+}
+
+/// `[record]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordConfig {
+    /// Record every captured frame. Default false.
+    pub enabled: bool,
+    /// Directory of the recording; created, and must not already hold one. Default
+    /// `recordings/latest`.
+    pub dir: PathBuf,
+    /// Disk budget in MiB, 1 to 10,000,000; frames past it are not recorded. Default 4096.
+    pub budget_mib: u64,
+    /// `png` (lossless) or `as-delivered`. Default `png`.
+    pub format: RecordFormatConfig,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        Self { enabled: false, dir: PathBuf::from("recordings/latest"), budget_mib: 4096, format: RecordFormatConfig::Png }
+    }
 }
 
 /// Pixel formats a V4L2 device may deliver.
@@ -190,11 +239,17 @@ pub struct V4l2Config {
     pub pixel_format: PixelFormat,
     /// Number of mmap streaming buffers, 4 to 32. Default 4.
     pub buffers: u32,
+    /// Exposure (V4L2 `exposure_absolute`, device units) to set at start, where the device has
+    /// the control; absent: leave the device's setting.
+    pub exposure: Option<i64>,
+    /// Gain (V4L2 `gain`, device units) to set at start, where the device has the control;
+    /// absent: leave the device's setting.
+    pub gain: Option<i64>,
 }
 
 impl Default for V4l2Config {
     fn default() -> Self {
-        Self { device: PathBuf::from("/dev/video0"), pixel_format: PixelFormat::Yuyv, buffers: 4 }
+        Self { device: PathBuf::from("/dev/video0"), pixel_format: PixelFormat::Yuyv, buffers: 4, exposure: None, gain: None }
     }
 }
 

@@ -55,6 +55,7 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
         p.push("replay.dir", &"(missing)", "a directory of PNG/JPEG frames when source.kind = \"replay\"");
     }
     p.range("v4l2.buffers", cfg.v4l2.buffers, 4, 32);
+    p.range("record.budget_mib", cfg.record.budget_mib, 1, 10_000_000);
 
     let pl = &cfg.pipeline;
     p.range("pipeline.rings.capture.capacity", pl.rings.capture.capacity, 1, MAX_RING_CAPACITY);

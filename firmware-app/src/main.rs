@@ -29,6 +29,8 @@ enum Command {
         /// The TOML file.
         file: PathBuf,
     },
+    /// List the video capture devices with their formats, sizes and frame rates.
+    Devices,
     /// Render a simulated sequence to disk (PNG frames, 16-bit depth, masks, 2×/4× views, TUM
     /// poses, intrinsics) for OpenCV, Open3D or COLMAP.
     SimExport(SimExportArgs),
@@ -51,6 +53,9 @@ struct RunArgs {
     /// Write the final statistics as JSON to this file.
     #[arg(long)]
     stats_json: Option<PathBuf>,
+    /// Record every captured frame to this directory (overrides `[record]`).
+    #[arg(long)]
+    record: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -92,6 +97,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(args) => run(args),
         Command::CheckConfig { file } => check_config(&file),
         Command::SimExport(args) => sim_export(args),
+        Command::Devices => devices(),
     };
     match result {
         Ok(code) => code,
@@ -123,13 +129,42 @@ fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
         }
         SourceKind::Replay => {
             let dir = cfg.replay.dir.as_deref().context("replay.dir is required for a replay source")?;
-            Box::new(ReplaySource::open(dir, cfg.source.fps, cfg.replay.looping)?)
+            let recorded = cfg.replay.timing == config::ReplayTiming::Recorded;
+            Box::new(ReplaySource::open_with_timing(dir, cfg.source.fps, cfg.replay.looping, recorded)?)
         }
+        #[cfg(feature = "v4l2")]
+        SourceKind::V4l2 => Box::new(pipeline::v4l2::V4l2Source::open(
+            &cfg.v4l2,
+            cfg.source.width,
+            cfg.source.height,
+            cfg.source.fps,
+        )?),
+        #[cfg(not(feature = "v4l2"))]
         SourceKind::V4l2 => bail!(
-            "source.kind = \"v4l2\" ({}): V4L2 capture is not part of this build yet; use \"sim\" or \"replay\"",
+            "source.kind = \"v4l2\" ({}): this endo-edge was built without the `v4l2` feature",
             cfg.v4l2.device.display()
         ),
     })
+}
+
+#[cfg(feature = "v4l2")]
+fn devices() -> Result<std::process::ExitCode> {
+    let list = pipeline::v4l2::list_devices();
+    if list.is_empty() {
+        println!("no video capture devices found (no /dev/video* node)");
+    }
+    for d in list {
+        println!("{}  {}", d.path.display(), d.name);
+        for f in d.formats {
+            println!("    {f}");
+        }
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "v4l2"))]
+fn devices() -> Result<std::process::ExitCode> {
+    bail!("this endo-edge was built without the `v4l2` feature")
 }
 
 fn run(args: RunArgs) -> Result<std::process::ExitCode> {
@@ -137,7 +172,20 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
     if args.lockstep {
         cfg.pipeline.lockstep = true;
     }
-    let source = make_source(&cfg)?;
+    if let Some(dir) = &args.record {
+        cfg.record.enabled = true;
+        cfg.record.dir = dir.clone();
+    }
+    let mut source = make_source(&cfg)?;
+    if cfg.record.enabled {
+        let format = match cfg.record.format {
+            config::RecordFormatConfig::Png => RecordFormat::Png,
+            config::RecordFormatConfig::AsDelivered => RecordFormat::AsDelivered,
+        };
+        let budget = cfg.record.budget_mib.saturating_mul(1 << 20);
+        source = Box::new(RecordingSource::new(source, &cfg.record.dir, budget, format, cfg.source.fps)?);
+        tracing::info!(dir = %cfg.record.dir.display(), budget_mib = cfg.record.budget_mib, "recording");
+    }
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = Arc::clone(&stop);

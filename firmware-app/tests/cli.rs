@@ -110,9 +110,12 @@ fn sigterm_drains_writes_statistics_and_exits_zero() {
 
 #[test]
 fn unavailable_or_missing_inputs_fail_clearly() {
-    let out = bin().args(["run", "--config", "config/v4l2.toml", "--frames", "1"]).output().expect("runs");
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("/dev/video0"));
+    if !Path::new("/dev/video0").exists() {
+        let out = bin().args(["run", "--config", "config/v4l2.toml", "--frames", "1"]).output().expect("runs");
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("/dev/video0: cannot open"), "{err}");
+    }
     let tmp = tempfile::tempdir().expect("tempdir");
     let cfg = small_config(tmp.path(), "[replay]\ndir = \"/nonexistent/frames\"\n");
     let text = std::fs::read_to_string(&cfg).expect("read").replace("[source]\n", "[source]\nkind = \"replay\"\n");
@@ -164,4 +167,33 @@ fn sim_export_writes_a_sequence_outside_tools_can_read() {
     assert_eq!(k["width"], 160);
     assert_eq!(k["depth_unit_mm"], 0.1);
     assert!(std::fs::read_to_string(out_dir.join("cameras.txt")).expect("colmap").contains("1 PINHOLE 160 120"));
+}
+
+#[test]
+fn devices_lists_or_says_there_are_none() {
+    let out = bin().arg("devices").output().expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("no video capture devices found") || text.contains("/dev/video"), "{text}");
+}
+
+#[test]
+fn run_records_what_it_captures() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let rec = tmp.path().join("rec");
+    let out = bin()
+        .args(["run", "--lockstep", "--frames", "12", "--config"])
+        .arg(&cfg)
+        .arg("--record")
+        .arg(&rec)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let index = std::fs::read_to_string(rec.join("index.tsv")).expect("index");
+    assert_eq!(index.lines().filter(|l| !l.starts_with('#')).count(), 12);
+    // Recording again into the same directory is refused, naming it.
+    let out = bin().args(["run", "--frames", "1", "--config"]).arg(&cfg).arg("--record").arg(&rec).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already holds a recording"));
 }

@@ -27,16 +27,20 @@
 #![forbid(unsafe_code)]
 
 pub mod bicubic;
+pub mod convert;
 pub mod frame;
 pub mod image;
 pub mod pool;
 pub mod preprocess;
+pub mod record;
 pub mod replay;
 pub mod ring;
 pub mod runner;
 pub mod source;
 pub mod stage;
 pub mod stats;
+#[cfg(feature = "v4l2")]
+pub mod v4l2;
 
 /// The types most users need.
 pub mod prelude {
@@ -45,6 +49,7 @@ pub mod prelude {
     pub use crate::image::RgbImage;
     pub use crate::pool::{FrameHandle, FramePool};
     pub use crate::preprocess::Preprocess;
+    pub use crate::record::{RecordFormat, RecordingSource};
     pub use crate::replay::ReplaySource;
     pub use crate::ring::WhenFull;
     pub use crate::runner::{Monitor, PipelineBuilder, PipelineError, RunningPipeline, Sink, StatusCursor};

@@ -1,4 +1,6 @@
-//! Replay of a directory of PNG/JPEG frames, in file-name order.
+//! Replay of a directory of PNG/JPEG frames, in file-name order, or of a recording made by
+//! [`crate::record::RecordingSource`] (a directory with `index.tsv`), in recorded order and, in
+//! real-time mode, at the recorded timing.
 //!
 //! Frame sizes are read from the file headers at start so the pool can be sized; a file that
 //! cannot be decoded when its turn comes (corrupt, truncated, too large) is skipped with an error
@@ -19,6 +21,38 @@ pub struct ReplaySource {
     fps: f64,
     max: (u32, u32),
     failed_in_a_row: usize,
+    /// Recorded capture times (ns from the first frame), one per file, when playing a recording.
+    times_ns: Option<Vec<u64>>,
+    lockstep: bool,
+    start: Option<std::time::Instant>,
+    /// Added to recorded times after each loop.
+    loop_offset_ns: u64,
+}
+
+/// Reads a recording's `index.tsv`: files in recorded order with their capture times.
+fn read_index(dir: &Path, index: &Path) -> Result<(Vec<PathBuf>, Vec<u64>), SourceError> {
+    let fatal = |reason: String| SourceError::Fatal { input: index.display().to_string(), reason };
+    let text = std::fs::read_to_string(index).map_err(|e| fatal(format!("cannot read: {e}")))?;
+    let (mut files, mut times) = (Vec::new(), Vec::new());
+    for (n, line) in text.lines().enumerate() {
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        let mut cols = line.split('\t');
+        let (_seq, t, file) = (cols.next(), cols.next(), cols.next());
+        let t: u64 = t
+            .and_then(|t| t.trim().parse().ok())
+            .ok_or_else(|| fatal(format!("line {}: expected `seq<TAB>t_capture_ns<TAB>file`", n + 1)))?;
+        let file = file.map(str::trim).filter(|f| !f.is_empty() && !f.contains("..")).ok_or_else(|| {
+            fatal(format!("line {}: missing or unsafe file name", n + 1))
+        })?;
+        if times.last().is_some_and(|&last| t < last) {
+            return Err(fatal(format!("line {}: capture time goes backwards", n + 1)));
+        }
+        files.push(dir.join(file));
+        times.push(t);
+    }
+    Ok((files, times))
 }
 
 fn is_frame_file(p: &Path) -> bool {
@@ -31,13 +65,26 @@ impl ReplaySource {
     /// Opens `dir`. Fails when it is missing, unreadable or holds no frame file with a readable
     /// header.
     pub fn open(dir: &Path, fps: f64, looping: bool) -> Result<Self, SourceError> {
+        Self::open_with_timing(dir, fps, looping, true)
+    }
+
+    /// Opens `dir`; a recording plays at its recorded timing when `recorded_timing` is true,
+    /// else at `fps` like a plain directory.
+    pub fn open_with_timing(dir: &Path, fps: f64, looping: bool, recorded_timing: bool) -> Result<Self, SourceError> {
         let fatal = |reason: String| SourceError::Fatal { input: dir.display().to_string(), reason };
         let entries = std::fs::read_dir(dir).map_err(|e| fatal(format!("cannot read the directory: {e}")))?;
-        let mut files: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file() && is_frame_file(p))
-            .collect();
-        files.sort();
+        let index = dir.join("index.tsv");
+        let (files, times_ns) = if index.is_file() {
+            let (files, times) = read_index(dir, &index)?;
+            (files, recorded_timing.then_some(times))
+        } else {
+            let mut files: Vec<PathBuf> = entries
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_file() && is_frame_file(p))
+                .collect();
+            files.sort();
+            (files, None)
+        };
         if files.is_empty() {
             return Err(fatal("no .png, .jpg or .jpeg files".into()));
         }
@@ -52,7 +99,19 @@ impl ReplaySource {
         if max == (0, 0) {
             return Err(fatal(format!("none of its {} frame files has a readable header", files.len())));
         }
-        Ok(Self { name: format!("replay:{}", dir.display()), files, next: 0, looping, fps, max, failed_in_a_row: 0 })
+        Ok(Self {
+            name: format!("replay:{}", dir.display()),
+            files,
+            next: 0,
+            looping,
+            fps,
+            max,
+            failed_in_a_row: 0,
+            times_ns,
+            lockstep: false,
+            start: None,
+            loop_offset_ns: 0,
+        })
     }
 
     /// Number of frame files found.
@@ -97,7 +156,11 @@ impl FrameSource for ReplaySource {
     }
 
     fn pacing(&self) -> Pacing {
-        Pacing::Rate(self.fps)
+        if self.times_ns.is_some() { Pacing::Device } else { Pacing::Rate(self.fps) }
+    }
+
+    fn set_lockstep(&mut self, on: bool) {
+        self.lockstep = on;
     }
 
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
@@ -105,11 +168,30 @@ impl FrameSource for ReplaySource {
             if !self.looping {
                 return Ok(Filled::End);
             }
+            if let Some(times) = &self.times_ns {
+                // The next loop starts one mean frame interval after the last frame.
+                let last = times.last().copied().unwrap_or(0);
+                let step = if times.len() > 1 { last / (times.len() as u64 - 1) } else { (1e9 / self.fps) as u64 };
+                self.loop_offset_ns += last + step;
+            }
             self.next = 0;
         }
         let i = self.next;
         self.next += 1;
         frame.t_source_s = seq as f64 / self.fps;
+        if let Some(times) = &self.times_ns {
+            let t_ns = times[i] + self.loop_offset_ns;
+            frame.t_source_s = t_ns as f64 * 1e-9;
+            if !self.lockstep {
+                let start = *self.start.get_or_insert_with(std::time::Instant::now);
+                let due = start + std::time::Duration::from_nanos(t_ns);
+                let now = std::time::Instant::now();
+                if due > now {
+                    std::thread::sleep(due - now);
+                }
+                frame.t_capture = due;
+            }
+        }
         let path = &self.files[i];
         match self.decode_into(path, frame) {
             Ok(()) => {

@@ -115,7 +115,8 @@ impl PipelineBuilder {
 
     /// Allocates the pool, starts every stage and spawns the threads.
     pub fn start(self) -> Result<RunningPipeline, PipelineError> {
-        let Self { source, mut stages, pool_frames, lockstep, max_frames, max_scale, sink, stop } = self;
+        let Self { mut source, mut stages, pool_frames, lockstep, max_frames, max_scale, sink, stop } = self;
+        source.set_lockstep(lockstep);
         if stages.is_empty() {
             return Err(PipelineError::Setup("a pipeline needs at least one stage".into()));
         }
@@ -177,10 +178,7 @@ impl PipelineBuilder {
             max_frames,
         };
         let source_name = source.name().to_string();
-        let nominal_fps = match source.pacing() {
-            Pacing::Rate(fps) => Some(fps),
-            Pacing::Device => None,
-        };
+        let nominal_fps = source.nominal_fps();
         let handle = std::thread::Builder::new()
             .name("source".into())
             .spawn(move || run_source(source, tx, ctx))

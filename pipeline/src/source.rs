@@ -58,6 +58,20 @@ pub trait FrameSource: Send {
     /// Writes frame number `seq` into `frame.raw` (sized by the source) and sets
     /// `frame.t_source_s`. Sources timed by [`Pacing::Device`] also set `frame.t_capture`.
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError>;
+    /// Told once before the first frame: in lockstep mode a self-timed source must not wait
+    /// for its timing (a recording plays as fast as the stages allow).
+    fn set_lockstep(&mut self, _on: bool) {}
+    /// The frame last filled as the device compressed it (MJPEG), when there is one.
+    fn encoded(&self) -> Option<&[u8]> {
+        None
+    }
+    /// The frame rate this source should deliver, for spotting a slow device in the status.
+    fn nominal_fps(&self) -> Option<f64> {
+        match self.pacing() {
+            Pacing::Rate(fps) => Some(fps),
+            Pacing::Device => None,
+        }
+    }
 }
 
 impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
@@ -75,5 +89,14 @@ impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
     }
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
         (**self).fill(seq, frame)
+    }
+    fn set_lockstep(&mut self, on: bool) {
+        (**self).set_lockstep(on);
+    }
+    fn encoded(&self) -> Option<&[u8]> {
+        (**self).encoded()
+    }
+    fn nominal_fps(&self) -> Option<f64> {
+        (**self).nominal_fps()
     }
 }

@@ -84,3 +84,42 @@ fn stopping_mid_run_drains_and_reports() {
     let dropped: u64 = report.rings.iter().map(|r| r.overwritten + r.dropped_newest).sum();
     assert_eq!(report.completed + dropped, report.source.captured, "nothing in flight is lost: {report:#?}");
 }
+
+/// A device that delivers a frame every 25 ms while it should run at 100 fps.
+struct SlowDevice;
+
+impl FrameSource for SlowDevice {
+    fn name(&self) -> &str {
+        "slow-device"
+    }
+    fn max_frame_size(&self) -> (u32, u32) {
+        (16, 16)
+    }
+    fn pacing(&self) -> Pacing {
+        Pacing::Device
+    }
+    fn nominal_fps(&self) -> Option<f64> {
+        Some(100.0)
+    }
+    fn fill(&mut self, _seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
+        std::thread::sleep(Duration::from_millis(25));
+        frame.raw.set_size(16, 16).map_err(|e| SourceError::Fatal { input: "slow-device".into(), reason: e.to_string() })?;
+        frame.t_capture = std::time::Instant::now();
+        Ok(Filled::Frame)
+    }
+}
+
+#[test]
+fn a_device_slower_than_configured_shows_in_the_status() {
+    let running = PipelineBuilder::new(Box::new(SlowDevice))
+        .stage("capture", 2, WhenFull::OverwriteOldest, Box::new(SlowStage { per_frame: Duration::ZERO }))
+        .max_frames(Some(40))
+        .start()
+        .expect("starts");
+    let mut cursor = StatusCursor::new();
+    std::thread::sleep(Duration::from_millis(500));
+    let line = running.monitor().status_line(&mut cursor);
+    running.stop();
+    let _ = running.join();
+    assert!(line.contains("SLOWER than the configured 100.0"), "{line}");
+}

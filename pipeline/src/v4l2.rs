@@ -1,0 +1,314 @@
+//! Live capture from a V4L2 device (USB/HDMI grabbers, UVC scopes) with mmap streaming.
+//!
+//! Frames arrive in the device's format (YUYV, MJPEG, RGB24 or NV12) and are converted to RGB8
+//! straight into the pooled frame ([`crate::convert`]). The buffer's driver timestamp
+//! (`CLOCK_MONOTONIC`) becomes the frame's capture time. A corrupt MJPEG frame, or a buffer the
+//! driver flags as damaged, is dropped and counted. When the device goes away the source reports
+//! it, tries to reopen it with a growing back-off (0.1 s to 2 s), and resumes when it is back,
+//! without restarting the appliance.
+//!
+//! All `unsafe` code lives in the `v4l` crate (ioctl and mmap); this module needs none.
+
+use crate::convert::{mjpeg_to_rgb, nv12_to_rgb, rgb24_to_rgb, yuyv_to_rgb};
+use crate::frame::Frame;
+use crate::source::{Filled, FrameSource, Pacing, SourceError};
+use config::{PixelFormat, V4l2Config};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use v4l::buffer::{Flags, Type};
+use v4l::io::mmap::Stream;
+use v4l::io::traits::CaptureStream;
+use v4l::video::Capture;
+use v4l::{Device, FourCC};
+
+/// `V4L2_CID_EXPOSURE_ABSOLUTE`.
+const CID_EXPOSURE_ABSOLUTE: u32 = 0x009a_0902;
+/// `V4L2_CID_GAIN`.
+const CID_GAIN: u32 = 0x0098_0913;
+
+fn fourcc(p: PixelFormat) -> FourCC {
+    FourCC::new(match p {
+        PixelFormat::Yuyv => b"YUYV",
+        PixelFormat::Mjpeg => b"MJPG",
+        PixelFormat::Rgb24 => b"RGB3",
+        PixelFormat::Nv12 => b"NV12",
+    })
+}
+
+/// What a device offers, for `endo-edge devices`.
+#[derive(Debug, Clone)]
+pub struct DeviceInfo {
+    /// Device node.
+    pub path: PathBuf,
+    /// Driver's name for it.
+    pub name: String,
+    /// One line per format: fourcc, description, sizes and frame rates.
+    pub formats: Vec<String>,
+}
+
+/// Lists the video capture devices of this machine; empty when there are none.
+pub fn list_devices() -> Vec<DeviceInfo> {
+    let mut out = Vec::new();
+    let mut nodes = v4l::context::enum_devices();
+    nodes.sort_by_key(|n| n.index());
+    for node in nodes {
+        let path = node.path().to_path_buf();
+        let name = node.name().unwrap_or_else(|| "(unnamed)".into());
+        let Ok(dev) = Device::with_path(&path) else {
+            out.push(DeviceInfo { path, name, formats: vec!["(cannot be opened)".into()] });
+            continue;
+        };
+        let mut formats = Vec::new();
+        for f in dev.enum_formats().unwrap_or_default() {
+            let mut sizes = Vec::new();
+            for fs in dev.enum_framesizes(f.fourcc).unwrap_or_default() {
+                for d in fs.size.to_discrete() {
+                    let rates: Vec<String> = dev
+                        .enum_frameintervals(f.fourcc, d.width, d.height)
+                        .unwrap_or_default()
+                        .into_iter()
+                        .filter_map(|i| match i.interval {
+                            v4l::frameinterval::FrameIntervalEnum::Discrete(fr) if fr.numerator > 0 => {
+                                Some(format!("{:.0}", f64::from(fr.denominator) / f64::from(fr.numerator)))
+                            }
+                            _ => None,
+                        })
+                        .collect();
+                    sizes.push(format!("{}x{}@{}", d.width, d.height, if rates.is_empty() { "?".into() } else { rates.join("/") }));
+                }
+            }
+            formats.push(format!("{} ({}): {}", f.fourcc, f.description, if sizes.is_empty() { "any size".into() } else { sizes.join(" ") }));
+        }
+        if formats.is_empty() {
+            formats.push("(no capture formats: not a capture node)".into());
+        }
+        out.push(DeviceInfo { path, name, formats });
+    }
+    out
+}
+
+struct Open {
+    // Field order matters: the stream must be dropped before the device.
+    stream: Stream<'static>,
+    _dev: Device,
+    width: u32,
+    height: u32,
+    stride: usize,
+}
+
+enum State {
+    Streaming(Box<Open>),
+    Lost { next_try: Instant, backoff: Duration },
+}
+
+/// First wait before reopening a lost device, and the longest.
+const BACKOFF_FIRST: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(2);
+
+/// The wait after `current` failed: doubled, at most [`BACKOFF_MAX`].
+fn next_backoff(current: Duration) -> Duration {
+    (current * 2).clamp(BACKOFF_FIRST, BACKOFF_MAX)
+}
+
+/// A V4L2 capture device as a pipeline source.
+pub struct V4l2Source {
+    cfg: V4l2Config,
+    want: (u32, u32, f64),
+    name: String,
+    state: State,
+    /// The negotiated size, fixed for the life of the source (the pool is sized for it).
+    size: (u32, u32),
+    encoded: Vec<u8>,
+    has_encoded: bool,
+    /// `(instant, CLOCK_MONOTONIC)` read together, to turn driver timestamps into instants.
+    clock_ref: (Instant, Duration),
+}
+
+fn monotonic_now() -> Duration {
+    let ts = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
+    Duration::new(ts.tv_sec.max(0) as u64, ts.tv_nsec.clamp(0, 999_999_999) as u32)
+}
+
+fn open_device(path: &Path, cfg: &V4l2Config, want: (u32, u32, f64)) -> Result<Open, String> {
+    let dev = Device::with_path(path).map_err(|e| format!("cannot open: {e}"))?;
+    let caps = dev.query_caps().map_err(|e| format!("not a V4L2 device: {e}"))?;
+    if !caps.capabilities.contains(v4l::capability::Flags::VIDEO_CAPTURE) {
+        return Err(format!("{} ({}) cannot capture video", caps.card, caps.driver));
+    }
+    let mut fmt = dev.format().map_err(|e| format!("cannot read the format: {e}"))?;
+    let code = fourcc(cfg.pixel_format);
+    fmt.width = want.0;
+    fmt.height = want.1;
+    fmt.fourcc = code;
+    let fmt = dev.set_format(&fmt).map_err(|e| format!("cannot set the format: {e}"))?;
+    if fmt.fourcc != code {
+        let offered: Vec<String> = dev.enum_formats().unwrap_or_default().iter().map(|f| f.fourcc.to_string()).collect();
+        return Err(format!("does not deliver {code}; it offers {}", offered.join(", ")));
+    }
+    if (fmt.width, fmt.height) != (want.0, want.1) {
+        tracing::warn!(device = %path.display(), width = fmt.width, height = fmt.height, "the device chose another frame size");
+    }
+    if let Ok(params) = dev.set_params(&v4l::video::capture::Parameters::with_fps(want.2.round().max(1.0) as u32)) {
+        let fr = params.interval;
+        if fr.numerator > 0 {
+            let fps = f64::from(fr.denominator) / f64::from(fr.numerator);
+            if (fps - want.2).abs() > 0.5 {
+                tracing::warn!(device = %path.display(), fps, asked = want.2, "the device runs at another frame rate");
+            }
+        }
+    }
+    for (id, value, what) in [(CID_EXPOSURE_ABSOLUTE, cfg.exposure, "exposure"), (CID_GAIN, cfg.gain, "gain")] {
+        if let Some(v) = value {
+            if let Err(e) = dev.set_control(v4l::control::Control { id, value: v4l::control::Value::Integer(v) }) {
+                tracing::warn!(device = %path.display(), control = what, error = %e, "control not set");
+            }
+        }
+    }
+    let stream = Stream::with_buffers(&dev, Type::VideoCapture, cfg.buffers).map_err(|e| format!("cannot start streaming: {e}"))?;
+    let stride = fmt.stride as usize;
+    Ok(Open { stream, _dev: dev, width: fmt.width, height: fmt.height, stride })
+}
+
+impl V4l2Source {
+    /// Opens the device of `cfg` for `width × height` at `fps`. A missing or unusable device
+    /// is an error naming its path.
+    pub fn open(cfg: &V4l2Config, width: u32, height: u32, fps: f64) -> Result<Self, SourceError> {
+        let want = (width, height, fps);
+        let open = open_device(&cfg.device, cfg, want)
+            .map_err(|reason| SourceError::Fatal { input: cfg.device.display().to_string(), reason })?;
+        let size = (open.width, open.height);
+        let px = size.0 as usize * size.1 as usize;
+        Ok(Self {
+            name: format!("v4l2:{}", cfg.device.display()),
+            cfg: cfg.clone(),
+            want,
+            state: State::Streaming(Box::new(open)),
+            size,
+            encoded: Vec::with_capacity(px * 3),
+            has_encoded: false,
+            clock_ref: (Instant::now(), monotonic_now()),
+        })
+    }
+
+    fn capture_instant(&self, ts: v4l::timestamp::Timestamp) -> Instant {
+        let t = Duration::new(ts.sec.max(0) as u64, (ts.usec.clamp(0, 999_999) * 1000) as u32);
+        let (inst, mono) = self.clock_ref;
+        if t >= mono { inst + (t - mono) } else { inst.checked_sub(mono - t).unwrap_or(inst) }
+    }
+
+    fn reconnect(&mut self) -> Result<(), SourceError> {
+        let State::Lost { next_try, backoff } = self.state else { return Ok(()) };
+        let now = Instant::now();
+        if next_try > now {
+            std::thread::sleep(next_try - now);
+        }
+        let input = self.cfg.device.display().to_string();
+        match open_device(&self.cfg.device, &self.cfg, (self.size.0, self.size.1, self.want.2)) {
+            Ok(open) if (open.width, open.height) == self.size => {
+                tracing::info!(device = %input, "device back; capture resumed");
+                self.state = State::Streaming(Box::new(open));
+                self.clock_ref = (Instant::now(), monotonic_now());
+                Ok(())
+            }
+            Ok(open) => {
+                let reason = format!("came back at {}x{}, not {}x{}", open.width, open.height, self.size.0, self.size.1);
+                self.state = State::Lost { next_try: Instant::now() + backoff, backoff: next_backoff(backoff) };
+                Err(SourceError::Skipped { input, reason })
+            }
+            Err(reason) => {
+                self.state = State::Lost { next_try: Instant::now() + backoff, backoff: next_backoff(backoff) };
+                Err(SourceError::Skipped { input, reason: format!("device absent ({reason}); retrying") })
+            }
+        }
+    }
+}
+
+impl FrameSource for V4l2Source {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn max_frame_size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn pacing(&self) -> Pacing {
+        Pacing::Device
+    }
+
+    fn encoded(&self) -> Option<&[u8]> {
+        self.has_encoded.then_some(self.encoded.as_slice())
+    }
+
+    fn nominal_fps(&self) -> Option<f64> {
+        Some(self.want.2)
+    }
+
+    fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
+        self.has_encoded = false;
+        self.reconnect()?;
+        let input = self.cfg.device.display().to_string();
+        let State::Streaming(open) = &mut self.state else {
+            return Err(SourceError::Skipped { input, reason: "device absent".into() });
+        };
+        let (w, h, stride) = (open.width, open.height, open.stride);
+        let (buf, meta) = match CaptureStream::next(&mut open.stream) {
+            Ok((buf, meta)) => (buf, *meta),
+            Err(e) => {
+                tracing::warn!(device = %input, error = %e, "device lost; reconnecting");
+                self.state = State::Lost { next_try: Instant::now(), backoff: BACKOFF_FIRST };
+                return Err(SourceError::Skipped { input, reason: format!("device lost: {e}") });
+            }
+        };
+        let used = (meta.bytesused as usize).min(buf.len());
+        let data = &buf[..used];
+        if meta.flags.contains(Flags::ERROR) {
+            return Err(SourceError::Skipped { input, reason: format!("buffer {} flagged as damaged by the driver", meta.sequence) });
+        }
+        let converted = match self.cfg.pixel_format {
+            PixelFormat::Yuyv => yuyv_to_rgb(data, w, h, stride, &mut frame.raw),
+            PixelFormat::Nv12 => nv12_to_rgb(data, w, h, stride, &mut frame.raw),
+            PixelFormat::Rgb24 => rgb24_to_rgb(data, w, h, stride, &mut frame.raw),
+            PixelFormat::Mjpeg => {
+                let r = mjpeg_to_rgb(data, Some((w, h)), &mut frame.raw);
+                if r.is_ok() {
+                    self.encoded.clear();
+                    self.encoded.extend_from_slice(data);
+                    self.has_encoded = true;
+                }
+                r
+            }
+        };
+        converted.map_err(|e| SourceError::Skipped { input: format!("{input} frame {}", meta.sequence), reason: e.to_string() })?;
+        let t = self.capture_instant(meta.timestamp);
+        frame.t_capture = t;
+        frame.t_source_s = t.saturating_duration_since(self.clock_ref.0).as_secs_f64();
+        let _ = seq;
+        Ok(Filled::Frame)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reconnect_back_off_doubles_up_to_two_seconds() {
+        let mut b = BACKOFF_FIRST;
+        let mut waits = vec![b];
+        for _ in 0..6 {
+            b = next_backoff(b);
+            waits.push(b);
+        }
+        let ms: Vec<u128> = waits.iter().map(Duration::as_millis).collect();
+        assert_eq!(ms, [100, 200, 400, 800, 1600, 2000, 2000]);
+    }
+
+    #[test]
+    fn the_four_formats_map_to_their_fourcc() {
+        assert_eq!(fourcc(PixelFormat::Yuyv), FourCC::new(b"YUYV"));
+        assert_eq!(fourcc(PixelFormat::Mjpeg), FourCC::new(b"MJPG"));
+        assert_eq!(fourcc(PixelFormat::Rgb24), FourCC::new(b"RGB3"));
+        assert_eq!(fourcc(PixelFormat::Nv12), FourCC::new(b"NV12"));
+    }
+}
