@@ -127,14 +127,104 @@ pub fn rgb24_to_rgb(src: &[u8], width: u32, height: u32, stride: usize, dst: &mu
     Ok(())
 }
 
-/// One Motion-JPEG frame. A corrupt or truncated frame is an error (the caller drops and counts
-/// it); a frame of another size than `expected` (when given) too.
+/// The Huffman tables of ITU-T T.81 Annex K.3 as one DHT segment: many UVC devices send
+/// Motion-JPEG frames without tables and rely on these (the AVI MJPEG convention).
+fn standard_dht() -> Vec<u8> {
+    const DC_LUMA_BITS: [u8; 16] = [0, 1, 5, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0];
+    const DC_CHROMA_BITS: [u8; 16] = [0, 3, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0];
+    const DC_VALUES: [u8; 12] = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11];
+    const AC_LUMA_BITS: [u8; 16] = [0, 2, 1, 3, 3, 2, 4, 3, 5, 5, 4, 4, 0, 0, 1, 0x7d];
+    const AC_LUMA: [u8; 162] = [
+        0x01, 0x02, 0x03, 0x00, 0x04, 0x11, 0x05, 0x12, 0x21, 0x31, 0x41, 0x06, 0x13, 0x51, 0x61, 0x07, 0x22, 0x71,
+        0x14, 0x32, 0x81, 0x91, 0xa1, 0x08, 0x23, 0x42, 0xb1, 0xc1, 0x15, 0x52, 0xd1, 0xf0, 0x24, 0x33, 0x62, 0x72,
+        0x82, 0x09, 0x0a, 0x16, 0x17, 0x18, 0x19, 0x1a, 0x25, 0x26, 0x27, 0x28, 0x29, 0x2a, 0x34, 0x35, 0x36, 0x37,
+        0x38, 0x39, 0x3a, 0x43, 0x44, 0x45, 0x46, 0x47, 0x48, 0x49, 0x4a, 0x53, 0x54, 0x55, 0x56, 0x57, 0x58, 0x59,
+        0x5a, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68, 0x69, 0x6a, 0x73, 0x74, 0x75, 0x76, 0x77, 0x78, 0x79, 0x7a, 0x83,
+        0x84, 0x85, 0x86, 0x87, 0x88, 0x89, 0x8a, 0x92, 0x93, 0x94, 0x95, 0x96, 0x97, 0x98, 0x99, 0x9a, 0xa2, 0xa3,
+        0xa4, 0xa5, 0xa6, 0xa7, 0xa8, 0xa9, 0xaa, 0xb2, 0xb3, 0xb4, 0xb5, 0xb6, 0xb7, 0xb8, 0xb9, 0xba, 0xc2, 0xc3,
+        0xc4, 0xc5, 0xc6, 0xc7, 0xc8, 0xc9, 0xca, 0xd2, 0xd3, 0xd4, 0xd5, 0xd6, 0xd7, 0xd8, 0xd9, 0xda, 0xe1, 0xe2,
+        0xe3, 0xe4, 0xe5, 0xe6, 0xe7, 0xe8, 0xe9, 0xea, 0xf1, 0xf2, 0xf3, 0xf4, 0xf5, 0xf6, 0xf7, 0xf8, 0xf9, 0xfa,
+    ];
+    const AC_CHROMA_BITS: [u8; 16] = [0, 2, 1, 2, 4, 4, 3, 4, 7, 5, 4, 4, 0, 1, 2, 0x77];
+    const AC_CHROMA: [u8; 162] = [
+        0x00, 0x01, 0x02, 0x03, 0x11, 0x04, 0x05, 0x21, 0x31, 0x06, 0x12, 0x41, 0x51, 0x07, 0x61, 0x71, 0x13, 0x22,
+        0x32, 0x81, 0x08, 0x14, 0x42, 0x91, 0xa1, 0xb1, 0xc1, 0x09, 0x23, 0x33, 0x52, 0xf0, 0x15, 0x62, 0x72, 0xd1,
+        0x0a, 0x16, 0x24, 0x34, 0xe1, 0x25, 0xf1, 0x17, 0x18, 0x19, 0x1a, 0x26, 0x27, 0x28, 0x29, 0x2a, 0x35, 0x36,
+        0x37, 0x38, 0x39, 0x3a, 0x43, 0x44, 0x45, 0x46, 0x47, 0x48, 0x49, 0x4a, 0x53, 0x54, 0x55, 0x56, 0x57, 0x58,
+        0x59, 0x5a, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68, 0x69, 0x6a, 0x73, 0x74, 0x75, 0x76, 0x77, 0x78, 0x79, 0x7a,
+        0x82, 0x83, 0x84, 0x85, 0x86, 0x87, 0x88, 0x89, 0x8a, 0x92, 0x93, 0x94, 0x95, 0x96, 0x97, 0x98, 0x99, 0x9a,
+        0xa2, 0xa3, 0xa4, 0xa5, 0xa6, 0xa7, 0xa8, 0xa9, 0xaa, 0xb2, 0xb3, 0xb4, 0xb5, 0xb6, 0xb7, 0xb8, 0xb9, 0xba,
+        0xc2, 0xc3, 0xc4, 0xc5, 0xc6, 0xc7, 0xc8, 0xc9, 0xca, 0xd2, 0xd3, 0xd4, 0xd5, 0xd6, 0xd7, 0xd8, 0xd9, 0xda,
+        0xe2, 0xe3, 0xe4, 0xe5, 0xe6, 0xe7, 0xe8, 0xe9, 0xea, 0xf2, 0xf3, 0xf4, 0xf5, 0xf6, 0xf7, 0xf8, 0xf9, 0xfa,
+    ];
+    let tables: [(u8, &[u8; 16], &[u8]); 4] = [
+        (0x00, &DC_LUMA_BITS, &DC_VALUES),
+        (0x10, &AC_LUMA_BITS, &AC_LUMA),
+        (0x01, &DC_CHROMA_BITS, &DC_VALUES),
+        (0x11, &AC_CHROMA_BITS, &AC_CHROMA),
+    ];
+    let len: usize = 2 + tables.iter().map(|t| 17 + t.2.len()).sum::<usize>();
+    let mut seg = vec![0xFF, 0xC4, (len >> 8) as u8, len as u8];
+    for (class_id, bits, values) in tables {
+        seg.push(class_id);
+        seg.extend_from_slice(bits);
+        seg.extend_from_slice(values);
+    }
+    seg
+}
+
+/// Where the start-of-scan marker is, and whether Huffman tables came before it; `None` when
+/// the marker structure is broken.
+fn scan_markers(src: &[u8]) -> Option<(usize, bool)> {
+    let (mut i, mut has_dht) = (2usize, false);
+    while i + 4 <= src.len() {
+        if src[i] != 0xFF {
+            return None;
+        }
+        let marker = src[i + 1];
+        if marker == 0xFF {
+            // Fill byte.
+            i += 1;
+            continue;
+        }
+        if marker == 0xDA {
+            return Some((i, has_dht));
+        }
+        has_dht |= marker == 0xC4;
+        let len = usize::from(u16::from_be_bytes([src[i + 2], src[i + 3]]));
+        if len < 2 {
+            return None;
+        }
+        i += 2 + len;
+    }
+    None
+}
+
+/// One Motion-JPEG frame. Frames without Huffman tables get the standard ones (as UVC devices
+/// expect). A corrupt or truncated frame is an error (the caller drops and counts it); a frame
+/// of another size than `expected` (when given) too.
 pub fn mjpeg_to_rgb(src: &[u8], expected: Option<(u32, u32)>, dst: &mut RgbImage) -> Result<(), ConvertError> {
-    use image::ImageDecoder;
     const F: &str = "MJPEG";
     if src.len() < 4 || src[0] != 0xFF || src[1] != 0xD8 {
         return Err(err(F, format!("no JPEG start marker in {} bytes", src.len())));
     }
+    match scan_markers(src) {
+        None => Err(err(F, format!("broken marker structure in {} bytes", src.len()))),
+        Some((_, true)) => decode_jpeg(src, expected, dst),
+        Some((sos, false)) => {
+            let dht = standard_dht();
+            let mut full = Vec::with_capacity(src.len() + dht.len());
+            full.extend_from_slice(&src[..sos]);
+            full.extend_from_slice(&dht);
+            full.extend_from_slice(&src[sos..]);
+            decode_jpeg(&full, expected, dst)
+        }
+    }
+}
+
+fn decode_jpeg(src: &[u8], expected: Option<(u32, u32)>, dst: &mut RgbImage) -> Result<(), ConvertError> {
+    use image::ImageDecoder;
+    const F: &str = "MJPEG";
     let decoder = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(src)).map_err(|e| err(F, e.to_string()))?;
     let (w, h) = decoder.dimensions();
     if let Some((ew, eh)) = expected {
@@ -259,5 +349,33 @@ mod tests {
         assert!(mjpeg_to_rgb(&[0u8; 100], None, &mut out).is_err(), "no SOI");
         let e = mjpeg_to_rgb(&jpeg, Some((64, 48)), &mut out).expect_err("wrong size").to_string();
         assert_eq!(e, "MJPEG frame: 32x24, expected 64x48");
+    }
+
+    #[test]
+    fn mjpeg_without_huffman_tables_decodes_with_the_standard_ones() {
+        let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([(x * 4) as u8, (y * 5) as u8, 77]));
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90).encode_image(&img).expect("encode");
+        // Strip every DHT segment, as UVC cameras send their frames.
+        let mut stripped = jpeg[..2].to_vec();
+        let mut i = 2;
+        while i + 4 <= jpeg.len() {
+            let marker = jpeg[i + 1];
+            if marker == 0xDA {
+                stripped.extend_from_slice(&jpeg[i..]);
+                break;
+            }
+            let len = usize::from(u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]]));
+            if marker != 0xC4 {
+                stripped.extend_from_slice(&jpeg[i..i + 2 + len]);
+            }
+            i += 2 + len;
+        }
+        assert!(stripped.len() < jpeg.len() && scan_markers(&stripped).is_some_and(|(_, dht)| !dht));
+        let (mut a, mut b) = (RgbImage::with_capacity(64 * 48), RgbImage::with_capacity(64 * 48));
+        mjpeg_to_rgb(&jpeg, None, &mut a).expect("with tables");
+        mjpeg_to_rgb(&stripped, None, &mut b).expect("without tables");
+        // The encoder used the standard tables, so both decode to the same pixels.
+        assert_eq!(a.as_bytes(), b.as_bytes());
     }
 }

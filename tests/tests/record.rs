@@ -192,3 +192,20 @@ fn mjpeg_is_recorded_as_delivered_and_replays_identically() {
     let digests = |v: &[(u64, f64)]| v.iter().map(|s| s.0).collect::<Vec<_>>();
     assert_eq!(digests(&live_seen), digests(&back_seen));
 }
+
+#[test]
+fn a_looping_recording_keeps_its_clock_running() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("rec");
+    let recording = RecordingSource::new(sim(48, 48, 30.0), &dir, 1 << 30, RecordFormat::Png, 30.0).expect("records");
+    let (_, live) = run(Box::new(recording), true, Some(5));
+    let (back, seen) = run(Box::new(ReplaySource::open(&dir, 30.0, true).expect("opens")), true, Some(12));
+    assert_eq!(back.completed, 12);
+    // Frames repeat in recorded order ...
+    let digests: Vec<u64> = seen.iter().map(|s| s.0).collect();
+    let recorded: Vec<u64> = live.iter().map(|s| s.0).collect();
+    assert_eq!(&digests[..5], &recorded[..]);
+    assert_eq!(&digests[5..10], &recorded[..]);
+    // ... while the source clock keeps increasing across loops.
+    assert!(seen.windows(2).all(|w| w[1].1 > w[0].1), "{seen:?}");
+}
