@@ -87,6 +87,26 @@ pub fn list_devices() -> Vec<DeviceInfo> {
     out
 }
 
+/// One dequeued buffer.
+struct Buffer<'a> {
+    data: &'a [u8],
+    sequence: u32,
+    damaged: bool,
+    /// Driver timestamp (`CLOCK_MONOTONIC`).
+    timestamp: Duration,
+}
+
+/// A streaming capture device: the real one, or a stand-in in tests.
+trait CaptureDevice: Send {
+    /// `(width, height, stride)` of the negotiated format.
+    fn geometry(&self) -> (u32, u32, usize);
+    /// The next filled buffer, waiting for the device.
+    fn next(&mut self) -> std::io::Result<Buffer<'_>>;
+}
+
+/// Opens (or reopens) the device.
+type Opener = Box<dyn FnMut() -> Result<Box<dyn CaptureDevice>, String> + Send>;
+
 struct Open {
     // Field order matters: the stream must be dropped before the device.
     stream: Stream<'static>,
@@ -96,8 +116,26 @@ struct Open {
     stride: usize,
 }
 
+impl CaptureDevice for Open {
+    fn geometry(&self) -> (u32, u32, usize) {
+        (self.width, self.height, self.stride)
+    }
+
+    fn next(&mut self) -> std::io::Result<Buffer<'_>> {
+        let (buf, meta) = CaptureStream::next(&mut self.stream)?;
+        let used = (meta.bytesused as usize).min(buf.len());
+        let ts = meta.timestamp;
+        Ok(Buffer {
+            data: &buf[..used],
+            sequence: meta.sequence,
+            damaged: meta.flags.contains(Flags::ERROR),
+            timestamp: Duration::new(ts.sec.max(0) as u64, (ts.usec.clamp(0, 999_999) * 1000) as u32),
+        })
+    }
+}
+
 enum State {
-    Streaming(Box<Open>),
+    Streaming(Box<dyn CaptureDevice>),
     Lost { next_try: Instant, backoff: Duration },
 }
 
@@ -114,6 +152,7 @@ fn next_backoff(current: Duration) -> Duration {
 pub struct V4l2Source {
     cfg: V4l2Config,
     want: (u32, u32, f64),
+    opener: Opener,
     name: String,
     state: State,
     /// The negotiated size, fixed for the life of the source (the pool is sized for it).
@@ -174,24 +213,31 @@ impl V4l2Source {
     /// is an error naming its path.
     pub fn open(cfg: &V4l2Config, width: u32, height: u32, fps: f64) -> Result<Self, SourceError> {
         let want = (width, height, fps);
-        let open = open_device(&cfg.device, cfg, want)
-            .map_err(|reason| SourceError::Fatal { input: cfg.device.display().to_string(), reason })?;
-        let size = (open.width, open.height);
-        let px = size.0 as usize * size.1 as usize;
+        let (path, dev_cfg) = (cfg.device.clone(), cfg.clone());
+        let opener: Opener = Box::new(move || {
+            open_device(&path, &dev_cfg, want).map(|o| Box::new(o) as Box<dyn CaptureDevice>)
+        });
+        Self::with_opener(cfg, want, opener)
+    }
+
+    fn with_opener(cfg: &V4l2Config, want: (u32, u32, f64), mut opener: Opener) -> Result<Self, SourceError> {
+        let device = opener().map_err(|reason| SourceError::Fatal { input: cfg.device.display().to_string(), reason })?;
+        let (w, h, _) = device.geometry();
+        let px = w as usize * h as usize;
         Ok(Self {
             name: format!("v4l2:{}", cfg.device.display()),
             cfg: cfg.clone(),
             want,
-            state: State::Streaming(Box::new(open)),
-            size,
+            opener,
+            state: State::Streaming(device),
+            size: (w, h),
             encoded: Vec::with_capacity(px * 3),
             has_encoded: false,
             clock_ref: (Instant::now(), monotonic_now()),
         })
     }
 
-    fn capture_instant(&self, ts: v4l::timestamp::Timestamp) -> Instant {
-        let t = Duration::new(ts.sec.max(0) as u64, (ts.usec.clamp(0, 999_999) * 1000) as u32);
+    fn capture_instant(&self, t: Duration) -> Instant {
         let (inst, mono) = self.clock_ref;
         if t >= mono { inst + (t - mono) } else { inst.checked_sub(mono - t).unwrap_or(inst) }
     }
@@ -203,15 +249,16 @@ impl V4l2Source {
             std::thread::sleep(next_try - now);
         }
         let input = self.cfg.device.display().to_string();
-        match open_device(&self.cfg.device, &self.cfg, (self.size.0, self.size.1, self.want.2)) {
-            Ok(open) if (open.width, open.height) == self.size => {
+        match (self.opener)() {
+            Ok(device) if (device.geometry().0, device.geometry().1) == self.size => {
                 tracing::info!(device = %input, "device back; capture resumed");
-                self.state = State::Streaming(Box::new(open));
+                self.state = State::Streaming(device);
                 self.clock_ref = (Instant::now(), monotonic_now());
                 Ok(())
             }
-            Ok(open) => {
-                let reason = format!("came back at {}x{}, not {}x{}", open.width, open.height, self.size.0, self.size.1);
+            Ok(device) => {
+                let (w, h, _) = device.geometry();
+                let reason = format!("came back at {w}x{h}, not {}x{}", self.size.0, self.size.1);
                 self.state = State::Lost { next_try: Instant::now() + backoff, backoff: next_backoff(backoff) };
                 Err(SourceError::Skipped { input, reason })
             }
@@ -248,22 +295,21 @@ impl FrameSource for V4l2Source {
         self.has_encoded = false;
         self.reconnect()?;
         let input = self.cfg.device.display().to_string();
-        let State::Streaming(open) = &mut self.state else {
+        let State::Streaming(device) = &mut self.state else {
             return Err(SourceError::Skipped { input, reason: "device absent".into() });
         };
-        let (w, h, stride) = (open.width, open.height, open.stride);
-        let (buf, meta) = match CaptureStream::next(&mut open.stream) {
-            Ok((buf, meta)) => (buf, *meta),
+        let (w, h, stride) = device.geometry();
+        let buf = match device.next() {
+            Ok(buf) => buf,
             Err(e) => {
                 tracing::warn!(device = %input, error = %e, "device lost; reconnecting");
                 self.state = State::Lost { next_try: Instant::now(), backoff: BACKOFF_FIRST };
                 return Err(SourceError::Skipped { input, reason: format!("device lost: {e}") });
             }
         };
-        let used = (meta.bytesused as usize).min(buf.len());
-        let data = &buf[..used];
-        if meta.flags.contains(Flags::ERROR) {
-            return Err(SourceError::Skipped { input, reason: format!("buffer {} flagged as damaged by the driver", meta.sequence) });
+        let (data, sequence, timestamp) = (buf.data, buf.sequence, buf.timestamp);
+        if buf.damaged {
+            return Err(SourceError::Skipped { input, reason: format!("buffer {sequence} flagged as damaged by the driver") });
         }
         let converted = match self.cfg.pixel_format {
             PixelFormat::Yuyv => yuyv_to_rgb(data, w, h, stride, &mut frame.raw),
@@ -279,8 +325,8 @@ impl FrameSource for V4l2Source {
                 r
             }
         };
-        converted.map_err(|e| SourceError::Skipped { input: format!("{input} frame {}", meta.sequence), reason: e.to_string() })?;
-        let t = self.capture_instant(meta.timestamp);
+        converted.map_err(|e| SourceError::Skipped { input: format!("{input} frame {sequence}"), reason: e.to_string() })?;
+        let t = self.capture_instant(timestamp);
         frame.t_capture = t;
         frame.t_source_s = t.saturating_duration_since(self.clock_ref.0).as_secs_f64();
         let _ = seq;
@@ -291,6 +337,122 @@ impl FrameSource for V4l2Source {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::{Arc, Mutex};
+
+    /// What the stand-in device does, shared with its opener.
+    #[derive(Default)]
+    struct Script {
+        /// Payloads to deliver, front first; `None` makes `next` fail as an unplug does.
+        buffers: std::collections::VecDeque<Option<(Vec<u8>, bool)>>,
+        /// Opens to refuse before one succeeds.
+        refuse_opens: usize,
+        opens: usize,
+        sequence: u32,
+        current: Vec<u8>,
+    }
+
+    struct FakeDevice {
+        script: Arc<Mutex<Script>>,
+        local: Vec<u8>,
+    }
+
+    impl CaptureDevice for FakeDevice {
+        fn geometry(&self) -> (u32, u32, usize) {
+            (4, 2, 12)
+        }
+        fn next(&mut self) -> std::io::Result<Buffer<'_>> {
+            let mut s = self.script.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+            match s.buffers.pop_front().flatten() {
+                Some((data, damaged)) => {
+                    s.sequence += 1;
+                    let sequence = s.sequence;
+                    s.current = data;
+                    self.local.clone_from(&s.current);
+                    Ok(Buffer { data: &self.local, sequence, damaged, timestamp: monotonic_now() })
+                }
+                None => Err(std::io::Error::from_raw_os_error(19)), // ENODEV
+            }
+        }
+    }
+
+    fn source(script: &Arc<Mutex<Script>>, format: PixelFormat) -> V4l2Source {
+        let s = Arc::clone(script);
+        let opener: Opener = Box::new(move || {
+            let mut st = s.lock().map_err(|_| "poisoned".to_string())?;
+            st.opens += 1;
+            if st.opens > 1 && st.refuse_opens > 0 {
+                st.refuse_opens -= 1;
+                return Err("No such file or directory".into());
+            }
+            Ok(Box::new(FakeDevice { script: Arc::clone(&s), local: Vec::new() }) as Box<dyn CaptureDevice>)
+        });
+        let cfg = V4l2Config { device: "/dev/video-test".into(), pixel_format: format, ..V4l2Config::default() };
+        V4l2Source::with_opener(&cfg, (4, 2, 30.0), opener).expect("opens")
+    }
+
+    fn rgb_frame(v: u8) -> Option<(Vec<u8>, bool)> {
+        Some((vec![v; 24], false))
+    }
+
+    #[test]
+    fn an_unplugged_device_is_reported_retried_and_resumed() {
+        let script = Arc::new(Mutex::new(Script::default()));
+        {
+            let mut s = script.lock().expect("lock");
+            s.buffers.extend([rgb_frame(10), rgb_frame(20), None, rgb_frame(30), rgb_frame(40)]);
+            s.refuse_opens = 2;
+        }
+        let mut src = source(&script, PixelFormat::Rgb24);
+        let mut frame = Frame::with_capacity(4, 2, 1, false);
+        let mut log = Vec::new();
+        let t0 = Instant::now();
+        for seq in 0..8 {
+            match src.fill(seq, &mut frame) {
+                Ok(Filled::Frame) => log.push(format!("frame {}", frame.raw.as_bytes()[0])),
+                Ok(Filled::End) => log.push("end".into()),
+                Err(e) => log.push(e.to_string()),
+            }
+            if log.len() == 7 {
+                break;
+            }
+        }
+        assert_eq!(log[0], "frame 10");
+        assert_eq!(log[1], "frame 20");
+        assert!(log[2].starts_with("/dev/video-test: device lost"), "{log:?}");
+        assert!(log[3].contains("device absent") && log[3].contains("retrying"), "{log:?}");
+        assert!(log[4].contains("device absent"), "{log:?}");
+        assert_eq!(log[5], "frame 30", "{log:?}");
+        assert_eq!(log[6], "frame 40", "{log:?}");
+        // It waited between attempts: 0 s, then 0.1 s, then 0.2 s.
+        assert!(t0.elapsed() >= Duration::from_millis(300), "{:?}", t0.elapsed());
+        assert_eq!(script.lock().expect("lock").opens, 4);
+    }
+
+    #[test]
+    fn corrupt_and_damaged_frames_are_dropped_and_named() {
+        let mut jpeg = Vec::new();
+        let img = image::RgbImage::from_pixel(4, 2, image::Rgb([200, 100, 50]));
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95).encode_image(&img).expect("encode");
+        let script = Arc::new(Mutex::new(Script::default()));
+        script.lock().expect("lock").buffers.extend([
+            Some((b"\xFF\xD8 not a jpeg".to_vec(), false)),
+            Some((jpeg.clone(), true)),
+            Some((jpeg.clone(), false)),
+        ]);
+        let mut src = source(&script, PixelFormat::Mjpeg);
+        let mut frame = Frame::with_capacity(4, 2, 1, false);
+        let e = src.fill(0, &mut frame).expect_err("corrupt").to_string();
+        assert!(e.starts_with("/dev/video-test frame 1: MJPEG frame"), "{e}");
+        assert!(src.encoded().is_none());
+        let e = src.fill(1, &mut frame).expect_err("damaged").to_string();
+        assert!(e.contains("flagged as damaged"), "{e}");
+        assert_eq!(src.fill(2, &mut frame).expect("good"), Filled::Frame);
+        assert_eq!(src.encoded(), Some(jpeg.as_slice()), "the MJPEG as delivered, for recording");
+        let p = frame.raw.pixel(1, 1);
+        assert!(p[0].abs_diff(200) < 8 && p[1].abs_diff(100) < 8 && p[2].abs_diff(50) < 8, "{p:?}");
+        // Capture times come from the driver's clock and are recent.
+        assert!(frame.t_capture <= Instant::now() && frame.t_capture + Duration::from_secs(5) > Instant::now());
+    }
 
     #[test]
     fn reconnect_back_off_doubles_up_to_two_seconds() {
