@@ -43,7 +43,7 @@ fn read_index(dir: &Path, index: &Path) -> Result<(Vec<PathBuf>, Vec<u64>), Sour
         let t: u64 = t
             .and_then(|t| t.trim().parse().ok())
             .ok_or_else(|| fatal(format!("line {}: expected `seq<TAB>t_capture_ns<TAB>file`", n + 1)))?;
-        let file = file.map(str::trim).filter(|f| !f.is_empty() && !f.contains("..")).ok_or_else(|| {
+        let file = file.map(str::trim).filter(|f| !f.is_empty() && !f.contains("..") && !Path::new(f).is_absolute()).ok_or_else(|| {
             fatal(format!("line {}: missing or unsafe file name", n + 1))
         })?;
         if times.last().is_some_and(|&last| t < last) {

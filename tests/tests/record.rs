@@ -127,9 +127,11 @@ fn a_damaged_index_is_a_clear_error() {
     std::fs::write(tmp.path().join("index.tsv"), "# seq\tt\tfile\n0\tnot-a-number\tframes/0.png\n").expect("write");
     let err = ReplaySource::open(tmp.path(), 30.0, false).err().expect("refused").to_string();
     assert!(err.contains("index.tsv") && err.contains("line 2"), "{err}");
-    std::fs::write(tmp.path().join("index.tsv"), "0\t5\t../../etc/passwd\n").expect("write");
-    let err = ReplaySource::open(tmp.path(), 30.0, false).err().expect("refused").to_string();
-    assert!(err.contains("unsafe file name"), "{err}");
+    for bad in ["../../etc/passwd", "/etc/passwd"] {
+        std::fs::write(tmp.path().join("index.tsv"), format!("0\t5\t{bad}\n")).expect("write");
+        let err = ReplaySource::open(tmp.path(), 30.0, false).err().expect("refused").to_string();
+        assert!(err.contains("unsafe file name"), "{bad}: {err}");
+    }
 }
 
 /// A device-like source that delivers MJPEG, as a grabber does.
