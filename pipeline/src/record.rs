@@ -134,7 +134,8 @@ impl<S: FrameSource> RecordingSource<S> {
 
 fn write_loop(shared: &Shared, dir: &Path, mut index: std::fs::File, budget: u64, format: RecordFormat, parker: &Parker) {
     let c = &shared.counters;
-    let mut budget_logged = false;
+    // Once the budget is reached the recording ends there, without gaps from smaller frames.
+    let mut budget_reached = false;
     loop {
         let Some(mut job) = shared.full.pop() else {
             if shared.closing.load(Ordering::Acquire) && shared.full.is_empty() {
@@ -147,11 +148,11 @@ fn write_loop(shared: &Shared, dir: &Path, mut index: std::fs::File, budget: u64
         let name = format!("frames/{:08}.{}", job.seq, if as_jpeg { "jpg" } else { "png" });
         let bytes = if as_jpeg { Ok(std::mem::take(&mut job.encoded)) } else { encode_png(&job) };
         match bytes {
-            Ok(data) if c.bytes.load(Ordering::Relaxed) + data.len() as u64 > budget => {
+            Ok(data) if budget_reached || c.bytes.load(Ordering::Relaxed) + data.len() as u64 > budget => {
                 c.over_budget.fetch_add(1, Ordering::Relaxed);
-                if !budget_logged {
+                if !budget_reached {
                     tracing::warn!(dir = %dir.display(), budget, "recording disk budget reached; later frames are not recorded");
-                    budget_logged = true;
+                    budget_reached = true;
                 }
                 if as_jpeg {
                     job.encoded = data;

@@ -71,9 +71,10 @@ fn the_disk_budget_is_kept() {
     assert!(bytes <= budget, "{bytes} bytes written for a budget of {budget}");
     let written = std::fs::read_dir(dir.join("frames")).expect("frames").count();
     assert!(written > 0 && written < 30, "{written} frames fit");
-    // The index lists exactly the frames on disk.
+    // The index lists exactly the frames on disk, and they are the first ones: no gaps.
     let index = std::fs::read_to_string(dir.join("index.tsv")).expect("index");
-    assert_eq!(index.lines().filter(|l| !l.starts_with('#')).count(), written);
+    let seqs: Vec<u64> = index.lines().filter(|l| !l.starts_with('#')).map(|l| l.split('\t').next().and_then(|s| s.parse().ok()).expect("seq")).collect();
+    assert_eq!(seqs, (0..written as u64).collect::<Vec<_>>());
 }
 
 #[test]
