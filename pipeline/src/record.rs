@@ -1,7 +1,8 @@
 //! Recording: every frame a source captures is written to a directory with its capture time,
 //! within a disk budget, by a writer thread — the capture loop only copies the frame into a
 //! preallocated job and never waits; when the writer falls behind, the frame is left out of the
-//! recording and counted.
+//! recording and counted. In lockstep mode the capture waits for the writer instead, so a
+//! recording holds every frame.
 //!
 //! ```text
 //! DIR/recording.json   what was recorded: source, size, rate, start time, format version
@@ -72,6 +73,7 @@ pub struct RecordingSource<S: FrameSource> {
     shared: Arc<Shared>,
     writer: Option<std::thread::JoinHandle<()>>,
     first: Option<Instant>,
+    lockstep: bool,
 }
 
 /// Why a recording could not start.
@@ -123,7 +125,7 @@ impl<S: FrameSource> RecordingSource<S> {
             .name("recorder".into())
             .spawn(move || write_loop(&writer_shared, &writer_dir, index, budget_bytes, format, &parker))
             .map_err(|e| fail(format!("cannot start the writer thread: {e}")))?;
-        Ok(Self { inner, dir: dir.to_path_buf(), shared, writer: Some(writer), first: None })
+        Ok(Self { inner, dir: dir.to_path_buf(), shared, writer: Some(writer), first: None, lockstep: false })
     }
 
     /// The recording's counters.
@@ -231,6 +233,7 @@ impl<S: FrameSource> FrameSource for RecordingSource<S> {
         self.inner.pacing()
     }
     fn set_lockstep(&mut self, on: bool) {
+        self.lockstep = on;
         self.inner.set_lockstep(on);
     }
     fn encoded(&self) -> Option<&[u8]> {
@@ -244,7 +247,13 @@ impl<S: FrameSource> FrameSource for RecordingSource<S> {
         let filled = self.inner.fill(seq, frame)?;
         if filled == Filled::Frame {
             let first = *self.first.get_or_insert(frame.t_capture);
-            match self.shared.free.pop() {
+            let mut job = self.shared.free.pop();
+            // In lockstep mode nothing is dropped: wait for the writer instead.
+            while job.is_none() && self.lockstep {
+                std::thread::sleep(Duration::from_micros(200));
+                job = self.shared.free.pop();
+            }
+            match job {
                 Some(mut job) => {
                     job.seq = seq;
                     job.t_ns = u64::try_from(frame.t_capture.saturating_duration_since(first).as_nanos()).unwrap_or(u64::MAX);
