@@ -1,8 +1,9 @@
 //! Live capture from a V4L2 device (USB/HDMI grabbers, UVC scopes) with mmap streaming.
 //!
 //! Frames arrive in the device's format (YUYV, MJPEG, RGB24 or NV12) and are converted to RGB8
-//! straight into the pooled frame ([`crate::convert`]). The buffer's driver timestamp
-//! (`CLOCK_MONOTONIC`) becomes the frame's capture time. A corrupt MJPEG frame, or a buffer the
+//! straight into the pooled frame ([`crate::convert`]). The buffer's driver timestamp becomes the
+//! frame's capture time when the driver says it is on `CLOCK_MONOTONIC` (the usual case; else the
+//! dequeue time stands in, with a warning). A corrupt MJPEG frame, or a buffer the
 //! driver flags as damaged, is dropped and counted. When the device goes away the source reports
 //! it, tries to reopen it with a growing back-off (0.1 s to 2 s), and resumes when it is back,
 //! without restarting the appliance.
@@ -92,8 +93,9 @@ struct Buffer<'a> {
     data: &'a [u8],
     sequence: u32,
     damaged: bool,
-    /// Driver timestamp (`CLOCK_MONOTONIC`).
-    timestamp: Duration,
+    /// Driver timestamp on `CLOCK_MONOTONIC`, or `None` when the driver's timestamps are on
+    /// another clock (then the dequeue time stands in).
+    timestamp: Option<Duration>,
 }
 
 /// A streaming capture device: the real one, or a stand-in in tests.
@@ -125,11 +127,12 @@ impl CaptureDevice for Open {
         let (buf, meta) = CaptureStream::next(&mut self.stream)?;
         let used = (meta.bytesused as usize).min(buf.len());
         let ts = meta.timestamp;
+        let monotonic = (meta.flags & Flags::TIMESTAMP_MASK) == Flags::TIMESTAMP_MONOTONIC;
         Ok(Buffer {
             data: &buf[..used],
             sequence: meta.sequence,
             damaged: meta.flags.contains(Flags::ERROR),
-            timestamp: Duration::new(ts.sec.max(0) as u64, (ts.usec.clamp(0, 999_999) * 1000) as u32),
+            timestamp: monotonic.then(|| Duration::new(ts.sec.max(0) as u64, (ts.usec.clamp(0, 999_999) * 1000) as u32)),
         })
     }
 }
@@ -161,6 +164,7 @@ pub struct V4l2Source {
     has_encoded: bool,
     /// `(instant, CLOCK_MONOTONIC)` read together, to turn driver timestamps into instants.
     clock_ref: (Instant, Duration),
+    warned_clock: bool,
 }
 
 fn monotonic_now() -> Duration {
@@ -234,6 +238,7 @@ impl V4l2Source {
             encoded: Vec::with_capacity(px * 3),
             has_encoded: false,
             clock_ref: (Instant::now(), monotonic_now()),
+            warned_clock: false,
         })
     }
 
@@ -326,7 +331,16 @@ impl FrameSource for V4l2Source {
             }
         };
         converted.map_err(|e| SourceError::Skipped { input: format!("{input} frame {sequence}"), reason: e.to_string() })?;
-        let t = self.capture_instant(timestamp);
+        let t = match timestamp {
+            Some(ts) => self.capture_instant(ts),
+            None => {
+                if !self.warned_clock {
+                    tracing::warn!(device = %input, "the driver's timestamps are not on CLOCK_MONOTONIC; using dequeue times");
+                    self.warned_clock = true;
+                }
+                Instant::now()
+            }
+        };
         frame.t_capture = t;
         frame.t_source_s = t.saturating_duration_since(self.clock_ref.0).as_secs_f64();
         let _ = seq;
@@ -368,7 +382,7 @@ mod tests {
                     let sequence = s.sequence;
                     s.current = data;
                     self.local.clone_from(&s.current);
-                    Ok(Buffer { data: &self.local, sequence, damaged, timestamp: monotonic_now() })
+                    Ok(Buffer { data: &self.local, sequence, damaged, timestamp: Some(monotonic_now()) })
                 }
                 None => Err(std::io::Error::from_raw_os_error(19)), // ENODEV
             }
