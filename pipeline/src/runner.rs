@@ -236,7 +236,11 @@ fn run_source(mut source: Box<dyn FrameSource>, tx: RingSender, ctx: SourceCtx) 
             // A frame time already a whole period gone is lost, as a camera would lose it.
             let behind = Instant::now().saturating_duration_since(due);
             if behind > p {
-                let missed = (behind.as_secs_f64() / p.as_secs_f64()).floor() as u64;
+                let mut missed = (behind.as_secs_f64() / p.as_secs_f64()).floor() as u64;
+                if let Some(max) = ctx.max_frames {
+                    // Frame times past the limit were never going to be captured.
+                    missed = missed.min(max - seq);
+                }
                 ctx.counters.late.fetch_add(missed, Ordering::Relaxed);
                 seq += missed;
                 continue;
