@@ -63,7 +63,8 @@ fn a_recording_replays_bit_exactly() {
 fn the_disk_budget_is_kept() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("rec");
-    let budget = 60_000u64;
+    // About three raw frames: a few PNG frames fit, not all 30.
+    let budget = 3 * 160 * 120 * 3u64;
     let recording = RecordingSource::new(sim(160, 120, 30.0), &dir, budget, RecordFormat::Png, 30.0).expect("records");
     let (report, _) = run(Box::new(recording), true, Some(30));
     assert_eq!(report.completed, 30, "recording never holds the pipeline back");
