@@ -128,7 +128,9 @@ pub fn rgb24_to_rgb(src: &[u8], width: u32, height: u32, stride: usize, dst: &mu
 }
 
 /// The Huffman tables of ITU-T T.81 Annex K.3 as one DHT segment: many UVC devices send
-/// Motion-JPEG frames without tables and rely on these (the AVI MJPEG convention).
+/// Motion-JPEG frames without tables and rely on these (the AVI MJPEG convention). Built once.
+static STANDARD_DHT: std::sync::LazyLock<Vec<u8>> = std::sync::LazyLock::new(standard_dht);
+
 fn standard_dht() -> Vec<u8> {
     const DC_LUMA_BITS: [u8; 16] = [0, 1, 5, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0];
     const DC_CHROMA_BITS: [u8; 16] = [0, 3, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0];
@@ -212,10 +214,10 @@ pub fn mjpeg_to_rgb(src: &[u8], expected: Option<(u32, u32)>, dst: &mut RgbImage
         None => Err(err(F, format!("broken marker structure in {} bytes", src.len()))),
         Some((_, true)) => decode_jpeg(src, expected, dst),
         Some((sos, false)) => {
-            let dht = standard_dht();
+            let dht: &[u8] = &STANDARD_DHT;
             let mut full = Vec::with_capacity(src.len() + dht.len());
             full.extend_from_slice(&src[..sos]);
-            full.extend_from_slice(&dht);
+            full.extend_from_slice(dht);
             full.extend_from_slice(&src[sos..]);
             decode_jpeg(&full, expected, dst)
         }
