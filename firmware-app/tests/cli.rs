@@ -90,7 +90,8 @@ fn sigterm_drains_writes_statistics_and_exits_zero() {
         .spawn()
         .expect("starts");
     std::thread::sleep(Duration::from_millis(1500));
-    let killed = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().expect("kill runs");
+    // The shell's built-in `kill`: no procps package needed.
+    let killed = Command::new("sh").args(["-c", &format!("kill -TERM {}", child.id())]).status().expect("sh runs");
     assert!(killed.success());
     let deadline = Instant::now() + Duration::from_secs(20);
     let status = loop {
