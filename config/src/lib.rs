@@ -28,6 +28,8 @@ pub const MAX_POOL_FRAMES: usize = 64;
 pub const MAX_RING_CAPACITY: usize = 64;
 /// Largest frame width and height any source may deliver.
 pub const MAX_FRAME_SIDE: u32 = 4096;
+/// Most keypoints odometry keeps per frame (`odometry.max_features`).
+pub const MAX_FEATURES: usize = 2048;
 
 impl Config {
     /// Reads, parses and validates the configuration file at `path`.

@@ -2,7 +2,7 @@
 
 use crate::error::{ConfigError, Problem};
 use crate::schema::*;
-use crate::{MAX_FRAME_SIDE, MAX_POOL_FRAMES, MAX_RING_CAPACITY};
+use crate::{MAX_FEATURES, MAX_FRAME_SIDE, MAX_POOL_FRAMES, MAX_RING_CAPACITY};
 use std::fmt::Display;
 
 /// Collects every problem so that one run of `check-config` reports them all.
@@ -59,8 +59,9 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
 
     let pl = &cfg.pipeline;
     p.range("pipeline.rings.capture.capacity", pl.rings.capture.capacity, 1, MAX_RING_CAPACITY);
+    p.range("pipeline.rings.track.capacity", pl.rings.track.capacity, 1, MAX_RING_CAPACITY);
     p.range("pipeline.rings.enhance.capacity", pl.rings.enhance.capacity, 1, MAX_RING_CAPACITY);
-    let need = pl.rings.capture.capacity + pl.rings.enhance.capacity + 3;
+    let need = pl.rings.capture.capacity + pl.rings.track.capacity + pl.rings.enhance.capacity + 4;
     if pl.pool_frames < 3 || pl.pool_frames > MAX_POOL_FRAMES {
         p.range("pipeline.pool_frames", pl.pool_frames, 3, MAX_POOL_FRAMES);
     } else if pl.pool_frames < need && need <= MAX_POOL_FRAMES {
@@ -90,6 +91,54 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
         p.push("enhancer.scale", &e.scale, "2 or 4");
     }
     p.range("enhancer.every_nth", e.every_nth, 1, 1000);
+    let c = &cfg.camera;
+    if c.intrinsics == IntrinsicsSource::Config {
+        p.range("camera.fx", c.fx, 1.0, 1e6);
+        p.range("camera.fy", c.fy, 1.0, 1e6);
+        p.range("camera.cx", c.cx, 0.0, f64::from(MAX_FRAME_SIDE));
+        p.range("camera.cy", c.cy, 0.0, f64::from(MAX_FRAME_SIDE));
+    }
+    for (key, v, lim) in
+        [("camera.k1", c.k1, 2.0), ("camera.k2", c.k2, 2.0), ("camera.p1", c.p1, 0.5), ("camera.p2", c.p2, 0.5), ("camera.k3", c.k3, 2.0)]
+    {
+        p.range(key, v, -lim, lim);
+    }
+    let d = &cfg.depth;
+    p.range("depth.scale_mm", d.scale_mm, 0.001, 100_000.0);
+    p.range("depth.min_mm", d.min_mm, 0.0, 100_000.0);
+    p.range("depth.max_mm", d.max_mm, d.min_mm.max(0.0) + 1e-6, 1_000_000.0);
+    p.range("depth.threads", d.threads, 1, 16);
+    let o = &cfg.odometry;
+    p.range("odometry.max_features", o.max_features, 32, MAX_FEATURES);
+    p.range("odometry.fast_threshold", o.fast_threshold, 3, 80);
+    p.range("odometry.grid_cell", o.grid_cell, 8, 256);
+    p.range("odometry.specular_level", o.specular_level, 128, 255);
+    p.range("odometry.ratio", o.ratio, 0.5, 1.0);
+    p.range("odometry.max_hamming", o.max_hamming, 8, 128);
+    p.range("odometry.inlier_mm", o.inlier_mm, 0.01, 50.0);
+    p.range("odometry.inlier_rel", o.inlier_rel, 0.0, 0.5);
+    p.range("odometry.ransac_max_iterations", o.ransac_max_iterations, 10, 10_000);
+    p.range("odometry.ransac_confidence", o.ransac_confidence, 0.5, 0.99999);
+    p.range("odometry.min_inliers", o.min_inliers, 4, 1000);
+    p.range("odometry.min_inlier_ratio", o.min_inlier_ratio, 0.05, 1.0);
+    p.range("odometry.max_step_mm", o.max_step_mm, 0.1, 1000.0);
+    p.range("odometry.max_step_deg", o.max_step_deg, 0.1, 180.0);
+    p.range("odometry.reinit_after_lost", o.reinit_after_lost, 1, 100_000);
+    if o.anchor == AnchorMode::Region {
+        let [x0, y0, x1, y1] = o.region;
+        if x1 <= x0 || y1 <= y0 || x1 > MAX_FRAME_SIDE || y1 > MAX_FRAME_SIDE {
+            p.push(
+                "odometry.region",
+                &format!("[{x0}, {y0}, {x1}, {y1}]"),
+                format!("[x0, y0, x1, y1] with x0 < x1 <= {MAX_FRAME_SIDE} and y0 < y1 <= {MAX_FRAME_SIDE}"),
+            );
+        }
+    }
+    let k = &o.keyframe;
+    p.range("odometry.keyframe.min_overlap", k.min_overlap, 0.05, 1.0);
+    p.range("odometry.keyframe.max_translation_mm", k.max_translation_mm, 0.1, 1000.0);
+    p.range("odometry.keyframe.max_rotation_deg", k.max_rotation_deg, 0.5, 180.0);
+    p.range("odometry.keyframe.max_interval_s", k.max_interval_s, 0.0, 3600.0);
     p.range("stats.status_interval_s", cfg.stats.status_interval_s, 0.1, 3600.0);
 
     if p.0.is_empty() { Ok(()) } else { Err(p) }

@@ -11,6 +11,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+mod odo_eval;
+
 /// endo-edge: live endoscopic video in, super-resolved keyframes, poses and meshes out.
 #[derive(Parser)]
 #[command(name = "endo-edge", version, about, long_about = None)]
@@ -34,6 +36,9 @@ enum Command {
     /// Render a simulated sequence to disk (PNG frames, 16-bit depth, masks, 2×/4× views, TUM
     /// poses, intrinsics) for OpenCV, Open3D or COLMAP.
     SimExport(SimExportArgs),
+    /// Evaluate odometry on a simulated sequence against ground truth: ATE, RPE, tracking rate
+    /// and tracking time per frame.
+    OdoEval(odo_eval::OdoEvalArgs),
 }
 
 #[derive(Args)]
@@ -98,6 +103,7 @@ fn main() -> std::process::ExitCode {
         Command::CheckConfig { file } => check_config(&file),
         Command::SimExport(args) => sim_export(args),
         Command::Devices => devices(),
+        Command::OdoEval(args) => odo_eval::odo_eval(args),
     };
     match result {
         Ok(code) => code,
@@ -198,7 +204,10 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
         lockstep = cfg.pipeline.lockstep,
         "starting"
     );
-    let running = pipeline::standard_pipeline(&cfg, source)
+    let standard = pipeline::standard_pipeline(&cfg, source)?;
+    let tracking = standard.tracking.clone();
+    let running = standard
+        .builder
         .max_frames(args.frames)
         .stop_flag(Arc::clone(&stop))
         .start()?;
@@ -212,14 +221,25 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
             running.stop();
         }
         if Instant::now() >= next_status {
-            tracing::info!("{}", running.monitor().status_line(&mut prev));
+            let mut line = running.monitor().status_line(&mut prev);
+            if let Some(t) = &tracking {
+                line.push_str(&tracking_status(t));
+            }
+            tracing::info!("{line}");
             next_status += interval;
         }
     }
     let report = running.join();
     print_report(&report);
+    if let Some(t) = &tracking {
+        println!("tracking:{}", tracking_status(t));
+    }
     if let Some(path) = &args.stats_json {
-        let json = serde_json::to_string_pretty(&report)?;
+        let mut value = serde_json::to_value(&report)?;
+        if let (Some(t), Some(obj)) = (&tracking, value.as_object_mut()) {
+            obj.insert("tracking".into(), tracking_json(t));
+        }
+        let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
         tracing::info!(file = %path.display(), "statistics written");
     }
@@ -228,6 +248,31 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
         return Ok(std::process::ExitCode::from(1));
     }
     Ok(std::process::ExitCode::SUCCESS)
+}
+
+fn tracking_status(t: &TrackerCounters) -> String {
+    let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    let (tracked, lost) = (get(&t.tracked), get(&t.lost));
+    format!(
+        " | track {:.1}% ({} lost), {} keyframes, {} recoveries, {} segments",
+        100.0 * tracked as f64 / (tracked + lost).max(1) as f64,
+        lost,
+        get(&t.keyframes),
+        get(&t.recoveries),
+        get(&t.segments)
+    )
+}
+
+fn tracking_json(t: &TrackerCounters) -> serde_json::Value {
+    let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    serde_json::json!({
+        "tracked": get(&t.tracked),
+        "lost": get(&t.lost),
+        "keyframes": get(&t.keyframes),
+        "recoveries": get(&t.recoveries),
+        "segments": get(&t.segments),
+        "fallbacks": get(&t.fallbacks),
+    })
 }
 
 fn ms(us: u64) -> f64 {

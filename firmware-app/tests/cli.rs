@@ -68,7 +68,11 @@ fn run_writes_statistics_per_stage() {
     assert_eq!(json["completed"], 60);
     assert_eq!(json["dropped_total"], 0);
     let stages: Vec<&str> = json["stages"].as_array().expect("stages").iter().filter_map(|s| s["name"].as_str()).collect();
-    assert_eq!(stages, ["capture", "preprocess", "enhance-bicubic"]);
+    assert_eq!(stages, ["capture", "preprocess", "track", "enhance-bicubic"]);
+    // The tracker's counters: every frame tracked on the simulator, some keyframes.
+    assert_eq!(json["tracking"]["tracked"].as_u64().unwrap_or(0) + json["tracking"]["lost"].as_u64().unwrap_or(0), 60);
+    assert!(json["tracking"]["tracked"].as_u64().unwrap_or(0) >= 55, "{}", json["tracking"]);
+    assert!(json["tracking"]["keyframes"].as_u64().unwrap_or(0) >= 1);
     for s in json["stages"].as_array().expect("stages") {
         assert!(s["latency_us"]["p99"].as_u64().is_some_and(|v| v > 0), "{s}");
         assert!(s["since_capture_us"]["max"].as_u64() >= s["latency_us"]["p50"].as_u64());

@@ -1,4 +1,5 @@
-//! Tiled image-to-image inference for endo-edge: tile planning with overlap and seamless blending.
+//! Networks of endo-edge run with tract: monocular depth ([`depth`]), tiled image-to-image
+//! inference with seamless blending ([`Tiler`]), and checksummed model files ([`manifest`]).
 //!
 //! Networks exported with fixed input shapes see a frame as overlapping tiles of exactly that
 //! shape. [`Tiler`] cuts an RGB8 frame into such tiles (replicating edges where the frame is
@@ -26,6 +27,11 @@
 //! assert_eq!(&out[..3], &frame[..3]);
 //! ```
 #![forbid(unsafe_code)]
+
+pub mod depth;
+pub mod manifest;
+
+pub use depth::{DepthNet, ModelError};
 
 /// Why tiling could not be set up or run.
 #[derive(Debug, thiserror::Error)]

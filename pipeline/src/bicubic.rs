@@ -105,16 +105,24 @@ impl Bicubic {
     }
 }
 
-/// The baseline enhancer stage: bicubic ×`scale` of the preprocessed image, every Nth frame.
+/// The baseline enhancer stage: bicubic ×`scale` of the preprocessed image, on keyframes or
+/// every Nth frame.
 pub struct BicubicEnhancer {
     up: Bicubic,
     every_nth: u64,
+    on_keyframes: bool,
 }
 
 impl BicubicEnhancer {
     /// A stage upscaling by `scale` every `every_nth` frame, for inputs up to `max_pixels`.
     pub fn new(scale: u32, every_nth: u32, max_pixels: usize) -> Self {
-        Self { up: Bicubic::new(scale, max_pixels), every_nth: u64::from(every_nth.max(1)) }
+        Self { up: Bicubic::new(scale, max_pixels), every_nth: u64::from(every_nth.max(1)), on_keyframes: false }
+    }
+
+    /// Enhances the frames the tracker marked as keyframes instead of every Nth frame.
+    pub fn on_keyframes(mut self, on: bool) -> Self {
+        self.on_keyframes = on;
+        self
     }
 }
 
@@ -124,7 +132,8 @@ impl Stage for BicubicEnhancer {
     }
 
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
-        if frame.seq % self.every_nth != 0 {
+        let chosen = if self.on_keyframes { frame.pose.keyframe } else { frame.seq % self.every_nth == 0 };
+        if !chosen {
             return Ok(());
         }
         let Frame { pre, enhanced, seq, .. } = frame;

@@ -90,6 +90,70 @@ pub struct CropInfo {
     pub radius: f32,
 }
 
+/// Where the tracker stands on a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrackState {
+    /// The tracker has not looked at this frame (it is disabled, or the frame skipped it).
+    #[default]
+    NotRun,
+    /// This frame starts a track segment: its pose is the segment's origin, by definition.
+    Initialised,
+    /// The pose was measured against the keyframe (or the previous frame).
+    Tracking,
+    /// No trustworthy pose: too few keypoints, matches or inliers, or an implausible motion.
+    Lost,
+}
+
+/// The tracker's result for one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseEstimate {
+    /// Tracking state; the pose below is meaningful for `Initialised` and `Tracking` only.
+    pub state: TrackState,
+    /// `T_world_camera` in millimetres; the world is the first frame's camera.
+    pub world_from_camera: Isometry3<f64>,
+    /// Keypoints detected in this frame.
+    pub features: u32,
+    /// Keypoints with a valid depth.
+    pub features_3d: u32,
+    /// Matches with the reference (keyframe or previous frame) that have 3D on both sides.
+    pub matches: u32,
+    /// RANSAC inliers of the final pose.
+    pub inliers: u32,
+    /// RMS 3D residual of the inliers in millimetres.
+    pub residual_mm: f32,
+    /// True when this frame became a keyframe.
+    pub keyframe: bool,
+    /// Id of the keyframe this pose was measured against (or this frame's, if it is one).
+    pub keyframe_id: u32,
+    /// Track segment: increments when tracking restarts after a loss it could not recover.
+    pub segment: u32,
+}
+
+impl Default for PoseEstimate {
+    fn default() -> Self {
+        Self {
+            state: TrackState::NotRun,
+            world_from_camera: Isometry3::identity(),
+            features: 0,
+            features_3d: 0,
+            matches: 0,
+            inliers: 0,
+            residual_mm: 0.0,
+            keyframe: false,
+            keyframe_id: 0,
+            segment: 0,
+        }
+    }
+}
+
+impl PoseEstimate {
+    /// True when the pose can be used.
+    pub fn has_pose(&self) -> bool {
+        matches!(self.state, TrackState::Initialised | TrackState::Tracking)
+    }
+}
+
 /// One frame and everything the stages write about it, in one pooled slot.
 #[derive(Debug)]
 pub struct Frame {
@@ -111,6 +175,8 @@ pub struct Frame {
     pub enhanced: RgbImage,
     /// Ground truth when the source is a simulator, else `valid == false`.
     pub truth: GroundTruth,
+    /// The tracker's pose and quality figures.
+    pub pose: PoseEstimate,
 }
 
 impl Frame {
@@ -128,6 +194,7 @@ impl Frame {
             gain: 1.0,
             enhanced: RgbImage::with_capacity(px * s * s),
             truth: GroundTruth::with_capacity(if ground_truth { px } else { 0 }),
+            pose: PoseEstimate::default(),
         }
     }
 
@@ -139,5 +206,6 @@ impl Frame {
         let _ = self.enhanced.set_size(0, 0);
         let _ = self.pre.set_size(0, 0);
         self.truth.valid = false;
+        self.pose = PoseEstimate::default();
     }
 }

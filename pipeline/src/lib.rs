@@ -30,6 +30,7 @@ pub mod bicubic;
 pub mod convert;
 pub mod frame;
 pub mod image;
+pub mod odometry;
 pub mod pool;
 pub mod preprocess;
 pub mod record;
@@ -45,7 +46,8 @@ pub mod v4l2;
 /// The types most users need.
 pub mod prelude {
     pub use crate::bicubic::{Bicubic, BicubicEnhancer};
-    pub use crate::frame::{CropInfo, Frame, GroundTruth, Intrinsics};
+    pub use crate::frame::{CropInfo, Frame, GroundTruth, Intrinsics, PoseEstimate, TrackState};
+    pub use crate::odometry::{CameraModel, DepthProvider, Tracker, TrackerCounters};
     pub use crate::image::RgbImage;
     pub use crate::pool::{FrameHandle, FramePool};
     pub use crate::preprocess::Preprocess;
@@ -58,14 +60,27 @@ pub mod prelude {
     pub use crate::stats::PipelineReport;
 }
 
-/// Builds the standard chain of this release from the configuration: preprocessing, then the
-/// configured enhancer, fed by `source`.
+/// The standard chain of this release, ready to start, with the tracker's counters.
+pub struct StandardPipeline {
+    /// The pipeline, with its stages added; add a sink, limits or a stop flag and start it.
+    pub builder: runner::PipelineBuilder,
+    /// The tracker's counters when odometry is enabled.
+    pub tracking: Option<std::sync::Arc<odometry::TrackerCounters>>,
+}
+
+/// Builds the standard chain from the configuration, fed by `source`: preprocessing, the
+/// tracker (when `odometry.enabled`), then the configured enhancer on the keyframe path.
+///
+/// Fails when the configuration asks for what the source cannot give (ground-truth depth or
+/// intrinsics from a camera) or when the depth network cannot be loaded; the error names the
+/// key or the file.
 pub fn standard_pipeline(
     cfg: &config::Config,
     source: Box<dyn source::FrameSource>,
-) -> runner::PipelineBuilder {
-    use config::EnhancerKind;
+) -> Result<StandardPipeline, runner::PipelineError> {
+    use config::{EnhanceSelect, EnhancerKind, IntrinsicsSource};
     let (w, h) = source.max_frame_size();
+    let truth = source.provides_ground_truth();
     let px = w as usize * h as usize;
     let rings = &cfg.pipeline.rings;
     let mut b = runner::PipelineBuilder::new(source)
@@ -77,16 +92,42 @@ pub fn standard_pipeline(
             rings.capture.when_full,
             Box::new(preprocess::Preprocess::new(&cfg.preprocess, w, h)),
         );
+    let mut tracking = None;
+    if cfg.odometry.enabled {
+        if cfg.camera.intrinsics == IntrinsicsSource::Source && !truth {
+            return Err(runner::PipelineError::Setup(
+                "camera.intrinsics = \"source\" needs a source that knows its lens (the simulator); \
+                 set camera.intrinsics = \"config\" with fx, fy, cx, cy (and distortion)"
+                    .into(),
+            ));
+        }
+        let depth = odometry::depth::provider(&cfg.depth, truth)
+            .map_err(|e| runner::PipelineError::Setup(e.to_string()))?;
+        let tracker = odometry::Tracker::new(
+            &cfg.odometry,
+            cfg.camera.intrinsics,
+            odometry::CameraModel::from_config(&cfg.camera),
+            depth,
+            w,
+            h,
+        );
+        tracking = Some(tracker.counters());
+        b = b.stage("track", rings.track.capacity, rings.track.when_full, Box::new(tracker));
+    }
+    let on_keyframes = cfg.odometry.enabled && cfg.enhancer.select == EnhanceSelect::Keyframes;
     match cfg.enhancer.kind {
         EnhancerKind::Bicubic => {
             b = b.max_scale(cfg.enhancer.scale).stage(
                 "enhance",
                 rings.enhance.capacity,
                 rings.enhance.when_full,
-                Box::new(bicubic::BicubicEnhancer::new(cfg.enhancer.scale, cfg.enhancer.every_nth, px)),
+                Box::new(
+                    bicubic::BicubicEnhancer::new(cfg.enhancer.scale, cfg.enhancer.every_nth, px)
+                        .on_keyframes(on_keyframes),
+                ),
             );
         }
         EnhancerKind::None => {}
     }
-    b
+    Ok(StandardPipeline { builder: b, tracking })
 }

@@ -54,6 +54,8 @@ fn lockstep_processes_every_frame_in_order() {
     cfg.pipeline.lockstep = true;
     let (seen, sink) = recording_sink();
     let report = pipeline::standard_pipeline(&cfg, sim_source(&cfg))
+        .expect("standard pipeline")
+        .builder
         .stage("slow", 1, WhenFull::DropNewest, Box::new(SlowStage { per_frame: Duration::from_millis(2) }))
         .max_frames(Some(150))
         .sink(sink)
@@ -74,6 +76,8 @@ fn stopping_mid_run_drains_and_reports() {
     let cfg = small_sim_config(96, 72);
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let running = pipeline::standard_pipeline(&cfg, sim_source(&cfg))
+        .expect("standard pipeline")
+        .builder
         .stop_flag(Arc::clone(&stop))
         .start()
         .expect("starts");

@@ -25,9 +25,10 @@ fn digest_sink() -> (Seen, Sink) {
 fn run(source: Box<dyn FrameSource>, lockstep: bool, frames: Option<u64>) -> (PipelineReport, Vec<(u64, f64)>) {
     let mut cfg = config::Config::default();
     cfg.enhancer.kind = config::EnhancerKind::None;
+    cfg.odometry.enabled = false;
     cfg.pipeline.lockstep = lockstep;
     let (seen, sink) = digest_sink();
-    let report = pipeline::standard_pipeline(&cfg, source).max_frames(frames).sink(sink).start().expect("starts").join();
+    let report = pipeline::standard_pipeline(&cfg, source).expect("standard pipeline").builder.max_frames(frames).sink(sink).start().expect("starts").join();
     let seen = seen.lock().expect("lock").clone();
     (report, seen)
 }

@@ -7,10 +7,13 @@ use std::sync::{Arc, Mutex};
 fn replay_pipeline(dir: &std::path::Path, looping: bool, frames: Option<u64>) -> (PipelineReport, Vec<(u64, u32, u32)>) {
     let mut cfg = config::Config::default();
     cfg.pipeline.lockstep = true;
+    cfg.odometry.enabled = false;
     let source = ReplaySource::open(dir, 30.0, looping).expect("opens");
     let seen = Arc::new(Mutex::new(Vec::new()));
     let sink_seen = Arc::clone(&seen);
     let report = pipeline::standard_pipeline(&cfg, Box::new(source))
+        .expect("standard pipeline")
+        .builder
         .max_frames(frames)
         .sink(Box::new(move |f: &Frame| {
             if let Ok(mut s) = sink_seen.lock() {
