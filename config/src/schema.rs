@@ -507,8 +507,9 @@ pub struct DepthConfig {
     pub min_mm: f64,
     /// Largest valid depth in millimetres.
     pub max_mm: f64,
-    /// Threads tract may use, 1 to 16. Default 1.
-    pub threads: u32,
+    /// Expected relative error of the network's depth, 0 to 0.5, added to
+    /// `odometry.inlier_rel` for `model` (ground truth has none). Default 0.05.
+    pub model_rel_error: f64,
 }
 
 impl Default for DepthConfig {
@@ -520,7 +521,7 @@ impl Default for DepthConfig {
             scale_mm: 100.0,
             min_mm: 1.0,
             max_mm: 500.0,
-            threads: 1,
+            model_rel_error: 0.05,
         }
     }
 }
@@ -584,6 +585,10 @@ pub struct OdometryConfig {
     pub ratio: f64,
     /// Largest Hamming distance of a match (of 256 bits), 8 to 128. Default 64.
     pub max_hamming: u32,
+    /// Guided matching: a keyframe keypoint is only compared with keypoints within this many
+    /// pixels of where the constant-velocity prediction puts it; 0 (off) to 1000. Unguided
+    /// matching is tried when guided matching fails. Default 40.
+    pub search_radius_px: f32,
     /// RANSAC inlier threshold: a fixed part in millimetres, 0.01 to 50. Default 0.5.
     pub inlier_mm: f64,
     /// ... plus this fraction of the point's depth, 0 to 0.5. Default 0.01.
@@ -621,6 +626,7 @@ impl Default for OdometryConfig {
             specular_level: 235,
             ratio: 0.8,
             max_hamming: 64,
+            search_radius_px: 40.0,
             inlier_mm: 0.5,
             inlier_rel: 0.01,
             ransac_max_iterations: 300,

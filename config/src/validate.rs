@@ -107,7 +107,7 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("depth.scale_mm", d.scale_mm, 0.001, 100_000.0);
     p.range("depth.min_mm", d.min_mm, 0.0, 100_000.0);
     p.range("depth.max_mm", d.max_mm, d.min_mm.max(0.0) + 1e-6, 1_000_000.0);
-    p.range("depth.threads", d.threads, 1, 16);
+    p.range("depth.model_rel_error", d.model_rel_error, 0.0, 0.5);
     let o = &cfg.odometry;
     p.range("odometry.max_features", o.max_features, 32, MAX_FEATURES);
     p.range("odometry.fast_threshold", o.fast_threshold, 3, 80);
@@ -115,6 +115,7 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("odometry.specular_level", o.specular_level, 128, 255);
     p.range("odometry.ratio", o.ratio, 0.5, 1.0);
     p.range("odometry.max_hamming", o.max_hamming, 8, 128);
+    p.range("odometry.search_radius_px", o.search_radius_px, 0.0, 1000.0);
     p.range("odometry.inlier_mm", o.inlier_mm, 0.01, 50.0);
     p.range("odometry.inlier_rel", o.inlier_rel, 0.0, 0.5);
     p.range("odometry.ransac_max_iterations", o.ransac_max_iterations, 10, 10_000);

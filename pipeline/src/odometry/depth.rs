@@ -34,6 +34,10 @@ pub trait DepthProvider: Send {
     /// Z-depth in millimetres at raw-frame pixel `(u, v)`, or `None` where it is unknown or at
     /// a depth edge.
     fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32>;
+    /// Expected relative error of the depth (0 for ground truth); widens the RANSAC threshold.
+    fn relative_error(&self) -> f64 {
+        0.0
+    }
 }
 
 /// Bilinear depth at `(x, y)` of a `w × h` map, if its 3×3 neighbourhood is valid and smooth.
@@ -110,6 +114,7 @@ pub struct ModelDepth {
     map: Vec<f32>,
     frame_w: u32,
     frame_h: u32,
+    rel_error: f64,
 }
 
 impl ModelDepth {
@@ -126,6 +131,7 @@ impl ModelDepth {
             map: vec![0.0; w as usize * h as usize],
             frame_w: 0,
             frame_h: 0,
+            rel_error: cfg.model_rel_error,
         })
     }
 
@@ -166,6 +172,9 @@ impl DepthProvider for ModelDepth {
         let x = (u + 0.5) * w as f32 / self.frame_w as f32 - 0.5;
         let y = (v + 0.5) * h as f32 / self.frame_h as f32 - 0.5;
         sample_smooth(&self.map, w as usize, h as usize, x, y, self.min, self.max, 0.05)
+    }
+    fn relative_error(&self) -> f64 {
+        self.rel_error
     }
 }
 

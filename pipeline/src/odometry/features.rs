@@ -186,7 +186,8 @@ impl Detector {
         stats.corners = self.nms.len();
         self.select(w, h, &allowed);
         stats.allowed = self.kept.len();
-        self.adapt(stats.corners);
+        // Adapt to the corners in the allowed region (the anchor), not the whole image.
+        self.adapt(stats.allowed);
 
         let cap = self.params.max_features.min(keypoints.capacity()).min(descriptors.capacity());
         for i in 0..self.kept.len().min(cap) {

@@ -106,6 +106,8 @@ pub struct Tracker {
     prev: Reference,
     kf: Reference,
     matches: Vec<Match>,
+    predicted: Vec<Keypoint>,
+    velocity: Option<Isometry3<f64>>,
     p: Vec<Point3<f64>>,
     q: Vec<Point3<f64>>,
     last_pose: Isometry3<f64>,
@@ -169,6 +171,8 @@ impl Tracker {
             prev: reference(),
             kf: reference(),
             matches: Vec::with_capacity(n),
+            predicted: Vec::with_capacity(n),
+            velocity: None,
             p: Vec::with_capacity(n),
             q: Vec::with_capacity(n),
             last_pose: Isometry3::identity(),
@@ -188,7 +192,7 @@ impl Tracker {
     fn ransac_params(&self) -> RansacParams {
         RansacParams {
             inlier_mm: self.cfg.inlier_mm,
-            inlier_rel: self.cfg.inlier_rel,
+            inlier_rel: self.cfg.inlier_rel + self.depth.relative_error(),
             max_iterations: self.cfg.ransac_max_iterations,
             confidence: self.cfg.ransac_confidence,
         }
@@ -255,10 +259,33 @@ impl Tracker {
     }
 
     /// Registers the current features against `reference` (its keyframe or the previous frame).
-    fn register(&mut self, use_keyframe: bool, seed: u64) -> Option<Registration> {
+    fn register(&mut self, use_keyframe: bool, seed: u64, guide: Option<(Isometry3<f64>, f32, f32)>) -> Option<Registration> {
         let r = if use_keyframe { &self.kf } else { &self.prev };
-        let mp = MatchParams { ratio: self.cfg.ratio as f32, max_hamming: self.cfg.max_hamming, max_disparity_px: f32::INFINITY };
-        self.matcher.match_into((&self.cur.kp, &self.cur.desc), (&r.feats.kp, &r.feats.desc), &mp, &mut self.matches);
+        let mut mp = MatchParams { ratio: self.cfg.ratio as f32, max_hamming: self.cfg.max_hamming, max_disparity_px: f32::INFINITY };
+        let train = if let Some((predicted, x0, y0)) = guide {
+            // Guided matching: where each reference keypoint should appear if the camera keeps
+            // its velocity; candidates farther than the search radius are not compared. This
+            // keeps repeated texture (a staple cartridge, printed rings) from winning the ratio
+            // test against its neighbours.
+            let cur_from_ref = predicted.inverse() * r.pose;
+            self.predicted.clear();
+            for (k, p) in r.feats.kp.iter().zip(&r.feats.pts) {
+                let mut g = *k;
+                let c = cur_from_ref * p;
+                if c.z.is_finite() && c.z > 1e-3 {
+                    let px = self.camera.project_normalised(c.x / c.z, c.y / c.z);
+                    (g.x, g.y) = (px.x as f32 - x0, px.y as f32 - y0);
+                } else {
+                    (g.x, g.y) = (1e9, 1e9);
+                }
+                self.predicted.push(g);
+            }
+            mp.max_disparity_px = self.cfg.search_radius_px;
+            &self.predicted[..]
+        } else {
+            &r.feats.kp[..]
+        };
+        self.matcher.match_into((&self.cur.kp, &self.cur.desc), (train, &r.feats.desc), &mp, &mut self.matches);
         self.p.clear();
         self.q.clear();
         for m in &self.matches {
@@ -330,7 +357,21 @@ impl Tracker {
         }
         let seed = frame.seq;
         let mut from_keyframe = true;
-        let mut reg = self.register(true, seed).map(|r| (r, self.kf.pose * r.ref_from_cur));
+        let guide = match (self.prev.present, self.velocity) {
+            (true, Some(v)) if self.cfg.search_radius_px > 0.0 => {
+                Some((self.prev.pose * v, frame.crop.x0 as f32, frame.crop.y0 as f32))
+            }
+            _ => None,
+        };
+        let mut reg = guide.and_then(|g| self.register(true, seed, Some(g))).map(|r| (r, self.kf.pose * r.ref_from_cur));
+        if let Some((_, pose)) = reg
+            && !self.plausible(&pose)
+        {
+            reg = None;
+        }
+        if reg.is_none() {
+            reg = self.register(true, seed, None).map(|r| (r, self.kf.pose * r.ref_from_cur));
+        }
         if let Some((_, pose)) = reg
             && !self.plausible(&pose)
         {
@@ -338,7 +379,7 @@ impl Tracker {
         }
         if reg.is_none() && self.prev.present && self.prev.id != u32::MAX {
             from_keyframe = false;
-            reg = self.register(false, seed ^ 0x5555).map(|r| (r, self.prev.pose * r.ref_from_cur));
+            reg = self.register(false, seed ^ 0x5555, None).map(|r| (r, self.prev.pose * r.ref_from_cur));
             if let Some((_, pose)) = reg
                 && !self.plausible(&pose)
             {
@@ -393,6 +434,8 @@ impl Stage for Tracker {
             self.lost_run = 0;
             self.last_pose = out.world_from_camera;
             self.counters.tracked.fetch_add(1, Ordering::Relaxed);
+            // Constant-velocity prediction for guided matching on the next frame.
+            self.velocity = self.prev.present.then(|| self.prev.pose.inverse() * out.world_from_camera);
             // The current frame becomes the previous one.
             std::mem::swap(&mut self.prev.feats, &mut self.cur);
             self.prev.pose = out.world_from_camera;
@@ -405,8 +448,9 @@ impl Stage for Tracker {
             out.world_from_camera = self.last_pose;
             self.counters.lost.fetch_add(1, Ordering::Relaxed);
             self.lost_run += 1;
-            // A lost frame is no reference: the next frame goes back to the keyframe.
+            // A lost frame is no reference: the next frame goes back to the keyframe, unguided.
             self.prev.present = false;
+            self.velocity = None;
             if self.lost_run >= self.cfg.reinit_after_lost && self.kf.present {
                 self.kf.present = false;
             }
