@@ -295,7 +295,12 @@ ring_config!(
     CaptureRingConfig, 4, WhenFull::OverwriteOldest
 );
 ring_config!(
-    /// `[pipeline.rings.track]`: preprocessing to the tracker. Default capacity 2,
+    /// `[pipeline.rings.depth]`: preprocessing to the depth network (only with
+    /// `depth.kind = "model"`). Default capacity 2, `overwrite-oldest`.
+    DepthRingConfig, 2, WhenFull::OverwriteOldest
+);
+ring_config!(
+    /// `[pipeline.rings.track]`: preprocessing (or the depth network) to the tracker. Default capacity 2,
     /// `overwrite-oldest`.
     TrackRingConfig, 2, WhenFull::OverwriteOldest
 );
@@ -311,7 +316,9 @@ ring_config!(
 pub struct RingsConfig {
     /// Source to preprocessing.
     pub capture: CaptureRingConfig,
-    /// Preprocessing to the tracker.
+    /// Preprocessing to the depth network.
+    pub depth: DepthRingConfig,
+    /// Preprocessing (or the depth network) to the tracker.
     pub track: TrackRingConfig,
     /// Tracker to the enhancer.
     pub enhance: EnhanceRingConfig,
@@ -321,8 +328,9 @@ pub struct RingsConfig {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
-    /// Frame slots preallocated at start, 3 to 64; at least the ring capacities plus 4 (one
-    /// frame in each stage and one at the source). Default 12.
+    /// Frame slots preallocated at start, 3 to 64; at least the capacities of the rings in use
+    /// plus one frame per stage and one at the source (the depth ring and stage count only with
+    /// `depth.kind = "model"`). Default 12.
     pub pool_frames: usize,
     /// Lockstep mode: nothing is dropped and every frame is processed in order. Default false.
     pub lockstep: bool,

@@ -61,14 +61,16 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("pipeline.rings.capture.capacity", pl.rings.capture.capacity, 1, MAX_RING_CAPACITY);
     p.range("pipeline.rings.track.capacity", pl.rings.track.capacity, 1, MAX_RING_CAPACITY);
     p.range("pipeline.rings.enhance.capacity", pl.rings.enhance.capacity, 1, MAX_RING_CAPACITY);
-    let need = pl.rings.capture.capacity + pl.rings.track.capacity + pl.rings.enhance.capacity + 4;
+    p.range("pipeline.rings.depth.capacity", pl.rings.depth.capacity, 1, MAX_RING_CAPACITY);
+    let depth_stage = if cfg.depth.kind == DepthKind::Model { pl.rings.depth.capacity + 1 } else { 0 };
+    let need = pl.rings.capture.capacity + pl.rings.track.capacity + pl.rings.enhance.capacity + 4 + depth_stage;
     if pl.pool_frames < 3 || pl.pool_frames > MAX_POOL_FRAMES {
         p.range("pipeline.pool_frames", pl.pool_frames, 3, MAX_POOL_FRAMES);
     } else if pl.pool_frames < need && need <= MAX_POOL_FRAMES {
         p.push(
             "pipeline.pool_frames",
             &pl.pool_frames,
-            format!("{need} to {MAX_POOL_FRAMES} (the ring capacities plus one frame per stage)"),
+            format!("{need} to {MAX_POOL_FRAMES} (the capacities of the rings in use plus one frame per stage and one at the source)"),
         );
     }
 

@@ -84,6 +84,10 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
     if let Some(m) = &args.model {
         cfg.depth.model = m.clone();
     }
+    if cfg.depth.kind == DepthKind::Model {
+        // The depth stage adds a ring and a stage.
+        cfg.pipeline.pool_frames = cfg.pipeline.pool_frames.max(16);
+    }
     if args.anchored {
         cfg.odometry.anchor = AnchorMode::ToolMask;
     }
@@ -120,6 +124,7 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
     let tracked = rows.iter().filter(|r| r.pose.has_pose()).count();
     let n = rows.len().max(1);
     let track = report.stages.iter().find(|s| s.name == "track").context("no track stage in the report")?;
+    let depth_stage = report.stages.iter().find(|s| s.name == "depth");
     let mean = |f: &dyn Fn(&Row) -> f64| rows.iter().map(f).sum::<f64>() / n as f64;
     let keyframes = rows.iter().filter(|r| r.pose.keyframe).count();
     let segments = rows.iter().filter(|r| r.pose.has_pose()).map(|r| r.pose.segment).max().map_or(0, |s| s + 1);
@@ -173,6 +178,13 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
         ms(track.latency_us.p99),
         ms(track.latency_us.max)
     );
+    if let Some(d) = depth_stage {
+        println!(
+            "  depth network  p50 {:.2} ms, p99 {:.2} ms per frame (its own stage, beside the tracker)",
+            ms(d.latency_us.p50),
+            ms(d.latency_us.p99)
+        );
+    }
     println!(
         "  keyframes {keyframes}, segments {segments}, recoveries {}, previous-frame fallbacks {}, mean features {:.0} (3D {:.0}), matches {:.0}, inliers {:.0}",
         counters.recoveries.load(std::sync::atomic::Ordering::Relaxed),
@@ -198,6 +210,8 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
             "track_p50_ms": ms(track.latency_us.p50),
             "track_p99_ms": ms(track.latency_us.p99),
             "track_max_ms": ms(track.latency_us.max),
+            "depth_p50_ms": depth_stage.map(|d| ms(d.latency_us.p50)),
+            "depth_p99_ms": depth_stage.map(|d| ms(d.latency_us.p99)),
             "keyframes": keyframes,
             "segments": segments,
             "mean_inliers": mean(&|r| f64::from(r.pose.inliers)),

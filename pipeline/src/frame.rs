@@ -90,6 +90,29 @@ pub struct CropInfo {
     pub radius: f32,
 }
 
+/// A depth map written by the depth stage, at the resolution of the network that made it.
+#[derive(Debug, Clone, Default)]
+pub struct DepthMap {
+    /// True when `mm` describes the frame it travels with.
+    pub valid: bool,
+    /// Map width.
+    pub width: u32,
+    /// Map height.
+    pub height: u32,
+    /// Z-depth in millimetres, row-major; 0 = unknown. The map covers the whole raw frame.
+    pub mm: Vec<f32>,
+}
+
+impl DepthMap {
+    /// Buffers for maps of up to `max_pixels` values, touched now.
+    pub fn with_capacity(max_pixels: usize) -> Self {
+        let mut mm = Vec::with_capacity(max_pixels);
+        mm.resize(max_pixels, 0.0);
+        mm.clear();
+        Self { valid: false, width: 0, height: 0, mm }
+    }
+}
+
 /// Where the tracker stands on a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -177,6 +200,8 @@ pub struct Frame {
     pub truth: GroundTruth,
     /// The tracker's pose and quality figures.
     pub pose: PoseEstimate,
+    /// Depth from a depth network, when a depth stage runs; empty otherwise.
+    pub depth: DepthMap,
 }
 
 impl Frame {
@@ -195,7 +220,14 @@ impl Frame {
             enhanced: RgbImage::with_capacity(px * s * s),
             truth: GroundTruth::with_capacity(if ground_truth { px } else { 0 }),
             pose: PoseEstimate::default(),
+            depth: DepthMap::default(),
         }
+    }
+
+    /// Gives the frame a depth map buffer of up to `max_pixels` values.
+    pub fn with_depth_capacity(mut self, max_pixels: usize) -> Self {
+        self.depth = DepthMap::with_capacity(max_pixels);
+        self
     }
 
     /// Clears the per-frame results before the slot is filled again.
@@ -207,5 +239,6 @@ impl Frame {
         let _ = self.pre.set_size(0, 0);
         self.truth.valid = false;
         self.pose = PoseEstimate::default();
+        self.depth.valid = false;
     }
 }

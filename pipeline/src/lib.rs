@@ -68,8 +68,9 @@ pub struct StandardPipeline {
     pub tracking: Option<std::sync::Arc<odometry::TrackerCounters>>,
 }
 
-/// Builds the standard chain from the configuration, fed by `source`: preprocessing, the
-/// tracker (when `odometry.enabled`), then the configured enhancer on the keyframe path.
+/// Builds the standard chain from the configuration, fed by `source`: preprocessing, the depth
+/// network (when `depth.kind = "model"`), the tracker (when `odometry.enabled`), then the
+/// configured enhancer on the keyframe path.
 ///
 /// Fails when the configuration asks for what the source cannot give (ground-truth depth or
 /// intrinsics from a camera) or when the depth network cannot be loaded; the error names the
@@ -101,8 +102,22 @@ pub fn standard_pipeline(
                     .into(),
             ));
         }
-        let depth = odometry::depth::provider(&cfg.depth, truth)
-            .map_err(|e| runner::PipelineError::Setup(e.to_string()))?;
+        let depth: Box<dyn odometry::DepthProvider> = match cfg.depth.kind {
+            // The network runs in its own stage, so inference and tracking overlap.
+            config::DepthKind::Model => {
+                let model = odometry::ModelDepth::new(&cfg.depth).map_err(|e| runner::PipelineError::Setup(e.to_string()))?;
+                let stage = odometry::DepthStage::new(model);
+                b = b.depth_pixels(stage.map_pixels()).stage(
+                    "depth",
+                    rings.depth.capacity,
+                    rings.depth.when_full,
+                    Box::new(stage),
+                );
+                Box::new(odometry::FrameDepth::new(&cfg.depth))
+            }
+            config::DepthKind::Truth => odometry::depth::provider(&cfg.depth, truth)
+                .map_err(|e| runner::PipelineError::Setup(e.to_string()))?,
+        };
         let tracker = odometry::Tracker::new(
             &cfg.odometry,
             cfg.camera.intrinsics,

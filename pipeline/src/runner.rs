@@ -58,6 +58,7 @@ pub struct PipelineBuilder {
     lockstep: bool,
     max_frames: Option<u64>,
     max_scale: u32,
+    depth_pixels: usize,
     sink: Option<Sink>,
     stop: Arc<AtomicBool>,
 }
@@ -72,6 +73,7 @@ impl PipelineBuilder {
             lockstep: false,
             max_frames: None,
             max_scale: 1,
+            depth_pixels: 0,
             sink: None,
             stop: Arc::new(AtomicBool::new(false)),
         }
@@ -102,6 +104,11 @@ impl PipelineBuilder {
         self.max_scale = s.max(1);
         self
     }
+    /// Size of the depth map buffer of every frame (for a depth stage), in values.
+    pub fn depth_pixels(mut self, n: usize) -> Self {
+        self.depth_pixels = n;
+        self
+    }
     /// Receives every completed frame in the last stage's thread.
     pub fn sink(mut self, sink: Sink) -> Self {
         self.sink = Some(sink);
@@ -115,7 +122,7 @@ impl PipelineBuilder {
 
     /// Allocates the pool, starts every stage and spawns the threads.
     pub fn start(self) -> Result<RunningPipeline, PipelineError> {
-        let Self { mut source, mut stages, pool_frames, lockstep, max_frames, max_scale, sink, stop } = self;
+        let Self { mut source, mut stages, pool_frames, lockstep, max_frames, max_scale, depth_pixels, sink, stop } = self;
         source.set_lockstep(lockstep);
         if stages.is_empty() {
             return Err(PipelineError::Setup("a pipeline needs at least one stage".into()));
@@ -125,7 +132,10 @@ impl PipelineBuilder {
         }
         let (w, h) = source.max_frame_size();
         let truth = source.provides_ground_truth();
-        let pool = FramePool::new(pool_frames, || Frame::with_capacity(w, h, max_scale, truth));
+        let pool = FramePool::new(pool_frames, || {
+            let f = Frame::with_capacity(w, h, max_scale, truth);
+            if depth_pixels > 0 { f.with_depth_capacity(depth_pixels) } else { f }
+        });
 
         let capture_stats = Arc::new(StageStats::new("capture"));
         let source_counters = Arc::new(SourceCounters::default());

@@ -207,6 +207,8 @@ fn the_real_phantom_sequence_runs_through_with_the_learned_depth() {
         .expect("starts")
         .join();
     assert_eq!(report.completed, 50);
+    let depth = report.stages.iter().find(|s| s.name == "depth").expect("the network runs in its own stage");
+    assert_eq!((depth.processed, depth.errors), (50, 0));
     let rows = rows.lock().expect("lock").clone();
     let tracked = rows.iter().filter(|p| p.has_pose()).count();
     eprintln!("phantom: tracked {tracked} of {} frames with the learned depth", rows.len());

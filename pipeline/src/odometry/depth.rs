@@ -178,6 +178,96 @@ impl DepthProvider for ModelDepth {
     }
 }
 
+impl ModelDepth {
+    /// Copies the last map into `frame.depth` (for the depth stage). False when the frame's
+    /// buffer is too small.
+    pub fn write_into(&self, frame: &mut Frame) -> bool {
+        let n = self.map.len();
+        let d = &mut frame.depth;
+        if d.mm.capacity() < n {
+            d.valid = false;
+            return false;
+        }
+        let (w, h) = self.net.size();
+        d.mm.clear();
+        d.mm.extend_from_slice(&self.map);
+        (d.width, d.height, d.valid) = (w, h, true);
+        true
+    }
+}
+
+/// The depth stage: runs a depth network on every frame in its own thread and stores the map in
+/// the frame, so that inference and tracking overlap on two cores.
+#[derive(Debug)]
+pub struct DepthStage {
+    model: ModelDepth,
+}
+
+impl DepthStage {
+    /// A stage running `model`.
+    pub fn new(model: ModelDepth) -> Self {
+        Self { model }
+    }
+    /// Values in the network's depth map (to size the frames' buffers).
+    pub fn map_pixels(&self) -> usize {
+        let (w, h) = self.model.size();
+        w as usize * h as usize
+    }
+}
+
+impl crate::stage::Stage for DepthStage {
+    fn name(&self) -> &'static str {
+        "depth"
+    }
+    fn process(&mut self, frame: &mut Frame) -> Result<(), crate::stage::StageError> {
+        let seq = frame.seq;
+        let err = |reason: String| crate::stage::StageError::Frame { stage: "depth", seq, reason };
+        frame.depth.valid = false;
+        self.model.prepare(frame).map_err(|e| err(e.to_string()))?;
+        if !self.model.write_into(frame) {
+            return Err(err("the frame's depth buffer is smaller than the network's map".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Depth written into the frame by a [`DepthStage`] upstream.
+#[derive(Debug, Clone)]
+pub struct FrameDepth {
+    min: f32,
+    max: f32,
+    rel_error: f64,
+}
+
+impl FrameDepth {
+    /// Reads `frame.depth`, with the limits and error of `cfg`.
+    pub fn new(cfg: &DepthConfig) -> Self {
+        Self { min: cfg.min_mm.max(1e-3) as f32, max: cfg.max_mm as f32, rel_error: cfg.model_rel_error }
+    }
+}
+
+impl DepthProvider for FrameDepth {
+    fn name(&self) -> &'static str {
+        "frame"
+    }
+    fn prepare(&mut self, _frame: &Frame) -> Result<(), DepthError> {
+        Ok(())
+    }
+    fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32> {
+        let d = &frame.depth;
+        let (fw, fh) = (frame.raw.width(), frame.raw.height());
+        if !d.valid || fw == 0 || fh == 0 {
+            return None;
+        }
+        let x = (u + 0.5) * d.width as f32 / fw as f32 - 0.5;
+        let y = (v + 0.5) * d.height as f32 / fh as f32 - 0.5;
+        sample_smooth(&d.mm, d.width as usize, d.height as usize, x, y, self.min, self.max, 0.05)
+    }
+    fn relative_error(&self) -> f64 {
+        self.rel_error
+    }
+}
+
 /// The provider `cfg` asks for; `ground_truth` says whether the source gives ground truth.
 pub fn provider(cfg: &DepthConfig, ground_truth: bool) -> Result<Box<dyn DepthProvider>, DepthError> {
     match cfg.kind {

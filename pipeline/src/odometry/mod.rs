@@ -16,6 +16,6 @@ pub mod metrics;
 pub mod tracker;
 
 pub use camera::CameraModel;
-pub use depth::{DepthError, DepthProvider, ModelDepth, TruthDepth};
+pub use depth::{DepthError, DepthProvider, DepthStage, FrameDepth, ModelDepth, TruthDepth};
 pub use metrics::{PosePair, TrajectoryErrors, trajectory_errors};
 pub use tracker::{Tracker, TrackerCounters};
