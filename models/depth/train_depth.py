@@ -12,10 +12,11 @@ Contract of the exported ONNX graph (what the Rust `models::depth` loader expect
   output `depth` float32 [1, 1, 120, 160], z-depth in units of 100 mm (positive; multiply by the
                  configured `depth.scale_mm = 100` to get millimetres)
 
-Usage (CPU is enough; about 20 minutes on 2 cores):
-  python models/depth/train_depth.py --train /data/depth/* --val /data/depthval/* \
-      --minutes 20 --out models/depth/depth-sim-160x120.onnx
-On a GPU machine add `--device cuda --minutes 60 --width 32` for a wider, longer-trained model.
+Usage (CPU is enough; the shipped model took 25 minutes on 2 cores):
+  python models/depth/train_depth.py --train data/depth/* --val data/depthval/* \
+      --minutes 25 --threads 2 --out models/depth/depth-sim-w8-160x120.onnx
+On a GPU machine add `--device cuda --minutes 60 --width 16` for a wider, longer-trained model
+(about 4x the multiply-adds per frame: measure it against the frame budget first).
 """
 import argparse
 import hashlib
@@ -147,7 +148,7 @@ def main():
     ap.add_argument("--train", nargs="+", required=True, help="sim-export directories to train on")
     ap.add_argument("--val", nargs="+", required=True, help="held-out sim-export directories")
     ap.add_argument("--minutes", type=float, default=20.0, help="training time budget")
-    ap.add_argument("--width", type=int, default=16, help="channels of the first level")
+    ap.add_argument("--width", type=int, default=8, help="channels of the first level")
     ap.add_argument("--batch", type=int, default=12)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--threads", type=int, default=2)
