@@ -3,9 +3,9 @@
 
 The network maps one RGB frame, area-downsampled to 160x120, to metric z-depth at the same size.
 It is trained only on hil-sim sequences written by `endo-edge sim-export` (rendered frames and
-their ground-truth depth), so it knows the simulator's cavity, lighting and tool and nothing else:
-on real endoscopic video it is a placeholder for a network trained on real data (for example a
-fine-tuned Depth Anything or EndoDAC export, see docs/depth-model.md for the contract).
+their ground-truth depth), so it knows the simulator's cavity, lighting and tool and nothing else.
+For real endoscopic video, train it on real data or configure a network that was (for example a
+fine-tuned Depth Anything or EndoDAC export; docs/depth-model.md gives the contract).
 
 Contract of the exported ONNX graph (what the Rust `models::depth` loader expects):
   input  `rgb`   float32 [1, 3, 120, 160], RGB in [0, 1], the frame area-averaged to that size
@@ -194,14 +194,14 @@ def main():
     print("final validation:", json.dumps(final), flush=True)
 
     out = Path(a.out)
-    dummy = torch.rand(1, 3, H, W)
-    torch.onnx.export(net, dummy, str(out), input_names=["rgb"], output_names=["depth"], opset_version=17,
+    probe = torch.rand(1, 3, H, W)
+    torch.onnx.export(net, probe, str(out), input_names=["rgb"], output_names=["depth"], opset_version=17,
                       dynamo=False)
     import onnxruntime as ort
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     with torch.no_grad():
-        ref = net(dummy).numpy()
-    got = sess.run(None, {"rgb": dummy.numpy()})[0]
+        ref = net(probe).numpy()
+    got = sess.run(None, {"rgb": probe.numpy()})[0]
     max_diff = float(np.abs(ref - got).max())
     print(f"onnxruntime vs PyTorch max abs difference {max_diff:.2e}", flush=True)
     report = {

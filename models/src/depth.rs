@@ -102,6 +102,9 @@ impl DepthNet {
             )));
         }
         let (height, width) = (shape[2], shape[3]);
+        if height > 4096 || width > 4096 {
+            return Err(contract(format!("input is {height}x{width}; at most 4096x4096 is accepted")));
+        }
         let plan: Arc<TypedSimplePlan> = model.into_optimized().map_err(parse)?.into_runnable().map_err(parse)?;
         let state = plan.spawn().map_err(parse)?;
         let mut net = Self {

@@ -55,22 +55,24 @@ pub struct GroundTruth {
     pub tool_mask: Vec<u8>,
 }
 
+/// An empty vector with room for `n` values whose pages are already touched, so the first
+/// frames do not stall on page faults.
+fn touched_empty<T: Clone>(n: usize, zero: T) -> Vec<T> {
+    let mut v = Vec::with_capacity(n);
+    v.resize(n, zero);
+    v.clear();
+    v
+}
+
 impl GroundTruth {
     /// Buffers for frames of up to `max_pixels` pixels.
     pub fn with_capacity(max_pixels: usize) -> Self {
-        // Touch every page now, so the first frames do not stall on page faults.
-        let mut depth_mm = Vec::with_capacity(max_pixels);
-        depth_mm.resize(max_pixels, 0.0);
-        depth_mm.clear();
-        let mut tool_mask = Vec::with_capacity(max_pixels);
-        tool_mask.resize(max_pixels, 0);
-        tool_mask.clear();
         Self {
             valid: false,
             world_from_camera: Isometry3::identity(),
             intrinsics: Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, width: 0, height: 0 },
-            depth_mm,
-            tool_mask,
+            depth_mm: touched_empty(max_pixels, 0.0),
+            tool_mask: touched_empty(max_pixels, 0),
         }
     }
 }
@@ -106,10 +108,7 @@ pub struct DepthMap {
 impl DepthMap {
     /// Buffers for maps of up to `max_pixels` values, touched now.
     pub fn with_capacity(max_pixels: usize) -> Self {
-        let mut mm = Vec::with_capacity(max_pixels);
-        mm.resize(max_pixels, 0.0);
-        mm.clear();
-        Self { valid: false, width: 0, height: 0, mm }
+        Self { valid: false, width: 0, height: 0, mm: touched_empty(max_pixels, 0.0) }
     }
 }
 

@@ -72,6 +72,18 @@ pub fn sample_smooth(map: &[f32], w: usize, h: usize, x: f32, y: f32, min: f32, 
     (d.is_finite() && d > 0.0).then_some(d)
 }
 
+/// Depth at raw-frame pixel `(u, v)` of a `fw × fh` frame from a `w × h` map covering the whole
+/// frame (a network's output), with the edge check of [`sample_smooth`] at 5 %.
+#[allow(clippy::too_many_arguments)]
+fn sample_scaled(map: &[f32], (w, h): (u32, u32), (fw, fh): (u32, u32), u: f32, v: f32, min: f32, max: f32) -> Option<f32> {
+    if fw == 0 || fh == 0 {
+        return None;
+    }
+    let x = (u + 0.5) * w as f32 / fw as f32 - 0.5;
+    let y = (v + 0.5) * h as f32 / fh as f32 - 0.5;
+    sample_smooth(map, w as usize, h as usize, x, y, min, max, 0.05)
+}
+
 /// The simulator's exact depth.
 #[derive(Debug, Clone)]
 pub struct TruthDepth {
@@ -165,13 +177,7 @@ impl DepthProvider for ModelDepth {
         Ok(())
     }
     fn depth_at(&self, _frame: &Frame, u: f32, v: f32) -> Option<f32> {
-        if self.frame_w == 0 {
-            return None;
-        }
-        let (w, h) = self.net.size();
-        let x = (u + 0.5) * w as f32 / self.frame_w as f32 - 0.5;
-        let y = (v + 0.5) * h as f32 / self.frame_h as f32 - 0.5;
-        sample_smooth(&self.map, w as usize, h as usize, x, y, self.min, self.max, 0.05)
+        sample_scaled(&self.map, self.net.size(), (self.frame_w, self.frame_h), u, v, self.min, self.max)
     }
     fn relative_error(&self) -> f64 {
         self.rel_error
@@ -255,13 +261,11 @@ impl DepthProvider for FrameDepth {
     }
     fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32> {
         let d = &frame.depth;
-        let (fw, fh) = (frame.raw.width(), frame.raw.height());
-        if !d.valid || fw == 0 || fh == 0 {
+        if !d.valid {
             return None;
         }
-        let x = (u + 0.5) * d.width as f32 / fw as f32 - 0.5;
-        let y = (v + 0.5) * d.height as f32 / fh as f32 - 0.5;
-        sample_smooth(&d.mm, d.width as usize, d.height as usize, x, y, self.min, self.max, 0.05)
+        let frame_size = (frame.raw.width(), frame.raw.height());
+        sample_scaled(&d.mm, (d.width, d.height), frame_size, u, v, self.min, self.max)
     }
     fn relative_error(&self) -> f64 {
         self.rel_error

@@ -39,22 +39,14 @@ pub struct TrajectoryErrors {
 /// ATE and RPE of `pairs` (in frame order). Only the largest segment is aligned and compared,
 /// since poses in different segments are not related by odometry.
 pub fn trajectory_errors(pairs: &[PosePair]) -> TrajectoryErrors {
-    let mut best_segment = None;
-    let mut best_len = 0usize;
-    let mut i = 0;
-    while i < pairs.len() {
-        let s = pairs[i].segment;
-        let n = pairs.iter().filter(|p| p.segment == s).count();
-        if n > best_len {
-            best_len = n;
-            best_segment = Some(s);
-        }
-        i += 1;
-        while i < pairs.len() && pairs[i].segment == s {
-            i += 1;
-        }
+    let mut counts = std::collections::BTreeMap::new();
+    for p in pairs {
+        *counts.entry(p.segment).or_insert(0usize) += 1;
     }
-    let Some(segment) = best_segment else { return TrajectoryErrors::default() };
+    // The largest segment; the earliest among equals.
+    let Some((&segment, _)) = counts.iter().max_by_key(|&(&s, &n)| (n, std::cmp::Reverse(s))) else {
+        return TrajectoryErrors::default();
+    };
     let sel: Vec<&PosePair> = pairs.iter().filter(|p| p.segment == segment).collect();
     let est: Vec<Point3<f64>> = sel.iter().map(|p| Point3::from(p.estimate.translation.vector)).collect();
     let tru: Vec<Point3<f64>> = sel.iter().map(|p| Point3::from(p.truth.translation.vector)).collect();

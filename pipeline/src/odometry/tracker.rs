@@ -250,10 +250,9 @@ impl Tracker {
                 Some(z) => self.camera.lift(f64::from(u), f64::from(v), f64::from(z)),
                 None => nan_point(),
             };
-            if p.z.is_finite() && p.x.is_finite() && p.y.is_finite() {
-                self.cur.valid3d += 1;
-            }
-            self.cur.pts.push(if p.z.is_finite() { p } else { nan_point() });
+            let valid = p.coords.iter().all(|c| c.is_finite());
+            self.cur.valid3d += usize::from(valid);
+            self.cur.pts.push(if valid { p } else { nan_point() });
         }
         Ok(self.cur.valid3d >= self.cfg.min_inliers)
     }
