@@ -30,6 +30,10 @@ pub const MAX_RING_CAPACITY: usize = 64;
 pub const MAX_FRAME_SIDE: u32 = 4096;
 /// Most keypoints odometry keeps per frame (`odometry.max_features`).
 pub const MAX_FEATURES: usize = 2048;
+/// Most keyframes the map holds (`map.capacity`).
+pub const MAX_KEYFRAMES: usize = 128;
+/// Most voxel blocks the mesh volume holds (`mesh.max_blocks`).
+pub const MAX_BLOCKS: usize = 65_536;
 
 impl Config {
     /// Reads, parses and validates the configuration file at `path`.
@@ -132,6 +136,23 @@ mod tests {
     fn replay_needs_a_directory() {
         let e = err("[source]\nkind = \"replay\"\n");
         assert!(e.contains("`replay.dir`"), "{e}");
+    }
+
+    #[test]
+    fn mesh_depth_range_must_be_ordered() {
+        let e = err("[mesh]\nmin_depth_mm = 50\nmax_depth_mm = 40\n");
+        assert!(e.contains("`mesh.max_depth_mm` = 40"), "{e}");
+        let e = err("[map]\ncapacity = 1000\n");
+        assert!(e.contains("`map.capacity` = 1000"), "{e}");
+    }
+
+    #[test]
+    fn pool_counts_only_the_parts_in_use() {
+        // The default needs 15 frames; without the map and the enhancer, 9.
+        let e = err("[pipeline]\npool_frames = 12\n");
+        assert!(e.contains("`pipeline.pool_frames` = 12") && e.contains("15 to 64"), "{e}");
+        let ok = Config::from_toml_str("t.toml", "[pipeline]\npool_frames = 9\n[map]\nenabled = false\n[enhancer]\nkind = \"none\"\n");
+        assert!(ok.is_ok(), "{ok:?}");
     }
 
     #[test]

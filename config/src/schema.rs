@@ -31,6 +31,10 @@ pub struct Config {
     pub odometry: OdometryConfig,
     /// `[enhancer]`: the resolution enhancer on the keyframe path.
     pub enhancer: EnhancerConfig,
+    /// `[map]`: the bounded keyframe map.
+    pub map: MapConfig,
+    /// `[mesh]`: depth fusion into a voxel-block TSDF and mesh extraction.
+    pub mesh: MeshConfig,
     /// `[stats]`: status output.
     pub stats: StatsConfig,
 }
@@ -309,6 +313,11 @@ ring_config!(
     /// 2, `drop-newest`.
     EnhanceRingConfig, 2, WhenFull::DropNewest
 );
+ring_config!(
+    /// `[pipeline.rings.map]`: enhancer to the map stage, which hands keyframes to the mapper
+    /// (only with `map.enabled`). Default capacity 2, `drop-newest`.
+    MapRingConfig, 2, WhenFull::DropNewest
+);
 
 /// `[pipeline.rings]`
 #[derive(Debug, Clone, PartialEq, Default, Deserialize)]
@@ -322,6 +331,8 @@ pub struct RingsConfig {
     pub track: TrackRingConfig,
     /// Tracker to the enhancer.
     pub enhance: EnhanceRingConfig,
+    /// Enhancer to the map stage.
+    pub map: MapRingConfig,
 }
 
 /// `[pipeline]`
@@ -329,8 +340,9 @@ pub struct RingsConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
     /// Frame slots preallocated at start, 3 to 64; at least the capacities of the rings in use
-    /// plus one frame per stage and one at the source (the depth ring and stage count only with
-    /// `depth.kind = "model"`). Default 12.
+    /// plus one frame per stage and one at the source (a ring and its stage are in use when
+    /// their part runs: depth with `depth.kind = "model"`, track with odometry, enhance with an
+    /// enhancer, map with `map.enabled`). Default 16.
     pub pool_frames: usize,
     /// Lockstep mode: nothing is dropped and every frame is processed in order. Default false.
     pub lockstep: bool,
@@ -340,7 +352,7 @@ pub struct PipelineConfig {
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        Self { pool_frames: 12, lockstep: false, rings: RingsConfig::default() }
+        Self { pool_frames: 16, lockstep: false, rings: RingsConfig::default() }
     }
 }
 
@@ -686,6 +698,97 @@ pub struct EnhancerConfig {
 impl Default for EnhancerConfig {
     fn default() -> Self {
         Self { kind: EnhancerKind::Bicubic, scale: 2, select: EnhanceSelect::Keyframes, every_nth: 1 }
+    }
+}
+
+/// Which poses place keyframes in the map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MapPoses {
+    /// The tracker's poses (the appliance).
+    Tracker,
+    /// The simulator's true poses relative to the first frame (an oracle, to measure fusion
+    /// alone).
+    Truth,
+}
+
+/// `[map]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MapConfig {
+    /// Build the keyframe map and the mesh (needs odometry). Default true.
+    pub enabled: bool,
+    /// Keyframes kept, 2 to 128 (`MAX_KEYFRAMES`). Each holds its texture (the enhanced image),
+    /// a half-resolution depth map and its pose. Default 24.
+    pub capacity: usize,
+    /// A keyframe whose surface samples are seen by other keyframes at this fraction or more is
+    /// redundant; when the map is full the most redundant one above this level is evicted,
+    /// otherwise the oldest. 0.3 to 1. Default 0.8.
+    pub redundant_coverage: f64,
+    /// Keyframes waiting for the mapper, 1 to 8; when full, the oldest waiting one is replaced
+    /// by the newest (and counted). Default 2.
+    pub queue: usize,
+    /// `tracker` or `truth`. Default `tracker`.
+    pub poses: MapPoses,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self { enabled: true, capacity: 24, redundant_coverage: 0.8, queue: 2, poses: MapPoses::Tracker }
+    }
+}
+
+/// How mesh vertices get their colour.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MeshColour {
+    /// Sampled at each vertex from the keyframe of the map that sees it best (the full
+    /// resolution of the super-resolved texture), voxel colour where none sees it.
+    Keyframes,
+    /// The colour fused into the voxels (one colour per voxel, averaged over keyframes).
+    Voxels,
+}
+
+/// `[mesh]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MeshConfig {
+    /// Voxel edge, 0.2 to 10 mm. Default 1.
+    pub voxel_mm: f64,
+    /// Truncation band of the signed distance, in voxels, 2 to 16. Default 4.
+    pub truncation_voxels: f64,
+    /// Voxel blocks (8³ voxels, 4 KiB each) in the volume, 64 to 65536 (`MAX_BLOCKS`); when
+    /// full, the blocks least recently seen are evicted. Default 8192 (32 MiB).
+    pub max_blocks: usize,
+    /// Integration weight cap, 1 to 1000: the surface follows change after about this many
+    /// observations. Default 32.
+    pub max_weight: u32,
+    /// Fewest observations for a voxel to be meshed, 1 to `max_weight`. Default 1.
+    pub min_weight: u32,
+    /// Depths fused, 1 to 100000 mm: nearer or farther depth is ignored. Default 5 to 150.
+    pub min_depth_mm: f64,
+    /// See `min_depth_mm`.
+    pub max_depth_mm: f64,
+    /// Every Nth depth pixel allocates blocks, 1 to 8 (voxels are updated from every pixel).
+    /// Default 2.
+    pub depth_stride: u32,
+    /// `keyframes` or `voxels`. Default `keyframes`.
+    pub colour: MeshColour,
+}
+
+impl Default for MeshConfig {
+    fn default() -> Self {
+        Self {
+            voxel_mm: 1.0,
+            truncation_voxels: 4.0,
+            max_blocks: 8192,
+            max_weight: 32,
+            min_weight: 1,
+            min_depth_mm: 5.0,
+            max_depth_mm: 150.0,
+            depth_stride: 2,
+            colour: MeshColour::Keyframes,
+        }
     }
 }
 

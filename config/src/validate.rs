@@ -2,7 +2,7 @@
 
 use crate::error::{ConfigError, Problem};
 use crate::schema::*;
-use crate::{MAX_FEATURES, MAX_FRAME_SIDE, MAX_POOL_FRAMES, MAX_RING_CAPACITY};
+use crate::{MAX_BLOCKS, MAX_FEATURES, MAX_FRAME_SIDE, MAX_KEYFRAMES, MAX_POOL_FRAMES, MAX_RING_CAPACITY};
 use std::fmt::Display;
 
 /// Collects every problem so that one run of `check-config` reports them all.
@@ -62,8 +62,17 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("pipeline.rings.track.capacity", pl.rings.track.capacity, 1, MAX_RING_CAPACITY);
     p.range("pipeline.rings.enhance.capacity", pl.rings.enhance.capacity, 1, MAX_RING_CAPACITY);
     p.range("pipeline.rings.depth.capacity", pl.rings.depth.capacity, 1, MAX_RING_CAPACITY);
-    let depth_stage = if cfg.depth.kind == DepthKind::Model { pl.rings.depth.capacity + 1 } else { 0 };
-    let need = pl.rings.capture.capacity + pl.rings.track.capacity + pl.rings.enhance.capacity + 4 + depth_stage;
+    p.range("pipeline.rings.map.capacity", pl.rings.map.capacity, 1, MAX_RING_CAPACITY);
+    // Each part in use holds its ring's frames plus the one its stage works on.
+    let odo = cfg.odometry.enabled;
+    let parts = [
+        (true, pl.rings.capture.capacity),
+        (odo && cfg.depth.kind == DepthKind::Model, pl.rings.depth.capacity),
+        (odo, pl.rings.track.capacity),
+        (cfg.enhancer.kind != EnhancerKind::None, pl.rings.enhance.capacity),
+        (odo && cfg.map.enabled, pl.rings.map.capacity),
+    ];
+    let need: usize = 1 + parts.iter().filter(|(on, _)| *on).map(|(_, c)| c + 1).sum::<usize>();
     if pl.pool_frames < 3 || pl.pool_frames > MAX_POOL_FRAMES {
         p.range("pipeline.pool_frames", pl.pool_frames, 3, MAX_POOL_FRAMES);
     } else if pl.pool_frames < need && need <= MAX_POOL_FRAMES {
@@ -142,6 +151,19 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("odometry.keyframe.max_translation_mm", k.max_translation_mm, 0.1, 1000.0);
     p.range("odometry.keyframe.max_rotation_deg", k.max_rotation_deg, 0.5, 180.0);
     p.range("odometry.keyframe.max_interval_s", k.max_interval_s, 0.0, 3600.0);
+    let m = &cfg.map;
+    p.range("map.capacity", m.capacity, 2, MAX_KEYFRAMES);
+    p.range("map.redundant_coverage", m.redundant_coverage, 0.3, 1.0);
+    p.range("map.queue", m.queue, 1, 8);
+    let me = &cfg.mesh;
+    p.range("mesh.voxel_mm", me.voxel_mm, 0.2, 10.0);
+    p.range("mesh.truncation_voxels", me.truncation_voxels, 2.0, 16.0);
+    p.range("mesh.max_blocks", me.max_blocks, 64, MAX_BLOCKS);
+    p.range("mesh.max_weight", me.max_weight, 1, 1000);
+    p.range("mesh.min_weight", me.min_weight, 1, me.max_weight.max(1));
+    p.range("mesh.min_depth_mm", me.min_depth_mm, 1.0, 100_000.0);
+    p.range("mesh.max_depth_mm", me.max_depth_mm, me.min_depth_mm.max(1.0) + 1e-6, 100_000.0);
+    p.range("mesh.depth_stride", me.depth_stride, 1, 8);
     p.range("stats.status_interval_s", cfg.stats.status_interval_s, 0.1, 3600.0);
 
     if p.0.is_empty() { Ok(()) } else { Err(p) }

@@ -11,6 +11,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+mod mesh_eval;
 mod odo_eval;
 
 /// endo-edge: live endoscopic video in, super-resolved keyframes, poses and meshes out.
@@ -39,6 +40,11 @@ enum Command {
     /// Evaluate odometry on a simulated sequence against ground truth: ATE, RPE, tracking rate
     /// and tracking time per frame.
     OdoEval(odo_eval::OdoEvalArgs),
+    /// Map a simulated run (lockstep) and write its mesh: `.glb` (one node per chunk) or `.ply`.
+    MeshExport(mesh_eval::MeshExportArgs),
+    /// Map a simulated run and measure the mesh against ground truth: vertices, faces,
+    /// density, texture resolution, accuracy, completeness, Chamfer distance, F-scores.
+    MeshEval(mesh_eval::MeshEvalArgs),
 }
 
 #[derive(Args)]
@@ -104,6 +110,8 @@ fn main() -> std::process::ExitCode {
         Command::SimExport(args) => sim_export(args),
         Command::Devices => devices(),
         Command::OdoEval(args) => odo_eval::odo_eval(args),
+        Command::MeshExport(args) => mesh_eval::mesh_export(args),
+        Command::MeshEval(args) => mesh_eval::mesh_eval(args),
     };
     match result {
         Ok(code) => code,
@@ -206,6 +214,8 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
     );
     let standard = pipeline::standard_pipeline(&cfg, source)?;
     let tracking = standard.tracking.clone();
+    let mapping = standard.mapping;
+    let map_counters = mapping.as_ref().map(|m| m.counters());
     let running = standard
         .builder
         .max_frames(args.frames)
@@ -225,19 +235,35 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
             if let Some(t) = &tracking {
                 line.push_str(&tracking_status(t));
             }
+            if let Some(m) = &map_counters {
+                line.push_str(&map_status(m));
+            }
             tracing::info!("{line}");
             next_status += interval;
         }
     }
     let report = running.join();
+    let map_state = mapping.and_then(|m| m.join());
     print_report(&report);
     if let Some(t) = &tracking {
         println!("tracking:{}", tracking_status(t));
+    }
+    if let Some(m) = &map_state {
+        let r = &m.report;
+        println!(
+            "map: {} keyframes fused ({} skipped, {} without depth), {} held of {}; {} chunks, {} vertices, {} faces; \
+             blocks {} of {} ({} evicted); keyframe to chunks p50 {:.1} ms, p99 {:.1} ms",
+            r.fused, r.skipped, r.without_depth, r.keyframes, r.capacity, r.chunks, r.vertices, r.faces,
+            r.blocks, r.max_blocks, r.blocks_evicted, r.fuse_to_chunks_ms.p50, r.fuse_to_chunks_ms.p99
+        );
     }
     if let Some(path) = &args.stats_json {
         let mut value = serde_json::to_value(&report)?;
         if let (Some(t), Some(obj)) = (&tracking, value.as_object_mut()) {
             obj.insert("tracking".into(), tracking_json(t));
+        }
+        if let (Some(m), Some(obj)) = (&map_state, value.as_object_mut()) {
+            obj.insert("map".into(), serde_json::to_value(&m.report)?);
         }
         let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
@@ -260,6 +286,18 @@ fn tracking_status(t: &TrackerCounters) -> String {
         get(&t.keyframes),
         get(&t.recoveries),
         get(&t.segments)
+    )
+}
+
+fn map_status(m: &pipeline::map::MapCounters) -> String {
+    let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    format!(
+        " | map {} keyframes ({} skipped), {} chunks, {} vertices, {} blocks",
+        get(&m.fused),
+        get(&m.skipped),
+        get(&m.chunks),
+        get(&m.vertices),
+        get(&m.blocks)
     )
 }
 

@@ -77,6 +77,7 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
     cfg.pipeline.lockstep = true;
     cfg.odometry.enabled = true;
     cfg.enhancer.kind = EnhancerKind::None;
+    cfg.map.enabled = false;
     cfg.depth.kind = match args.depth {
         DepthArg::Gt => DepthKind::Truth,
         DepthArg::Model => DepthKind::Model,

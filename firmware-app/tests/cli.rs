@@ -68,7 +68,9 @@ fn run_writes_statistics_per_stage() {
     assert_eq!(json["completed"], 60);
     assert_eq!(json["dropped_total"], 0);
     let stages: Vec<&str> = json["stages"].as_array().expect("stages").iter().filter_map(|s| s["name"].as_str()).collect();
-    assert_eq!(stages, ["capture", "preprocess", "track", "enhance-bicubic"]);
+    assert_eq!(stages, ["capture", "preprocess", "track", "enhance-bicubic", "map"]);
+    assert!(json["map"]["fused"].as_u64().unwrap_or(0) >= 1, "{}", json["map"]);
+    assert!(json["map"]["vertices"].as_u64().unwrap_or(0) > 0, "{}", json["map"]);
     // The tracker's counters: every frame tracked on the simulator, some keyframes.
     assert_eq!(json["tracking"]["tracked"].as_u64().unwrap_or(0) + json["tracking"]["lost"].as_u64().unwrap_or(0), 60);
     assert!(json["tracking"]["tracked"].as_u64().unwrap_or(0) >= 55, "{}", json["tracking"]);
@@ -201,4 +203,67 @@ fn run_records_what_it_captures() {
     let out = bin().args(["run", "--frames", "1", "--config"]).arg(&cfg).arg("--record").arg(&rec).output().expect("runs");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("already holds a recording"));
+}
+
+#[test]
+fn mesh_export_writes_a_valid_glb_and_ply() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let glb = tmp.path().join("map.glb");
+    let cfg = tmp.path().join("m.toml");
+    std::fs::write(&cfg, "[source]\nwidth = 320\nheight = 240\n").expect("write");
+    let out = bin()
+        .args(["mesh-export", "--seconds", "3", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&glb)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let g = gltf::Gltf::open(&glb).expect("valid glTF 2.0");
+    let chunks: Vec<String> = g.nodes().filter(|n| n.mesh().is_some()).filter_map(|n| n.name().map(String::from)).collect();
+    assert!(!chunks.is_empty() && chunks.iter().all(|n| n.starts_with("chunk ")), "{chunks:?}");
+    let root = g.nodes().find(|n| n.name() == Some("endo-world")).expect("root node");
+    assert_eq!(root.children().count(), chunks.len());
+
+    let ply = tmp.path().join("map.ply");
+    let out = bin().args(["mesh-export", "--seconds", "3", "--config"]).arg(&cfg).arg("--out").arg(&ply).output().expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let head = std::fs::read(&ply).expect("ply");
+    assert!(head.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
+}
+
+#[test]
+fn mesh_eval_measures_the_mesh_against_the_truth() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = tmp.path().join("m.toml");
+    std::fs::write(&cfg, "[source]\nwidth = 320\nheight = 240\n").expect("write");
+    let kf = tmp.path().join("kf.txt");
+    let out = bin()
+        .args(["mesh-eval", "--seconds", "4", "--json", "--config"])
+        .arg(&cfg)
+        .arg("--keyframes-out")
+        .arg(&kf)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let j: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("a line")).expect("JSON last");
+    for key in ["vertices", "faces", "chamfer_mm", "fscore_1mm", "fscore_2mm", "density_per_cm2"] {
+        assert!(j[key].is_number(), "{key} missing: {j}");
+    }
+    assert!(j["fscore_2mm"].as_f64().unwrap_or(0.0) > 0.9, "{j}");
+    assert!(j["chamfer_mm"].as_f64().unwrap_or(9.0) < 1.0, "{j}");
+    let frames: Vec<u64> = std::fs::read_to_string(&kf).expect("list").lines().filter_map(|l| l.parse().ok()).collect();
+    assert_eq!(frames.len() as u64, j["map"]["fused"].as_u64().unwrap_or(0));
+
+    // What is not available, or broken, is refused with a clear message.
+    let out = bin().args(["mesh-eval", "--seconds", "1", "--enhancer", "omdf-sr"]).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("omdf-sr"));
+    let bad = tmp.path().join("bad.ply");
+    std::fs::write(&bad, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n").expect("write");
+    let out = bin().args(["mesh-eval", "--seconds", "1", "--config"]).arg(&cfg).arg("--mesh").arg(&bad).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.ply") && err.contains("x, y, z"), "{err}");
 }

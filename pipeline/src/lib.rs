@@ -30,6 +30,7 @@ pub mod bicubic;
 pub mod convert;
 pub mod frame;
 pub mod image;
+pub mod map;
 pub mod odometry;
 pub mod pool;
 pub mod preprocess;
@@ -66,11 +67,15 @@ pub struct StandardPipeline {
     pub builder: runner::PipelineBuilder,
     /// The tracker's counters when odometry is enabled.
     pub tracking: Option<std::sync::Arc<odometry::TrackerCounters>>,
+    /// The mapper when `map.enabled` (and odometry, which it needs): install a chunk sink on
+    /// it before starting, and join it after the pipeline to get the map.
+    pub mapping: Option<map::MapperHandle>,
 }
 
 /// Builds the standard chain from the configuration, fed by `source`: preprocessing, the depth
 /// network (when `depth.kind = "model"`), the tracker (when `odometry.enabled`), then the
-/// configured enhancer on the keyframe path.
+/// configured enhancer on the keyframe path, then the map stage (when `map.enabled`), which
+/// hands keyframes to the mapper thread.
 ///
 /// Fails when the configuration asks for what the source cannot give (ground-truth depth or
 /// intrinsics from a camera) or when the depth network cannot be loaded; the error names the
@@ -144,5 +149,13 @@ pub fn standard_pipeline(
         }
         EnhancerKind::None => {}
     }
-    Ok(StandardPipeline { builder: b, tracking })
+    let mut mapping = None;
+    if cfg.map.enabled && cfg.odometry.enabled {
+        let scale = if cfg.enhancer.kind == EnhancerKind::None { 1 } else { cfg.enhancer.scale };
+        let (stage, handle) = map::mapper(cfg, w, h, scale, px)
+            .map_err(|source| runner::PipelineError::Spawn { name: "mapper".into(), source })?;
+        b = b.stage("map", rings.map.capacity, rings.map.when_full, Box::new(stage));
+        mapping = Some(handle);
+    }
+    Ok(StandardPipeline { builder: b, tracking, mapping })
 }

@@ -24,6 +24,11 @@ fn steady_state_frames_do_not_allocate() {
     let mut cfg = tests::small_sim_config(160, 120);
     cfg.pipeline.lockstep = true;
     cfg.sim.render_threads = 2;
+    // The mapper thread is on the keyframe path, a few times a second: its arena and keyframe
+    // slots are allocated at start, and its mesh buffers are reused but grow with the surface
+    // it has seen (up to the block budget), so it is not part of this per-frame promise.
+    // Its bound is tested in mapping.rs and measured by scripts/bench-map-memory.sh.
+    cfg.map.enabled = false;
     let marks = Arc::new(Mutex::new((0u64, 0u64)));
     let sink_marks = Arc::clone(&marks);
     let tracked = Arc::new(std::sync::atomic::AtomicU64::new(0));

@@ -1,0 +1,995 @@
+//! A truncated signed distance volume (TSDF) in fixed-size voxel blocks with a block budget,
+//! fused from depth maps, meshed by surface nets in chunks with stable ids.
+//!
+//! - **Blocks** of 8³ voxels (8 bytes each: the truncated distance as `i16`, a weight, a
+//!   colour) live in an arena allocated once, `mesh.max_blocks` long; a hash map from block
+//!   coordinates to arena slots is allocated with that capacity, so integration never grows
+//!   memory. When the arena is full, the blocks seen longest ago are evicted (counted).
+//! - **Integration** is projective (as KinectFusion): blocks are allocated along each depth
+//!   ray within the truncation band, then every voxel of the touched blocks is projected into
+//!   the depth map and its running average updated with `clamp((d - z) / τ, -1, 1)`; voxels
+//!   more than τ behind the surface are left alone (they may be occluded).
+//! - **Chunks** are 4³ blocks (32 voxels a side). A chunk's id is its integer position in the
+//!   world, so it is stable for the life of the map: a subscriber replaces a chunk by id.
+//!   Integration marks the chunks it touched (and the neighbours whose padding it changed) as
+//!   dirty; only those are meshed again.
+//! - **Surface nets** (Gibson 1998, "Constrained elastic surface nets"): one vertex per cube
+//!   with a sign change, at the mean of its edge crossings; one quad per crossing edge joining
+//!   the four cubes around it. No tables, watertight within a chunk, and a chunk's border
+//!   vertices are computed from the same voxels as its neighbour's, so chunks meet without
+//!   seams. Crossings between voxels whose distances jump by more than one band (an occlusion
+//!   edge rather than a surface) are ignored.
+
+use super::DepthView;
+use nalgebra::{Isometry3, Matrix3, Vector3};
+use std::collections::{HashMap, HashSet};
+
+/// Voxels along a block's side.
+pub const BLOCK: i32 = 8;
+/// Voxels in a block.
+pub const BLOCK_VOXELS: usize = (BLOCK * BLOCK * BLOCK) as usize;
+/// Blocks along a chunk's side.
+pub const CHUNK_BLOCKS: i32 = 4;
+/// Voxels along a chunk's side.
+pub const CHUNK_VOXELS: i32 = BLOCK * CHUNK_BLOCKS;
+/// Side of the voxel grid a chunk is meshed from: its voxels plus one on each side.
+const GRID: usize = CHUNK_VOXELS as usize + 2;
+/// Cubes along the side of that grid.
+const CUBES: usize = GRID - 1;
+
+/// Integer block coordinates.
+pub type BlockKey = [i32; 3];
+
+/// A chunk's stable id: its integer position in units of chunks. `Display` gives
+/// `x_y_z`, safe in a zenoh key expression or a file name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct ChunkId(pub [i32; 3]);
+
+impl std::fmt::Display for ChunkId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}_{}_{}", self.0[0], self.0[1], self.0[2])
+    }
+}
+
+impl std::str::FromStr for ChunkId {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = s.split('_').collect();
+        let parse = |p: &str| {
+            p.parse::<i32>()
+                .map_err(|_| format!("chunk id `{s}`: `{p}` is not an integer"))
+        };
+        match parts.as_slice() {
+            [x, y, z] => Ok(Self([parse(x)?, parse(y)?, parse(z)?])),
+            _ => Err(format!("chunk id `{s}`: expected x_y_z")),
+        }
+    }
+}
+
+impl ChunkId {
+    /// The chunk holding block `b`.
+    pub fn of_block(b: BlockKey) -> Self {
+        Self(b.map(|v| v.div_euclid(CHUNK_BLOCKS)))
+    }
+}
+
+/// One voxel: truncated signed distance (scaled to ±32767 = ±τ), observation weight, colour.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Voxel {
+    tsdf: i16,
+    weight: u16,
+    rgb: [u8; 3],
+}
+
+impl Voxel {
+    /// Signed distance in units of the truncation band, -1 to 1 (positive: in front of the
+    /// surface, on the camera's side).
+    pub fn distance(&self) -> f32 {
+        f32::from(self.tsdf) / 32767.0
+    }
+    /// Observations fused (capped at `mesh.max_weight`).
+    pub fn weight(&self) -> u16 {
+        self.weight
+    }
+    /// Fused colour.
+    pub fn rgb(&self) -> [u8; 3] {
+        self.rgb
+    }
+}
+
+/// A triangle mesh of one chunk, or of a whole map. Positions in millimetres, world frame.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Mesh {
+    /// Vertex positions.
+    pub positions: Vec<[f32; 3]>,
+    /// Unit normals, pointing out of the tissue (towards where the camera was).
+    pub normals: Vec<[f32; 3]>,
+    /// Vertex colours, sRGB.
+    pub colours: Vec<[u8; 3]>,
+    /// Triangles, counter-clockwise seen from outside, three indices each.
+    pub indices: Vec<u32>,
+}
+
+impl Mesh {
+    /// Empties the mesh, keeping its buffers.
+    pub fn clear(&mut self) {
+        self.positions.clear();
+        self.normals.clear();
+        self.colours.clear();
+        self.indices.clear();
+    }
+    /// Triangles.
+    pub fn faces(&self) -> usize {
+        self.indices.len() / 3
+    }
+    /// Appends `other`, renumbering its indices.
+    pub fn append(&mut self, other: &Mesh) {
+        let base = self.positions.len() as u32;
+        self.positions.extend_from_slice(&other.positions);
+        self.normals.extend_from_slice(&other.normals);
+        self.colours.extend_from_slice(&other.colours);
+        self.indices.extend(other.indices.iter().map(|i| i + base));
+    }
+    /// Total triangle area in mm².
+    pub fn area_mm2(&self) -> f64 {
+        self.indices
+            .chunks_exact(3)
+            .map(|t| {
+                let p = |i: u32| Vector3::from(self.positions[i as usize]).cast::<f64>();
+                let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
+                0.5 * (b - a).cross(&(c - a)).norm()
+            })
+            .sum()
+    }
+}
+
+/// Volume settings (from `[mesh]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VolumeParams {
+    /// Voxel edge, mm.
+    pub voxel_mm: f32,
+    /// Truncation band, in voxels.
+    pub truncation_voxels: f32,
+    /// Arena size in blocks.
+    pub max_blocks: usize,
+    /// Weight cap.
+    pub max_weight: u16,
+    /// Fewest observations for a voxel to be meshed.
+    pub min_weight: u16,
+    /// Depths fused, mm.
+    pub min_depth_mm: f32,
+    /// See `min_depth_mm`.
+    pub max_depth_mm: f32,
+    /// Every Nth depth pixel allocates blocks.
+    pub depth_stride: u32,
+}
+
+impl VolumeParams {
+    /// The settings of `[mesh]`.
+    pub fn from_config(c: &config::MeshConfig) -> Self {
+        Self {
+            voxel_mm: c.voxel_mm as f32,
+            truncation_voxels: c.truncation_voxels as f32,
+            max_blocks: c.max_blocks.clamp(1, config::MAX_BLOCKS),
+            max_weight: c.max_weight.clamp(1, u32::from(u16::MAX)) as u16,
+            min_weight: c.min_weight.clamp(1, u32::from(u16::MAX)) as u16,
+            min_depth_mm: c.min_depth_mm as f32,
+            max_depth_mm: c.max_depth_mm as f32,
+            depth_stride: c.depth_stride.max(1),
+        }
+    }
+    /// Bytes the volume's arena and index take at most.
+    pub fn memory_bound_bytes(&self) -> usize {
+        let block = std::mem::size_of::<[Voxel; BLOCK_VOXELS]>() + std::mem::size_of::<BlockMeta>();
+        // The hash map: key, value and control byte per bucket, at most 2 buckets per entry.
+        let index = 2 * (std::mem::size_of::<(BlockKey, u32)>() + 1);
+        self.max_blocks * (block + index + 8)
+    }
+}
+
+/// What one integration did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct IntegrationStats {
+    /// Depth pixels that were valid and fused.
+    pub pixels: usize,
+    /// Blocks updated.
+    pub blocks: usize,
+    /// Blocks newly allocated.
+    pub allocated: usize,
+    /// Blocks evicted to make room.
+    pub evicted: usize,
+    /// Blocks that could not be allocated (every block in use was touched by this depth map).
+    pub refused: usize,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct BlockMeta {
+    key: BlockKey,
+    used: bool,
+    /// Integration counter when the block was last updated.
+    last_seen: u32,
+}
+
+/// The voxel-block TSDF.
+pub struct Volume {
+    p: VolumeParams,
+    blocks: Vec<[Voxel; BLOCK_VOXELS]>,
+    meta: Vec<BlockMeta>,
+    index: HashMap<BlockKey, u32>,
+    free: Vec<u32>,
+    touched: Vec<u32>,
+    integration: u32,
+    dirty: HashSet<ChunkId>,
+    evicted_total: u64,
+    refused_total: u64,
+    sort_scratch: Vec<(u32, u32)>,
+}
+
+/// Scratch buffers for meshing one chunk, allocated once.
+pub struct ChunkScratch {
+    grid: Vec<Voxel>,
+    cube_vertex: Vec<u32>,
+}
+
+impl Default for ChunkScratch {
+    fn default() -> Self {
+        Self {
+            grid: vec![Voxel::default(); GRID * GRID * GRID],
+            cube_vertex: vec![u32::MAX; CUBES * CUBES * CUBES],
+        }
+    }
+}
+
+const NO_VERTEX: u32 = u32::MAX;
+const NOT_MESHED: u32 = u32::MAX - 1;
+
+impl Volume {
+    /// An empty volume; allocates the arena (its pages are touched as blocks come into use).
+    pub fn new(p: VolumeParams) -> Self {
+        let n = p.max_blocks;
+        Self {
+            p,
+            blocks: vec![[Voxel::default(); BLOCK_VOXELS]; n],
+            meta: vec![BlockMeta::default(); n],
+            index: HashMap::with_capacity(n),
+            free: (0..n as u32).rev().collect(),
+            touched: Vec::with_capacity(n),
+            integration: 0,
+            dirty: HashSet::with_capacity(n),
+            evicted_total: 0,
+            refused_total: 0,
+            sort_scratch: Vec::with_capacity(n),
+        }
+    }
+
+    /// The settings.
+    pub fn params(&self) -> &VolumeParams {
+        &self.p
+    }
+    /// Blocks in use.
+    pub fn blocks_in_use(&self) -> usize {
+        self.index.len()
+    }
+    /// Blocks evicted since the start.
+    pub fn evicted_total(&self) -> u64 {
+        self.evicted_total
+    }
+    /// Blocks refused since the start (the arena was full of blocks the same depth map needed).
+    pub fn refused_total(&self) -> u64 {
+        self.refused_total
+    }
+    /// Depth maps fused since the start.
+    pub fn integrations(&self) -> u32 {
+        self.integration
+    }
+
+    /// The voxel at integer voxel coordinates, if its block exists.
+    pub fn voxel(&self, v: [i32; 3]) -> Option<&Voxel> {
+        let b = v.map(|c| c.div_euclid(BLOCK));
+        let slot = *self.index.get(&b)?;
+        let l = v.map(|c| c.rem_euclid(BLOCK) as usize);
+        Some(&self.blocks[slot as usize][(l[2] * BLOCK as usize + l[1]) * BLOCK as usize + l[0]])
+    }
+
+    /// Every chunk that holds at least one block.
+    pub fn chunks(&self) -> Vec<ChunkId> {
+        let mut set: Vec<ChunkId> = self.index.keys().map(|&b| ChunkId::of_block(b)).collect();
+        set.sort_unstable();
+        set.dedup();
+        set
+    }
+
+    /// Takes the chunks that changed since the last call, sorted.
+    pub fn take_dirty(&mut self, out: &mut Vec<ChunkId>) {
+        out.clear();
+        out.extend(self.dirty.drain());
+        out.sort_unstable();
+    }
+
+    /// Marks a chunk for meshing again (its colours changed, for example).
+    pub fn mark_dirty(&mut self, id: ChunkId) {
+        self.dirty.insert(id);
+    }
+
+    fn mark_block_dirty(&mut self, b: BlockKey) {
+        let c = ChunkId::of_block(b);
+        // A chunk is meshed from its voxels plus a one-voxel border, so a block on a face of
+        // its chunk also changes the neighbour across that face (and across edges and corners).
+        let side = |v: i32| match v.rem_euclid(CHUNK_BLOCKS) {
+            0 => -1,
+            r if r == CHUNK_BLOCKS - 1 => 1,
+            _ => 0,
+        };
+        let off = b.map(side);
+        let range = |o: i32| if o < 0 { -1..=0 } else { 0..=o };
+        for dz in range(off[2]) {
+            for dy in range(off[1]) {
+                for dx in range(off[0]) {
+                    self.dirty
+                        .insert(ChunkId([c.0[0] + dx, c.0[1] + dy, c.0[2] + dz]));
+                }
+            }
+        }
+    }
+
+    /// Evicts the blocks seen longest ago, not counting those this integration touched.
+    fn evict_some(&mut self) -> usize {
+        self.sort_scratch.clear();
+        for (i, m) in self.meta.iter().enumerate() {
+            if m.used && m.last_seen != self.integration {
+                self.sort_scratch.push((m.last_seen, i as u32));
+            }
+        }
+        if self.sort_scratch.is_empty() {
+            return 0;
+        }
+        self.sort_scratch.sort_unstable();
+        let n = (self.p.max_blocks / 16).clamp(1, self.sort_scratch.len());
+        for k in 0..n {
+            let slot = self.sort_scratch[k].1 as usize;
+            let key = self.meta[slot].key;
+            self.index.remove(&key);
+            self.meta[slot].used = false;
+            self.free.push(slot as u32);
+            self.mark_block_dirty(key);
+        }
+        self.evicted_total += n as u64;
+        n
+    }
+
+    /// Allocates (or finds) the block, marking it touched by this integration.
+    fn touch(&mut self, b: BlockKey, stats: &mut IntegrationStats) {
+        let slot = match self.index.get(&b) {
+            Some(&s) => s,
+            None => {
+                if self.free.is_empty() {
+                    stats.evicted += self.evict_some();
+                }
+                let Some(s) = self.free.pop() else {
+                    stats.refused += 1;
+                    self.refused_total += 1;
+                    return;
+                };
+                self.blocks[s as usize].fill(Voxel::default());
+                self.meta[s as usize] = BlockMeta {
+                    key: b,
+                    used: true,
+                    last_seen: 0,
+                };
+                self.index.insert(b, s);
+                stats.allocated += 1;
+                s
+            }
+        };
+        let m = &mut self.meta[slot as usize];
+        if m.last_seen != self.integration {
+            m.last_seen = self.integration;
+            self.touched.push(slot);
+        }
+    }
+
+    /// Fuses one depth map. Invalid depth (0, NaN, out of range, outside the field of view)
+    /// is skipped; a map with no valid depth changes nothing and marks no chunk.
+    pub fn integrate(&mut self, view: &DepthView<'_>) -> IntegrationStats {
+        let mut stats = IntegrationStats::default();
+        if !view.is_consistent() {
+            return stats;
+        }
+        self.integration = self.integration.wrapping_add(1).max(1);
+        self.touched.clear();
+        let voxel = self.p.voxel_mm;
+        let trunc = self.p.truncation_voxels * voxel;
+        let block_mm = voxel * BLOCK as f32;
+        let pose = view.world_from_camera.cast::<f32>();
+        let (dw, dh) = (view.width as usize, view.height as usize);
+        let stride = self.p.depth_stride as usize;
+        // Steps along the ray through the band, at most half a block apart.
+        let steps = ((2.0 * trunc / (0.5 * block_mm)).ceil() as usize).max(1);
+        for y in (0..dh).step_by(stride) {
+            for x in (0..dw).step_by(stride) {
+                let Some(d) = view.depth_at_map(x, y, self.p.min_depth_mm, self.p.max_depth_mm)
+                else {
+                    continue;
+                };
+                let (u, v) = view.map_to_raw(x as f32, y as f32);
+                if !view.in_fov(u, v) {
+                    continue;
+                }
+                stats.pixels += 1;
+                let (nx, ny) = view.camera.undistort(f64::from(u), f64::from(v));
+                let ray = Vector3::new(nx as f32, ny as f32, 1.0);
+                for k in 0..=steps {
+                    let z = d - trunc + 2.0 * trunc * k as f32 / steps as f32;
+                    if z <= 0.0 {
+                        continue;
+                    }
+                    let pw = pose * nalgebra::Point3::from(ray * z);
+                    let b = [
+                        (pw.x / block_mm).floor() as i32,
+                        (pw.y / block_mm).floor() as i32,
+                        (pw.z / block_mm).floor() as i32,
+                    ];
+                    self.touch(b, &mut stats);
+                }
+            }
+        }
+        if stats.pixels == 0 {
+            return stats;
+        }
+        let cam_from_world = pose.inverse();
+        let r: Matrix3<f32> = cam_from_world.rotation.to_rotation_matrix().into_inner();
+        let t = cam_from_world.translation.vector;
+        let (rx, ry, rz) = (
+            r.column(0) * voxel,
+            r.column(1) * voxel,
+            r.column(2) * voxel,
+        );
+        let max_w = f32::from(self.p.max_weight);
+        let touched = std::mem::take(&mut self.touched);
+        for &slot in &touched {
+            let key = self.meta[slot as usize].key;
+            let origin = Vector3::new(key[0] as f32, key[1] as f32, key[2] as f32) * block_mm
+                + Vector3::repeat(0.5 * voxel);
+            let base = r * origin + t;
+            let block = &mut self.blocks[slot as usize];
+            for z in 0..BLOCK as usize {
+                for y in 0..BLOCK as usize {
+                    let row = base + rz * z as f32 + ry * y as f32;
+                    for x in 0..BLOCK as usize {
+                        let pc = row + rx * x as f32;
+                        if pc.z <= 0.0 {
+                            continue;
+                        }
+                        let Some((u, v)) = view.project(pc.x, pc.y, pc.z) else {
+                            continue;
+                        };
+                        if !view.in_fov(u, v) {
+                            continue;
+                        }
+                        let Some(d) =
+                            view.depth_at_raw(u, v, self.p.min_depth_mm, self.p.max_depth_mm)
+                        else {
+                            continue;
+                        };
+                        let sdf = d - pc.z;
+                        if sdf < -trunc {
+                            continue;
+                        }
+                        let tsdf = (sdf / trunc).min(1.0);
+                        let vx = &mut block[(z * BLOCK as usize + y) * BLOCK as usize + x];
+                        let w = f32::from(vx.weight);
+                        let old = f32::from(vx.tsdf) / 32767.0;
+                        let new = (old * w + tsdf) / (w + 1.0);
+                        vx.tsdf = (new * 32767.0).round().clamp(-32767.0, 32767.0) as i16;
+                        if sdf.abs() < 0.5 * trunc
+                            && let Some(c) = view.colour_at_raw(u, v)
+                        {
+                            for (o, n) in vx.rgb.iter_mut().zip(c) {
+                                *o = ((f32::from(*o) * w + f32::from(n)) / (w + 1.0))
+                                    .round()
+                                    .clamp(0.0, 255.0) as u8;
+                            }
+                        }
+                        vx.weight = (w + 1.0).min(max_w) as u16;
+                    }
+                }
+            }
+        }
+        stats.blocks = touched.len();
+        for &slot in &touched {
+            self.mark_block_dirty(self.meta[slot as usize].key);
+        }
+        self.touched = touched;
+        stats
+    }
+
+    /// Meshes one chunk into `out` (cleared first). Colours come from the voxels.
+    pub fn mesh_chunk(&self, id: ChunkId, scratch: &mut ChunkScratch, out: &mut Mesh) {
+        out.clear();
+        let origin = id.0.map(|c| c * CHUNK_VOXELS - 1);
+        // Gather the chunk's voxels and a one-voxel border from the blocks that exist.
+        scratch.grid.fill(Voxel::default());
+        let mut any = false;
+        let b0 = origin.map(|c| c.div_euclid(BLOCK));
+        let b1 = origin.map(|c| (c + GRID as i32 - 1).div_euclid(BLOCK));
+        for bz in b0[2]..=b1[2] {
+            for by in b0[1]..=b1[1] {
+                for bx in b0[0]..=b1[0] {
+                    let Some(&slot) = self.index.get(&[bx, by, bz]) else {
+                        continue;
+                    };
+                    any = true;
+                    let block = &self.blocks[slot as usize];
+                    let bo = [bx * BLOCK, by * BLOCK, bz * BLOCK];
+                    for lz in 0..BLOCK {
+                        let gz = bo[2] + lz - origin[2];
+                        if !(0..GRID as i32).contains(&gz) {
+                            continue;
+                        }
+                        for ly in 0..BLOCK {
+                            let gy = bo[1] + ly - origin[1];
+                            if !(0..GRID as i32).contains(&gy) {
+                                continue;
+                            }
+                            for lx in 0..BLOCK {
+                                let gx = bo[0] + lx - origin[0];
+                                if !(0..GRID as i32).contains(&gx) {
+                                    continue;
+                                }
+                                scratch.grid
+                                    [(gz as usize * GRID + gy as usize) * GRID + gx as usize] =
+                                    block[((lz * BLOCK + ly) * BLOCK + lx) as usize];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        if !any {
+            return;
+        }
+        scratch.cube_vertex.fill(NOT_MESHED);
+        let min_w = self.p.min_weight;
+        let voxel = self.p.voxel_mm;
+        let g = |s: &ChunkScratch, x: usize, y: usize, z: usize| s.grid[(z * GRID + y) * GRID + x];
+        // Crossings between distances further apart than this are occlusion edges.
+        const MAX_JUMP: f32 = 1.0;
+        let cube_index = |x: usize, y: usize, z: usize| (z * CUBES + y) * CUBES + x;
+        // The vertex of cube (x, y, z), computed on first use.
+        let vertex_of = |s: &mut ChunkScratch,
+                         out: &mut Mesh,
+                         x: usize,
+                         y: usize,
+                         z: usize|
+         -> u32 {
+            let ci = cube_index(x, y, z);
+            let cached = s.cube_vertex[ci];
+            if cached != NOT_MESHED {
+                return cached;
+            }
+            let mut corner = [Voxel::default(); 8];
+            let mut d = [0f32; 8];
+            for (k, c) in corner.iter_mut().enumerate() {
+                *c = g(s, x + (k & 1), y + ((k >> 1) & 1), z + ((k >> 2) & 1));
+                d[k] = c.distance();
+            }
+            if corner.iter().any(|c| c.weight < min_w) {
+                s.cube_vertex[ci] = NO_VERTEX;
+                return NO_VERTEX;
+            }
+            let mut sum = Vector3::zeros();
+            let mut rgb = [0f32; 3];
+            let mut n = 0;
+            for a in 0..8usize {
+                for bit in [1usize, 2, 4] {
+                    if a & bit != 0 {
+                        continue;
+                    }
+                    let b = a | bit;
+                    if (d[a] < 0.0) == (d[b] < 0.0) || (d[a] - d[b]).abs() > MAX_JUMP {
+                        continue;
+                    }
+                    let t = d[a] / (d[a] - d[b]);
+                    let pa =
+                        Vector3::new((a & 1) as f32, ((a >> 1) & 1) as f32, ((a >> 2) & 1) as f32);
+                    let pb =
+                        Vector3::new((b & 1) as f32, ((b >> 1) & 1) as f32, ((b >> 2) & 1) as f32);
+                    sum += pa + (pb - pa) * t;
+                    for (acc, (ca, cb)) in
+                        rgb.iter_mut().zip(corner[a].rgb.iter().zip(&corner[b].rgb))
+                    {
+                        *acc += f32::from(*ca) * (1.0 - t) + f32::from(*cb) * t;
+                    }
+                    n += 1;
+                }
+            }
+            if n == 0 {
+                s.cube_vertex[ci] = NO_VERTEX;
+                return NO_VERTEX;
+            }
+            let local = sum / n as f32;
+            // Gradient of the trilinear interpolant at the vertex.
+            let (fx, fy, fz) = (local.x, local.y, local.z);
+            let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
+            let gx = lerp(
+                lerp(d[1] - d[0], d[3] - d[2], fy),
+                lerp(d[5] - d[4], d[7] - d[6], fy),
+                fz,
+            );
+            let gy = lerp(
+                lerp(d[2] - d[0], d[3] - d[1], fx),
+                lerp(d[6] - d[4], d[7] - d[5], fx),
+                fz,
+            );
+            let gz = lerp(
+                lerp(d[4] - d[0], d[5] - d[1], fx),
+                lerp(d[6] - d[2], d[7] - d[3], fx),
+                fy,
+            );
+            let grad = Vector3::new(gx, gy, gz);
+            let normal = if grad.norm() > 1e-12 {
+                grad.normalize()
+            } else {
+                Vector3::z()
+            };
+            let p = (Vector3::new(x as f32, y as f32, z as f32)
+                + local
+                + Vector3::new(origin[0] as f32, origin[1] as f32, origin[2] as f32)
+                + Vector3::repeat(0.5))
+                * voxel;
+            let idx = out.positions.len() as u32;
+            out.positions.push([p.x, p.y, p.z]);
+            out.normals.push([normal.x, normal.y, normal.z]);
+            out.colours
+                .push(rgb.map(|c| (c / n as f32).round().clamp(0.0, 255.0) as u8));
+            s.cube_vertex[ci] = idx;
+            idx
+        };
+        // One quad per crossing edge whose lower voxel is inside the chunk.
+        for z in 1..GRID - 1 {
+            for y in 1..GRID - 1 {
+                for x in 1..GRID - 1 {
+                    let va = g(scratch, x, y, z);
+                    if va.weight < min_w {
+                        continue;
+                    }
+                    for axis in 0..3 {
+                        let (nx, ny, nz) = match axis {
+                            0 => (x + 1, y, z),
+                            1 => (x, y + 1, z),
+                            _ => (x, y, z + 1),
+                        };
+                        let vb = g(scratch, nx, ny, nz);
+                        if vb.weight < min_w {
+                            continue;
+                        }
+                        let (da, db) = (va.distance(), vb.distance());
+                        if (da < 0.0) == (db < 0.0) || (da - db).abs() > MAX_JUMP {
+                            continue;
+                        }
+                        // The four cubes around the edge, in the order that winds the quad
+                        // counter-clockwise about +axis.
+                        let (b, c) = ((axis + 1) % 3, (axis + 2) % 3);
+                        let mut q = [0u32; 4];
+                        let mut ok = true;
+                        for (k, (ib, ic)) in
+                            [(0, 0), (1, 0), (1, 1), (0, 1)].into_iter().enumerate()
+                        {
+                            let mut p = [x, y, z];
+                            p[b] -= ib;
+                            p[c] -= ic;
+                            let vtx = vertex_of(scratch, out, p[0], p[1], p[2]);
+                            if vtx == NO_VERTEX {
+                                ok = false;
+                                break;
+                            }
+                            q[k] = vtx;
+                        }
+                        if !ok {
+                            continue;
+                        }
+                        // Outside (positive distance) on the +axis side: the winding above
+                        // already faces outwards.
+                        if db > 0.0 {
+                            out.indices
+                                .extend_from_slice(&[q[0], q[1], q[2], q[0], q[2], q[3]]);
+                        } else {
+                            out.indices
+                                .extend_from_slice(&[q[0], q[2], q[1], q[0], q[3], q[2]]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Bytes in use by the arena and index (the bound, since both are allocated up front).
+    pub fn memory_bytes(&self) -> usize {
+        self.p.memory_bound_bytes()
+    }
+}
+
+/// The world-space box of a chunk, millimetres: `(min, max)`.
+pub fn chunk_bounds(id: ChunkId, voxel_mm: f32) -> ([f32; 3], [f32; 3]) {
+    let side = CHUNK_VOXELS as f32 * voxel_mm;
+    let lo = id.0.map(|c| c as f32 * side);
+    (lo, [lo[0] + side, lo[1] + side, lo[2] + side])
+}
+
+/// `T_world_camera` as a single-precision isometry (convenience for callers).
+pub fn pose_f32(p: &Isometry3<f64>) -> Isometry3<f32> {
+    p.cast::<f32>()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::odometry::CameraModel;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    const W: u32 = 160;
+    const H: u32 = 120;
+
+    fn camera() -> CameraModel {
+        CameraModel {
+            fx: 110.0,
+            fy: 110.0,
+            cx: 79.5,
+            cy: 59.5,
+            distortion: [0.0; 5],
+        }
+    }
+
+    fn params() -> VolumeParams {
+        VolumeParams {
+            voxel_mm: 1.0,
+            truncation_voxels: 4.0,
+            max_blocks: 4096,
+            max_weight: 32,
+            min_weight: 1,
+            min_depth_mm: 5.0,
+            max_depth_mm: 200.0,
+            depth_stride: 1,
+        }
+    }
+
+    /// Z-depth of a sphere (centre `c`, radius `r`, world frame) seen from `pose`.
+    fn sphere_depth(pose: &Isometry3<f64>, c: Vector3<f64>, r: f64) -> Vec<f32> {
+        let k = camera();
+        let cam_c = pose.inverse() * nalgebra::Point3::from(c);
+        let mut out = vec![0f32; (W * H) as usize];
+        for y in 0..H {
+            for x in 0..W {
+                let d = Vector3::new(
+                    (f64::from(x) - k.cx) / k.fx,
+                    (f64::from(y) - k.cy) / k.fy,
+                    1.0,
+                );
+                // |t d - c|² = r², nearest root.
+                let a = d.norm_squared();
+                let b = -2.0 * d.dot(&cam_c.coords);
+                let cc = cam_c.coords.norm_squared() - r * r;
+                let disc = b * b - 4.0 * a * cc;
+                if disc >= 0.0 {
+                    let t = (-b - disc.sqrt()) / (2.0 * a);
+                    if t > 0.0 {
+                        out[(y * W + x) as usize] = t as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn view<'a>(depth: &'a [f32], pose: Isometry3<f64>) -> DepthView<'a> {
+        DepthView {
+            depth,
+            width: W,
+            height: H,
+            raw_width: W,
+            raw_height: H,
+            camera: camera(),
+            fov: None,
+            world_from_camera: pose,
+            texture: None,
+        }
+    }
+
+    fn mesh_all(v: &mut Volume) -> Mesh {
+        let mut dirty = Vec::new();
+        v.take_dirty(&mut dirty);
+        let mut scratch = ChunkScratch::default();
+        let (mut all, mut m) = (Mesh::default(), Mesh::default());
+        for id in dirty {
+            v.mesh_chunk(id, &mut scratch, &mut m);
+            all.append(&m);
+        }
+        all
+    }
+
+    fn poses() -> Vec<Isometry3<f64>> {
+        (0..5)
+            .map(|i| {
+                let yaw = (f64::from(i) - 2.0) * 0.12;
+                let rot = UnitQuaternion::from_euler_angles(0.03 * f64::from(i), yaw, 0.0);
+                Isometry3::from_parts(
+                    Translation3::new(8.0 * (f64::from(i) - 2.0), 1.5 * f64::from(i), 0.0),
+                    rot,
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_fused_sphere_lies_on_the_sphere() {
+        let c = Vector3::new(0.0, 2.0, 70.0);
+        let r = 25.0;
+        let mut v = Volume::new(params());
+        for pose in poses() {
+            let d = sphere_depth(&pose, c, r);
+            let s = v.integrate(&view(&d, pose));
+            assert!(s.pixels > 1000 && s.refused == 0, "{s:?}");
+        }
+        let mesh = mesh_all(&mut v);
+        assert!(
+            mesh.positions.len() > 1500,
+            "{} vertices",
+            mesh.positions.len()
+        );
+        let cf = c.cast::<f32>();
+        let errs: Vec<f32> = mesh
+            .positions
+            .iter()
+            .map(|p| ((Vector3::from(*p) - cf).norm() - r as f32).abs())
+            .collect();
+        let rms = (errs.iter().map(|e| e * e).sum::<f32>() / errs.len() as f32).sqrt();
+        let max = errs.iter().copied().fold(0.0, f32::max);
+        eprintln!(
+            "sphere: {} vertices rms {rms} max {max}",
+            mesh.positions.len()
+        );
+        assert!(
+            rms < 0.1 && max < 0.4,
+            "distance to the sphere: rms {rms} mm, max {max} mm"
+        );
+        // Normals point out of the sphere, towards the cameras.
+        let outward = mesh
+            .positions
+            .iter()
+            .zip(&mesh.normals)
+            .filter(|(p, n)| {
+                (Vector3::from(**p) - cf)
+                    .normalize()
+                    .dot(&Vector3::from(**n))
+                    > 0.7
+            })
+            .count();
+        assert!(
+            outward as f64 > 0.95 * mesh.positions.len() as f64,
+            "{outward} of {}",
+            mesh.positions.len()
+        );
+        // Triangles wind counter-clockwise seen from outside.
+        let ccw = mesh
+            .indices
+            .chunks_exact(3)
+            .filter(|t| {
+                let p = |i: u32| Vector3::from(mesh.positions[i as usize]);
+                let n = (p(t[1]) - p(t[0])).cross(&(p(t[2]) - p(t[0])));
+                n.dot(&(p(t[0]) - cf)) > 0.0
+            })
+            .count();
+        assert!(
+            ccw as f64 > 0.99 * mesh.faces() as f64,
+            "{ccw} of {} faces wind outwards",
+            mesh.faces()
+        );
+    }
+
+    #[test]
+    fn chunks_meet_without_gaps() {
+        // Every edge of the merged mesh of a closed-enough patch is shared by two triangles,
+        // except along the patch's outer border: count border edges against the total.
+        let c = Vector3::new(0.0, 0.0, 70.0);
+        let mut v = Volume::new(params());
+        let pose = Isometry3::identity();
+        let d = sphere_depth(&pose, c, 25.0);
+        v.integrate(&view(&d, pose));
+        let mut dirty = Vec::new();
+        v.take_dirty(&mut dirty);
+        assert!(
+            dirty.len() >= 4,
+            "the patch should span several chunks: {}",
+            dirty.len()
+        );
+        let mut scratch = ChunkScratch::default();
+        let mut m = Mesh::default();
+        // Weld vertices by position across chunks and count edge uses.
+        let mut ids: HashMap<[i32; 3], u32> = HashMap::new();
+        let mut edges: HashMap<(u32, u32), u32> = HashMap::new();
+        for id in dirty {
+            v.mesh_chunk(id, &mut scratch, &mut m);
+            let weld: Vec<u32> = m
+                .positions
+                .iter()
+                .map(|p| {
+                    let k = p.map(|x| (x * 1000.0).round() as i32);
+                    let n = ids.len() as u32;
+                    *ids.entry(k).or_insert(n)
+                })
+                .collect();
+            for t in m.indices.chunks_exact(3) {
+                for (a, b) in [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])] {
+                    let (a, b) = (weld[a as usize], weld[b as usize]);
+                    *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
+                }
+            }
+        }
+        let single = edges.values().filter(|&&n| n == 1).count();
+        let over = edges.values().filter(|&&n| n > 2).count();
+        assert_eq!(over, 0, "no edge is shared by more than two triangles");
+        assert!(
+            (single as f64) < 0.05 * edges.len() as f64,
+            "{single} border edges of {}",
+            edges.len()
+        );
+    }
+
+    #[test]
+    fn degenerate_depth_makes_no_chunk() {
+        let mut v = Volume::new(params());
+        let pose = Isometry3::identity();
+        for depth in [
+            vec![0f32; (W * H) as usize],
+            vec![f32::NAN; (W * H) as usize],
+            vec![-5.0; (W * H) as usize],
+            vec![f32::INFINITY; (W * H) as usize],
+        ] {
+            let s = v.integrate(&view(&depth, pose));
+            assert_eq!(s.pixels, 0);
+        }
+        // A buffer shorter than its stated size, and a NaN pose, are refused whole.
+        let short = vec![50f32; 10];
+        assert_eq!(v.integrate(&view(&short, pose)).pixels, 0);
+        let full = vec![50f32; (W * H) as usize];
+        let mut bad = pose;
+        bad.translation.vector.x = f64::NAN;
+        assert_eq!(v.integrate(&view(&full, bad)).pixels, 0);
+        let mut dirty = Vec::new();
+        v.take_dirty(&mut dirty);
+        assert!(dirty.is_empty());
+        assert_eq!(v.blocks_in_use(), 0);
+    }
+
+    #[test]
+    fn the_block_budget_holds_and_evicts_the_oldest() {
+        let mut p = params();
+        p.max_blocks = 256;
+        let mut v = Volume::new(p);
+        // A wall seen from cameras sliding sideways: far more surface than 256 blocks.
+        for i in 0..40 {
+            let pose = Isometry3::translation(f64::from(i) * 12.0, 0.0, 0.0);
+            let d = vec![60f32; (W * H) as usize];
+            v.integrate(&view(&d, pose));
+            assert!(v.blocks_in_use() <= 256);
+        }
+        assert!(v.evicted_total() > 0);
+        // What remains is near the last camera.
+        let far = v.voxel([0, 0, 60]);
+        assert!(
+            far.is_none(),
+            "the first camera's blocks were evicted first"
+        );
+        assert!(v.voxel([39 * 12, 0, 60]).is_some());
+    }
+
+    #[test]
+    fn chunk_ids_round_trip_through_text() {
+        for id in [ChunkId([0, 0, 0]), ChunkId([-3, 12, -1])] {
+            let s = id.to_string();
+            assert_eq!(s.parse::<ChunkId>(), Ok(id));
+        }
+        assert!("1_2".parse::<ChunkId>().is_err());
+        assert_eq!(ChunkId::of_block([-1, 4, 3]), ChunkId([-1, 1, 0]));
+    }
+}

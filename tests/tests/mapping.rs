@@ -1,0 +1,161 @@
+//! The keyframe map and live meshing end to end: simulator → pipeline → mapper → mesh chunks.
+
+use config::Config;
+use nalgebra::{Isometry3, Point3};
+use pipeline::map::encode::{ChunkMeta, glb};
+use pipeline::map::eval::{sample_surface, surface_errors, thin, truth_surface};
+use pipeline::map::{ChunkId, MapState};
+use pipeline::odometry::kabsch::kabsch;
+use pipeline::prelude::*;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+#[derive(Default)]
+struct Seen {
+    /// (id, version, vertices, GLB) of every chunk update, in order.
+    updates: Vec<(ChunkId, u32, usize, Vec<u8>)>,
+}
+
+#[derive(Default)]
+struct Truth {
+    surface: Vec<Point3<f32>>,
+    poses: Vec<(Isometry3<f64>, Isometry3<f64>)>,
+}
+
+fn run(cfg: &Config, frames: u64, keep_glb: bool) -> (MapState, Seen, Truth) {
+    let std = pipeline::standard_pipeline(cfg, tests::sim_source(cfg)).expect("standard pipeline");
+    let mapper = std.mapping.expect("the map runs by default");
+    let seen: Arc<Mutex<Seen>> = Arc::default();
+    let sink_seen = Arc::clone(&seen);
+    mapper.set_sink(Box::new(move |u| {
+        let bytes = if keep_glb {
+            let meta = ChunkMeta {
+                id: u.id,
+                version: u.version,
+                keyframe_id: u.keyframe_id,
+                t_source_s: u.t_source_s,
+            };
+            glb(&[(meta, u.mesh)]).expect("encodes")
+        } else {
+            Vec::new()
+        };
+        sink_seen.lock().expect("lock").updates.push((
+            u.id,
+            u.version,
+            u.mesh.positions.len(),
+            bytes,
+        ));
+    }));
+    let truth: Arc<Mutex<Truth>> = Arc::default();
+    let sink_truth = Arc::clone(&truth);
+    let (lo, hi) = (cfg.mesh.min_depth_mm as f32, cfg.mesh.max_depth_mm as f32);
+    let report = std
+        .builder
+        .max_frames(Some(frames))
+        .sink(Box::new(move |f: &Frame| {
+            if f.pose.keyframe && f.pose.has_pose() {
+                let mut t = sink_truth.lock().expect("lock");
+                truth_surface(f, lo, hi, 2, &mut t.surface);
+                t.poses
+                    .push((f.pose.world_from_camera, f.truth.world_from_camera));
+            }
+        }))
+        .start()
+        .expect("starts")
+        .join();
+    assert_eq!(report.completed, frames);
+    let state = mapper.join().expect("the mapper stops cleanly");
+    let seen = std::mem::take(&mut *seen.lock().expect("lock"));
+    let truth = std::mem::take(&mut *truth.lock().expect("lock"));
+    (state, seen, truth)
+}
+
+#[test]
+fn a_simulated_run_is_meshed_in_chunks_that_parse_and_match_the_truth() {
+    let mut cfg = tests::small_sim_config(320, 240);
+    cfg.pipeline.lockstep = true;
+    let (state, seen, truth) = run(&cfg, 240, true);
+    assert!(state.report.fused >= 2, "{:?}", state.report);
+    assert!(!seen.updates.is_empty());
+
+    // Versions of a chunk count up by one, and every update is a valid GLB of that chunk.
+    let mut last: HashMap<ChunkId, (u32, usize)> = HashMap::new();
+    for (id, version, vertices, bytes) in &seen.updates {
+        let prev = last.get(id).map_or(0, |v| v.0);
+        assert_eq!(*version, prev + 1, "chunk {id}");
+        last.insert(*id, (*version, *vertices));
+        let g = gltf::Gltf::from_slice(bytes).expect("valid glTF 2.0");
+        if *vertices > 0 {
+            let node = g
+                .nodes()
+                .find(|n| n.mesh().is_some())
+                .expect("a chunk node");
+            assert_eq!(node.name(), Some(format!("chunk {id}").as_str()));
+            let blob = g.blob.as_deref().expect("binary chunk");
+            let prim = node
+                .mesh()
+                .and_then(|m| m.primitives().next())
+                .expect("a primitive");
+            let n = prim
+                .reader(|_| Some(blob))
+                .read_positions()
+                .expect("positions")
+                .count();
+            assert_eq!(n, *vertices);
+        }
+    }
+    // The map's chunks are the last non-empty version of each.
+    let live: usize = last.values().filter(|(_, v)| *v > 0).count();
+    assert_eq!(state.chunks.len(), live);
+    for (id, e) in &state.chunks {
+        assert_eq!(last[id].0, e.version);
+    }
+
+    // Against the true surface, after aligning the keyframe trajectory.
+    let est: Vec<Point3<f64>> = truth
+        .poses
+        .iter()
+        .map(|(e, _)| Point3::from(e.translation.vector))
+        .collect();
+    let tru: Vec<Point3<f64>> = truth
+        .poses
+        .iter()
+        .map(|(_, t)| Point3::from(t.translation.vector))
+        .collect();
+    let align = (est.len() >= 4)
+        .then(|| kabsch(&est, &tru, None))
+        .flatten()
+        .unwrap_or(truth.poses[0].1 * truth.poses[0].0.inverse());
+    let a = align.cast::<f32>();
+    let mesh = state.merged_mesh();
+    let samples: Vec<Point3<f32>> = sample_surface(&mesh, 0.25).iter().map(|p| a * p).collect();
+    let e = surface_errors(&samples, &thin(&truth.surface, 0.25));
+    assert!(e.fscore_2mm > 0.9 && e.chamfer_mm < 1.0, "{e:?}");
+}
+
+#[test]
+fn eviction_keeps_the_map_bounded_over_a_long_run() {
+    let mut cfg = tests::small_sim_config(320, 240);
+    cfg.pipeline.lockstep = true;
+    cfg.sim.profile = config::MotionProfile::FastPan;
+    cfg.map.capacity = 3;
+    cfg.mesh.max_blocks = 256;
+    let (state, seen, _) = run(&cfg, 900, false);
+    let r = &state.report;
+    assert!(r.fused > 6, "a long pan makes many keyframes: {r:?}");
+    assert!(state.keyframes.len() <= 3, "{r:?}");
+    assert_eq!(
+        r.evicted_redundant + r.evicted_oldest,
+        r.fused - state.keyframes.len() as u64,
+        "{r:?}"
+    );
+    assert!(state.volume.blocks_in_use() <= 256, "{r:?}");
+    assert!(r.blocks_evicted > 0, "{r:?}");
+    // Each live chunk holds at least one block, so chunks are bounded by the block budget,
+    // and evicted regions were announced as removed (an empty update).
+    assert!(state.chunks.len() <= 256);
+    assert!(
+        seen.updates.iter().any(|u| u.2 == 0),
+        "no chunk removal was announced"
+    );
+}
