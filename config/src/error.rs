@@ -7,12 +7,12 @@ pub type ConfigResult<T> = Result<T, ConfigError>;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
+    #[error("{file}: cannot read: {error}")]
     Read {
         /// The file.
         file: String,
-        /// The underlying I/O error.
-        source: std::io::Error,
+        /// The underlying I/O error (in the message, not a separate cause, so it is said once).
+        error: std::io::Error,
     },
     /// The file is not valid TOML, or a key is unknown or of the wrong type.
     #[error("{file}: line {line}, column {column}: key `{key}`: {message}")]

@@ -40,9 +40,9 @@ impl Config {
     pub fn load(path: impl AsRef<Path>) -> ConfigResult<Self> {
         let path = path.as_ref();
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read {
             file: file.clone(),
-            source,
+            error,
         })?;
         Self::from_toml_str(&file, &text)
     }

@@ -5,9 +5,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use config::{Config, DepthKind, EnhancerKind, MapPoses, MotionProfile, SourceKind};
 use nalgebra::{Isometry3, Point3};
-use pipeline::map::eval::{SurfaceErrors, sample_surface, surface_errors, thin, truth_surface};
+use pipeline::map::eval::{SurfaceErrors, align_poses, sample_surface, surface_errors, thin, truth_surface};
 use pipeline::map::{MapState, encode};
-use pipeline::odometry::kabsch::kabsch;
 use pipeline::prelude::*;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -276,28 +275,14 @@ pub fn mesh_export(args: MeshExportArgs) -> Result<std::process::ExitCode> {
 }
 
 /// `T_sim_world ← T_map_world`: for true poses, the first frame's pose; for the tracker's, the
-/// rigid alignment of the keyframe positions (as the ATE aligns trajectories).
+/// rigid fit of the keyframe poses onto the true ones (positions and orientations).
 fn alignment(run: &MapRun, poses: PosesArg) -> Isometry3<f64> {
     let first = run.first_truth.unwrap_or_else(Isometry3::identity);
     if poses == PosesArg::Gt {
         return first;
     }
-    let est: Vec<Point3<f64>> = run
-        .keyframes
-        .iter()
-        .map(|k| Point3::from(k.estimate.translation.vector))
-        .collect();
-    let tru: Vec<Point3<f64>> = run
-        .keyframes
-        .iter()
-        .map(|k| Point3::from(k.truth.translation.vector))
-        .collect();
-    if est.len() >= 4
-        && let Some(t) = kabsch(&est, &tru, None)
-    {
-        return t;
-    }
-    first
+    let pairs: Vec<_> = run.keyframes.iter().map(|k| (k.estimate, k.truth)).collect();
+    if pairs.is_empty() { first } else { align_poses(&pairs, 50.0) }
 }
 
 /// `endo-edge mesh-eval`.

@@ -3,9 +3,8 @@
 use config::Config;
 use nalgebra::{Isometry3, Point3};
 use pipeline::map::encode::{ChunkMeta, glb};
-use pipeline::map::eval::{sample_surface, surface_errors, thin, truth_surface};
+use pipeline::map::eval::{align_poses, sample_surface, surface_errors, thin, truth_surface};
 use pipeline::map::{ChunkId, MapState};
-use pipeline::odometry::kabsch::kabsch;
 use pipeline::prelude::*;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -112,21 +111,7 @@ fn a_simulated_run_is_meshed_in_chunks_that_parse_and_match_the_truth() {
     }
 
     // Against the true surface, after aligning the keyframe trajectory.
-    let est: Vec<Point3<f64>> = truth
-        .poses
-        .iter()
-        .map(|(e, _)| Point3::from(e.translation.vector))
-        .collect();
-    let tru: Vec<Point3<f64>> = truth
-        .poses
-        .iter()
-        .map(|(_, t)| Point3::from(t.translation.vector))
-        .collect();
-    let align = (est.len() >= 4)
-        .then(|| kabsch(&est, &tru, None))
-        .flatten()
-        .unwrap_or(truth.poses[0].1 * truth.poses[0].0.inverse());
-    let a = align.cast::<f32>();
+    let a = align_poses(&truth.poses, 50.0).cast::<f32>();
     let mesh = state.merged_mesh();
     let samples: Vec<Point3<f32>> = sample_surface(&mesh, 0.25).iter().map(|p| a * p).collect();
     let e = surface_errors(&samples, &thin(&truth.surface, 0.25));
@@ -158,4 +143,32 @@ fn eviction_keeps_the_map_bounded_over_a_long_run() {
         seen.updates.iter().any(|u| u.2 == 0),
         "no chunk removal was announced"
     );
+}
+
+#[test]
+fn the_real_phantom_sequence_is_meshed_with_the_learned_depth() {
+    let Some(dir) = tests::phantom_dir() else {
+        eprintln!("shared data not found; skipping");
+        return;
+    };
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut cfg = Config::load(root.join("config/replay-phantom.toml")).expect("config");
+    cfg.replay.dir = Some(dir.clone());
+    cfg.replay.looping = false;
+    cfg.pipeline.lockstep = true;
+    cfg.depth.model = root.join("models/depth/depth-sim-w8-160x120.onnx");
+    let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
+    let std = pipeline::standard_pipeline(&cfg, Box::new(source)).expect("standard pipeline");
+    let mapper = std.mapping.expect("the map runs");
+    let report = std.builder.start().expect("starts").join();
+    assert_eq!(report.completed, 50);
+    let state = mapper.join().expect("the mapper stops cleanly");
+    let r = &state.report;
+    eprintln!("phantom map: {r:?}");
+    assert!(r.fused >= 1, "{r:?}");
+    let mesh = state.merged_mesh();
+    assert!(!mesh.positions.is_empty(), "{r:?}");
+    assert!(mesh.positions.iter().flatten().chain(mesh.normals.iter().flatten()).all(|v| v.is_finite()));
+    let bytes = glb(&state.chunk_list()).expect("encodes");
+    assert!(gltf::Gltf::from_slice(&bytes).is_ok());
 }

@@ -12,35 +12,33 @@
 
 use super::volume::Mesh;
 use nalgebra::{Point3, Vector3};
-use std::collections::HashMap;
 
-/// A uniform grid over points for exact nearest-neighbour queries.
-pub struct PointGrid {
-    cell: f32,
-    cells: HashMap<[i32; 3], Vec<u32>>,
+/// A static k-d tree over points for exact nearest-neighbour queries, stored implicitly: the
+/// points are reordered so that every range's middle element splits it on one axis.
+pub struct PointIndex {
     points: Vec<Point3<f32>>,
 }
 
-impl PointGrid {
-    /// Indexes `points` in cells of side `cell` millimetres.
-    pub fn new(points: Vec<Point3<f32>>, cell: f32) -> Self {
-        let mut cells: HashMap<[i32; 3], Vec<u32>> = HashMap::new();
-        for (i, p) in points.iter().enumerate() {
-            cells.entry(Self::key(p, cell)).or_default().push(i as u32);
-        }
-        Self {
-            cell,
-            cells,
-            points,
-        }
+/// Ranges at most this long are searched by brute force.
+const LEAF: usize = 8;
+
+impl PointIndex {
+    /// Indexes `points` (non-finite points are dropped).
+    pub fn new(mut points: Vec<Point3<f32>>) -> Self {
+        points.retain(|p| p.coords.iter().all(|v| v.is_finite()));
+        Self::build(&mut points, 0);
+        Self { points }
     }
 
-    fn key(p: &Point3<f32>, cell: f32) -> [i32; 3] {
-        [
-            (p.x / cell).floor() as i32,
-            (p.y / cell).floor() as i32,
-            (p.z / cell).floor() as i32,
-        ]
+    fn build(pts: &mut [Point3<f32>], axis: usize) {
+        if pts.len() <= LEAF {
+            return;
+        }
+        let mid = pts.len() / 2;
+        pts.select_nth_unstable_by(mid, |a, b| a[axis].total_cmp(&b[axis]));
+        let (lo, hi) = pts.split_at_mut(mid);
+        Self::build(lo, (axis + 1) % 3);
+        Self::build(&mut hi[1..], (axis + 1) % 3);
     }
 
     /// Points indexed.
@@ -52,38 +50,36 @@ impl PointGrid {
         self.points.is_empty()
     }
 
-    /// Distance from `q` to the nearest point, searching at most `max` millimetres away
-    /// (returns `max` when nothing is nearer).
+    /// Distance from `q` to the nearest point, or `max` when none is nearer.
     pub fn nearest(&self, q: &Point3<f32>, max: f32) -> f32 {
-        let k = Self::key(q, self.cell);
         let mut best = max * max;
-        let rings = (max / self.cell).ceil() as i32 + 1;
-        for r in 0..=rings {
-            // Everything in ring r is at least (r - 1) cells away.
-            let floor = ((r - 1).max(0) as f32 * self.cell).powi(2);
-            if floor > best {
-                break;
-            }
-            for dz in -r..=r {
-                for dy in -r..=r {
-                    for dx in -r..=r {
-                        if dx.abs().max(dy.abs()).max(dz.abs()) != r {
-                            continue;
-                        }
-                        let Some(list) = self.cells.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
-                            continue;
-                        };
-                        for &i in list {
-                            let d = (self.points[i as usize] - q).norm_squared();
-                            if d < best {
-                                best = d;
-                            }
-                        }
-                    }
+        Self::search(&self.points, 0, q, &mut best);
+        best.sqrt()
+    }
+
+    fn search(pts: &[Point3<f32>], axis: usize, q: &Point3<f32>, best: &mut f32) {
+        if pts.len() <= LEAF {
+            for p in pts {
+                let d = (p - q).norm_squared();
+                if d < *best {
+                    *best = d;
                 }
             }
+            return;
         }
-        best.sqrt()
+        let mid = pts.len() / 2;
+        let p = &pts[mid];
+        let d = (p - q).norm_squared();
+        if d < *best {
+            *best = d;
+        }
+        let delta = q[axis] - p[axis];
+        let (near, far) = if delta < 0.0 { (&pts[..mid], &pts[mid + 1..]) } else { (&pts[mid + 1..], &pts[..mid]) };
+        let next = (axis + 1) % 3;
+        Self::search(near, next, q, best);
+        if delta * delta < *best {
+            Self::search(far, next, q, best);
+        }
     }
 }
 
@@ -153,9 +149,9 @@ pub fn surface_errors(mesh_samples: &[Point3<f32>], reference: &[Point3<f32>]) -
             ..Default::default()
         };
     }
-    let ref_grid = PointGrid::new(reference.to_vec(), 1.0);
-    let mesh_grid = PointGrid::new(mesh_samples.to_vec(), 1.0);
-    let dist = |grid: &PointGrid, pts: &[Point3<f32>]| -> (f64, f64, f64) {
+    let ref_grid = PointIndex::new(reference.to_vec());
+    let mesh_grid = PointIndex::new(mesh_samples.to_vec());
+    let dist = |grid: &PointIndex, pts: &[Point3<f32>]| -> (f64, f64, f64) {
         let (mut sum, mut in1, mut in2) = (0.0f64, 0usize, 0usize);
         for p in pts {
             let d = grid.nearest(p, MAX_DISTANCE_MM);
@@ -225,6 +221,26 @@ pub fn truth_surface(
     }
 }
 
+/// The rigid transform that best maps estimated camera poses onto true ones
+/// (`T_true_world ← T_estimated_world`), from each pose's centre and the tips of its axes
+/// `reach_mm` long (so orientations count, and a straight camera path still fixes the
+/// rotation about itself). Falls back to the first pair's relative pose.
+pub fn align_poses(pairs: &[(nalgebra::Isometry3<f64>, nalgebra::Isometry3<f64>)], reach_mm: f64) -> nalgebra::Isometry3<f64> {
+    use nalgebra::Vector3 as V;
+    let tips = [V::zeros(), V::x() * reach_mm, V::y() * reach_mm, V::z() * reach_mm];
+    let mut est = Vec::with_capacity(pairs.len() * 4);
+    let mut tru = Vec::with_capacity(pairs.len() * 4);
+    for (e, t) in pairs {
+        for tip in &tips {
+            est.push(e * Point3::from(*tip));
+            tru.push(t * Point3::from(*tip));
+        }
+    }
+    crate::odometry::kabsch::kabsch(&est, &tru, None)
+        .or_else(|| pairs.first().map(|(e, t)| t * e.inverse()))
+        .unwrap_or_else(nalgebra::Isometry3::identity)
+}
+
 /// Keeps one point per cube of side `cell` (the first), for an even density.
 pub fn thin(points: &[Point3<f32>], cell: f32) -> Vec<Point3<f32>> {
     let mut seen = std::collections::HashSet::with_capacity(points.len() / 4);
@@ -256,7 +272,7 @@ mod tests {
         for _ in 0..500 {
             pts.push(Point3::new(rnd(), rnd(), rnd()));
         }
-        let grid = PointGrid::new(pts.clone(), 1.0);
+        let grid = PointIndex::new(pts.clone());
         for _ in 0..200 {
             let q = Point3::new(rnd(), rnd(), rnd());
             let brute = pts

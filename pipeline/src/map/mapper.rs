@@ -560,6 +560,15 @@ struct Worker {
 
 impl Worker {
     fn run(mut self, parker: Parker) -> MapState {
+        // Tells the map stage the mapper is gone however this thread ends, so a stage waiting
+        // in lockstep mode for a buffer reports an error instead of waiting for ever.
+        struct Done(Arc<Inbox>);
+        impl Drop for Done {
+            fn drop(&mut self) {
+                self.0.mapper_done.store(true, Ordering::Release);
+            }
+        }
+        let _done = Done(Arc::clone(&self.inbox));
         loop {
             match self.inbox.queue.pop() {
                 Some(kf) => {
@@ -574,7 +583,6 @@ impl Worker {
                 None => parker.park_timeout(Duration::from_millis(50)),
             }
         }
-        self.inbox.mapper_done.store(true, Ordering::Release);
         let report = self.report();
         MapState {
             volume: self.volume,

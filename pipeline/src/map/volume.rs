@@ -37,6 +37,9 @@ const GRID: usize = CHUNK_VOXELS as usize + 2;
 /// Cubes along the side of that grid.
 const CUBES: usize = GRID - 1;
 
+/// Points farther than this from the world origin are not fused, mm.
+const WORLD_LIMIT_MM: f32 = 1.0e6;
+
 /// Integer block coordinates.
 pub type BlockKey = [i32; 3];
 
@@ -424,6 +427,10 @@ impl Volume {
                         continue;
                     }
                     let pw = pose * nalgebra::Point3::from(ray * z);
+                    // Beyond a kilometre is not anatomy; it also keeps every index in range.
+                    if !pw.coords.iter().all(|c| c.abs() < WORLD_LIMIT_MM) {
+                        continue;
+                    }
                     let b = [
                         (pw.x / block_mm).floor() as i32,
                         (pw.y / block_mm).floor() as i32,
@@ -991,5 +998,45 @@ mod tests {
         }
         assert!("1_2".parse::<ChunkId>().is_err());
         assert_eq!(ChunkId::of_block([-1, 4, 3]), ChunkId([-1, 1, 0]));
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        /// Whatever arrives as depth and pose, fusion and meshing neither panic nor exceed the
+        /// block budget, and every vertex is finite.
+        #[test]
+        fn arbitrary_depth_and_poses_are_safe(
+            values in proptest::collection::vec(
+                proptest::prop_oneof![
+                    3 => 5.0f32..200.0,
+                    1 => proptest::prelude::Just(f32::NAN),
+                    1 => proptest::prelude::Just(f32::INFINITY),
+                    1 => -100.0f32..5.0,
+                    1 => proptest::prelude::Just(0.0f32),
+                ],
+                48,
+            ),
+            t in proptest::prop_oneof![
+                4 => proptest::array::uniform3(-200.0f64..200.0),
+                1 => proptest::array::uniform3(-2.0e7f64..2.0e7),
+            ],
+            r in proptest::array::uniform3(-3.2f64..3.2),
+        ) {
+            let mut p = params();
+            p.max_blocks = 64;
+            let mut v = Volume::new(p);
+            // An 8×6 map stretched over the frame: each value covers a 20×20 pixel patch.
+            let depth: Vec<f32> = (0..W * H)
+                .map(|i| values[((i / W) / 20 * 8 + (i % W) / 20) as usize % values.len()])
+                .collect();
+            let pose = Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_euler_angles(r[0], r[1], r[2]));
+            for _ in 0..2 {
+                v.integrate(&view(&depth, pose));
+                proptest::prop_assert!(v.blocks_in_use() <= 64);
+            }
+            let mesh = mesh_all(&mut v);
+            proptest::prop_assert!(mesh.positions.iter().flatten().all(|x| x.is_finite()));
+            proptest::prop_assert!(mesh.indices.iter().all(|&i| (i as usize) < mesh.positions.len()));
+        }
     }
 }
