@@ -54,7 +54,7 @@ for r in rows:
         enh = "none"
     else:
         m = r["map"]["fuse_to_chunks_ms"]
-        lat = f"{m['p50']:.1f} / {m['p99']:.1f}"
+        lat = f"fuse {r['map']['integrate_ms']['p50']:.1f}; all chunks {m['p50']:.1f} / {m['p99']:.1f}"
         tex = f"{r['texture_width']}x{r['texture_height']}, {r['texels_per_mm']:.1f}/mm"
         enh = r["enhancer"]
     print(f"| {r['profile']} | {r['method']} | {r['depth']} | {r['poses']} | {enh} | {r['vertices']} | {r['faces']} | "

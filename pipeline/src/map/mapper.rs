@@ -87,6 +87,8 @@ pub struct MapCounters {
 /// Latency histograms of the mapper, in microseconds.
 #[derive(Debug)]
 pub struct MapLatency {
+    /// Fusing one keyframe's depth into the TSDF alone.
+    pub integrate_us: Histogram<u64>,
     /// From the mapper taking a keyframe to its last chunk emitted.
     pub fuse_to_chunks_us: Histogram<u64>,
     /// From the stage handing the keyframe over to its last chunk emitted (inbox wait included).
@@ -102,6 +104,7 @@ impl Default for MapLatency {
                 .unwrap_or_else(|_| unreachable!("valid bounds"))
         };
         Self {
+            integrate_us: h(),
             fuse_to_chunks_us: h(),
             handover_to_chunks_us: h(),
             capture_to_chunks_us: h(),
@@ -173,6 +176,8 @@ pub struct MapReport {
     pub keyframe_memory_mib: f64,
     /// Memory bound of the volume, MiB.
     pub volume_memory_mib: f64,
+    /// Fusing one keyframe into the TSDF (part of `fuse_to_chunks_ms`).
+    pub integrate_ms: LatencyMs,
     /// Mapper taking a keyframe → last chunk emitted.
     pub fuse_to_chunks_ms: LatencyMs,
     /// Stage handing over → last chunk emitted.
@@ -595,10 +600,11 @@ impl Worker {
     fn report(&self) -> MapReport {
         let c = &self.counters;
         let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        let (f, h, cap) = self.latency.lock().map_or_else(
+        let (integ, f, h, cap) = self.latency.lock().map_or_else(
             |_| Default::default(),
             |l| {
                 (
+                    LatencyMs::of(&l.integrate_us),
                     LatencyMs::of(&l.fuse_to_chunks_us),
                     LatencyMs::of(&l.handover_to_chunks_us),
                     LatencyMs::of(&l.capture_to_chunks_us),
@@ -624,6 +630,7 @@ impl Worker {
             faces: get(&c.faces),
             keyframe_memory_mib: self.keyframes.memory_bound_bytes() as f64 / (1 << 20) as f64,
             volume_memory_mib: self.volume.memory_bytes() as f64 / (1 << 20) as f64,
+            integrate_ms: integ,
             fuse_to_chunks_ms: f,
             handover_to_chunks_ms: h,
             capture_to_chunks_ms: cap,
@@ -633,6 +640,7 @@ impl Worker {
     fn process(&mut self, kf: &Keyframe) {
         let t0 = Instant::now();
         let stats = self.volume.integrate(&kf.view());
+        let t_integrated = Instant::now();
         if stats.pixels == 0 {
             self.counters.without_depth.fetch_add(1, Ordering::Relaxed);
             return;
@@ -700,6 +708,7 @@ impl Worker {
         let handed = Some(kf.handed_over);
         if let Ok(mut l) = self.latency.lock() {
             let us = |d: Duration| (d.as_micros() as u64).max(1);
+            let _ = l.integrate_us.record(us(t_integrated - t0));
             let _ = l.fuse_to_chunks_us.record(us(now - t0));
             if let Some(h) = handed {
                 let _ = l
