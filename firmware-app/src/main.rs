@@ -67,6 +67,10 @@ struct RunArgs {
     /// Record every captured frame to this directory (overrides `[record]`).
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Write the map's mesh to this file when the run ends: `.glb` (one node per chunk) or
+    /// `.ply`.
+    #[arg(long)]
+    mesh_out: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -190,6 +194,9 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
         cfg.record.enabled = true;
         cfg.record.dir = dir.clone();
     }
+    if args.mesh_out.is_some() && !(cfg.map.enabled && cfg.odometry.enabled) {
+        bail!("--mesh-out needs the map: set map.enabled = true and odometry.enabled = true");
+    }
     let mut source = make_source(&cfg)?;
     if cfg.record.enabled {
         let format = match cfg.record.format {
@@ -256,6 +263,10 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
             r.fused, r.skipped, r.without_depth, r.keyframes, r.capacity, r.chunks, r.vertices, r.faces,
             r.blocks, r.max_blocks, r.blocks_evicted, r.fuse_to_chunks_ms.p50, r.fuse_to_chunks_ms.p99
         );
+    }
+    if let (Some(path), Some(m)) = (&args.mesh_out, &map_state) {
+        pipeline::map::encode::write_file(path, &m.chunk_list())?;
+        tracing::info!(file = %path.display(), chunks = m.chunks.len(), "mesh written");
     }
     if let Some(path) = &args.stats_json {
         let mut value = serde_json::to_value(&report)?;

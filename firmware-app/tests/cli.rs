@@ -54,11 +54,14 @@ fn run_writes_statistics_per_stage() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let cfg = small_config(tmp.path(), "");
     let stats = tmp.path().join("stats.json");
+    let mesh = tmp.path().join("map.glb");
     let out = bin()
         .args(["run", "--lockstep", "--frames", "60", "--config"])
         .arg(&cfg)
         .arg("--stats-json")
         .arg(&stats)
+        .arg("--mesh-out")
+        .arg(&mesh)
         .output()
         .expect("runs");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -71,6 +74,8 @@ fn run_writes_statistics_per_stage() {
     assert_eq!(stages, ["capture", "preprocess", "track", "enhance-bicubic", "map"]);
     assert!(json["map"]["fused"].as_u64().unwrap_or(0) >= 1, "{}", json["map"]);
     assert!(json["map"]["vertices"].as_u64().unwrap_or(0) > 0, "{}", json["map"]);
+    let g = gltf::Gltf::open(&mesh).expect("the mesh written at exit is valid glTF");
+    assert_eq!(g.meshes().count() as u64, json["map"]["chunks"].as_u64().unwrap_or(0));
     // The tracker's counters: every frame tracked on the simulator, some keyframes.
     assert_eq!(json["tracking"]["tracked"].as_u64().unwrap_or(0) + json["tracking"]["lost"].as_u64().unwrap_or(0), 60);
     assert!(json["tracking"]["tracked"].as_u64().unwrap_or(0) >= 55, "{}", json["tracking"]);
