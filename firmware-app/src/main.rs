@@ -139,12 +139,23 @@ fn check_config(file: &Path) -> Result<std::process::ExitCode> {
     }
 }
 
+/// Checks `--seconds` of a simulated sequence: more than 0, up to an hour.
+fn check_sim_seconds(seconds: f64) -> Result<()> {
+    if !(seconds > 0.0 && seconds <= 3600.0) {
+        bail!("--seconds {seconds} is out of range; allowed: more than 0, up to 3600");
+    }
+    Ok(())
+}
+
+/// The simulated endoscope of `cfg` as a frame source.
+fn sim_source(cfg: &Config) -> Box<dyn FrameSource> {
+    let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
+    Box::new(hil_sim::SimSource::with_threads(sim, cfg.sim.render_threads as usize))
+}
+
 fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
     Ok(match cfg.source.kind {
-        SourceKind::Sim => {
-            let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
-            Box::new(hil_sim::SimSource::with_threads(sim, cfg.sim.render_threads as usize))
-        }
+        SourceKind::Sim => sim_source(cfg),
         SourceKind::Replay => {
             let dir = cfg.replay.dir.as_deref().context("replay.dir is required for a replay source")?;
             let recorded = cfg.replay.timing == config::ReplayTiming::Recorded;
@@ -370,9 +381,7 @@ fn sim_export(args: SimExportArgs) -> Result<std::process::ExitCode> {
     if let Some(seed) = args.seed {
         cfg.sim.seed = seed;
     }
-    if !(args.seconds > 0.0 && args.seconds <= 3600.0) {
-        bail!("--seconds {} is out of range; allowed: more than 0, up to 3600", args.seconds);
-    }
+    check_sim_seconds(args.seconds)?;
     let hr_scales: Vec<u32> = match args.hr.trim() {
         "none" | "" => Vec::new(),
         list => list

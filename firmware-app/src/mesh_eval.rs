@@ -122,12 +122,7 @@ struct MapRun {
 
 fn configure(spec: &RunSpec) -> Result<Config> {
     let mut cfg = Config::load(&spec.config)?;
-    if !(spec.seconds > 0.0 && spec.seconds <= 3600.0) {
-        bail!(
-            "--seconds {} is out of range; allowed: more than 0, up to 3600",
-            spec.seconds
-        );
-    }
+    crate::check_sim_seconds(spec.seconds)?;
     cfg.source.kind = SourceKind::Sim;
     cfg.sim.profile = spec.profile;
     if let Some(seed) = spec.seed {
@@ -160,16 +155,7 @@ fn configure(spec: &RunSpec) -> Result<Config> {
 fn map_run(spec: &RunSpec, collect_truth: bool) -> Result<MapRun> {
     let cfg = configure(spec)?;
     let frames = (spec.seconds * cfg.source.fps).round().max(1.0) as u64;
-    let sim = hil_sim::Simulator::new(
-        &cfg.sim,
-        cfg.source.width,
-        cfg.source.height,
-        cfg.source.fps,
-    );
-    let source = Box::new(hil_sim::SimSource::with_threads(
-        sim,
-        cfg.sim.render_threads as usize,
-    ));
+    let source = crate::sim_source(&cfg);
     let std = pipeline::standard_pipeline(&cfg, source)?;
     let mapper = std.mapping.context("the map did not start")?;
     #[derive(Default)]

@@ -66,9 +66,7 @@ struct Row {
 /// Runs the evaluation and prints the figures.
 pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
     let mut cfg = Config::load(&args.config)?;
-    if !(args.seconds > 0.0 && args.seconds <= 3600.0) {
-        anyhow::bail!("--seconds {} is out of range; allowed: more than 0, up to 3600", args.seconds);
-    }
+    crate::check_sim_seconds(args.seconds)?;
     cfg.source.kind = SourceKind::Sim;
     cfg.sim.profile = args.profile;
     if let Some(seed) = args.seed {
@@ -93,8 +91,7 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
         cfg.odometry.anchor = AnchorMode::ToolMask;
     }
     let frames = (args.seconds * cfg.source.fps).round().max(1.0) as u64;
-    let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
-    let source = Box::new(hil_sim::SimSource::with_threads(sim, cfg.sim.render_threads as usize));
+    let source = crate::sim_source(&cfg);
     let rows: Arc<Mutex<Vec<Row>>> = Arc::new(Mutex::new(Vec::with_capacity(frames as usize)));
     let sink_rows = Arc::clone(&rows);
     let std = pipeline::standard_pipeline(&cfg, source)?;

@@ -476,6 +476,10 @@ pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
     };
     let mut mesh = Mesh::default();
     for (name, count, props) in &elements {
+        // An element without properties holds no data, whatever count it claims.
+        if props.is_empty() {
+            continue;
+        }
         for _ in 0..*count {
             let mut vals = [f64::NAN; 9];
             let mut poly: Vec<u32> = Vec::new();
