@@ -3,11 +3,15 @@
 # Idempotent; needs root (or sudo) only when something is missing. The Rust toolchain itself
 # (cargo, rustc >= 1.95) must already be installed.
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
 # cc: the linker Rust uses on Linux. libclang-dev: bindgen builds the V4L2 kernel bindings.
 need=()
 command -v cc >/dev/null 2>&1 || need+=(gcc libc6-dev)
 dpkg-query -W -f='${Status}' libclang-dev 2>/dev/null | grep -q "ok installed" || need+=(libclang-dev)
+# python3 with venv: the interop test runs a zenoh client nobody here wrote (the official Python
+# package, with trimesh), installed below into target/interop-venv.
+python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need+=(python3 python3-venv)
 
 if ! command -v cargo >/dev/null 2>&1; then
     echo "setup: cargo not found; install the Rust toolchain (rustup) first" >&2
@@ -22,3 +26,17 @@ if [ ${#need[@]} -gt 0 ]; then
     DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y -q --no-install-recommends "${need[@]}"
 fi
 echo "setup: system packages present"
+
+# The interop client (tests/interop/requirements.txt, pinned): installed once, again when the
+# requirements change. Only PyPI is needed; PyTorch never is.
+venv=target/interop-venv
+req=tests/interop/requirements.txt
+if [ ! -x "$venv/bin/python" ] || ! cmp -s "$req" "$venv/.requirements"; then
+    echo "setup: installing the Python interop client into $venv"
+    rm -rf "$venv"
+    mkdir -p target
+    python3 -m venv "$venv"
+    "$venv/bin/pip" install -q --disable-pip-version-check -r "$req"
+    cp "$req" "$venv/.requirements"
+fi
+echo "setup: interop client present ($venv)"

@@ -34,6 +34,8 @@ pub const MAX_FEATURES: usize = 2048;
 pub const MAX_KEYFRAMES: usize = 128;
 /// Most voxel blocks the mesh volume holds (`mesh.max_blocks`).
 pub const MAX_BLOCKS: usize = 65_536;
+/// Most poses waiting for the network (`publish.pose_queue`).
+pub const MAX_PUBLISH_QUEUE: usize = 4096;
 
 impl Config {
     /// Reads, parses and validates the configuration file at `path`.

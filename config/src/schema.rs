@@ -37,6 +37,8 @@ pub struct Config {
     pub mesh: MeshConfig,
     /// `[stats]`: status output.
     pub stats: StatsConfig,
+    /// `[publish]`: meshes, poses, status and keyframe images over zenoh.
+    pub publish: PublishConfig,
 }
 
 /// `[device]`
@@ -803,5 +805,42 @@ pub struct StatsConfig {
 impl Default for StatsConfig {
     fn default() -> Self {
         Self { status_interval_s: 2.0 }
+    }
+}
+
+/// `[publish]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PublishConfig {
+    /// Publish over zenoh while `endo-edge run` runs. Default true.
+    pub enabled: bool,
+    /// A zenoh configuration file (JSON5, zenoh's own format), relative to the working
+    /// directory like every path here. Empty: the built-in peer that listens on
+    /// `tcp/127.0.0.1:7447` only, with multicast scouting off (the same as
+    /// `config/zenoh/peer-loopback.json5`). Default empty.
+    pub zenoh_config: std::path::PathBuf,
+    /// Poses waiting to be sent, 1 to 4096 (`MAX_PUBLISH_QUEUE`); when full the oldest is
+    /// dropped and counted. (Mesh chunks wait in a queue with one place per chunk the volume
+    /// can hold, `mesh.max_blocks`, where a newer version replaces a waiting one.)
+    /// Default 64.
+    pub pose_queue: usize,
+    /// Publish each keyframe's image as JPEG. Default true.
+    pub keyframe_images: bool,
+    /// JPEG quality of keyframe images, 1 to 100. Default 85.
+    pub jpeg_quality: u8,
+    /// Seconds between status messages, 0.1 to 60. Default 1.
+    pub status_interval_s: f64,
+}
+
+impl Default for PublishConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            zenoh_config: std::path::PathBuf::new(),
+            pose_queue: 64,
+            keyframe_images: true,
+            jpeg_quality: 85,
+            status_interval_s: 1.0,
+        }
     }
 }

@@ -2,7 +2,7 @@
 
 use crate::error::{ConfigError, Problem};
 use crate::schema::*;
-use crate::{MAX_BLOCKS, MAX_FEATURES, MAX_FRAME_SIDE, MAX_KEYFRAMES, MAX_POOL_FRAMES, MAX_RING_CAPACITY};
+use crate::{MAX_BLOCKS, MAX_FEATURES, MAX_FRAME_SIDE, MAX_KEYFRAMES, MAX_POOL_FRAMES, MAX_PUBLISH_QUEUE, MAX_RING_CAPACITY};
 use std::fmt::Display;
 
 /// Collects every problem so that one run of `check-config` reports them all.
@@ -165,6 +165,11 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("mesh.max_depth_mm", me.max_depth_mm, me.min_depth_mm.max(1.0) + 1e-6, 100_000.0);
     p.range("mesh.depth_stride", me.depth_stride, 1, 8);
     p.range("stats.status_interval_s", cfg.stats.status_interval_s, 0.1, 3600.0);
+
+    let pb = &cfg.publish;
+    p.range("publish.pose_queue", pb.pose_queue, 1, MAX_PUBLISH_QUEUE);
+    p.range("publish.jpeg_quality", pb.jpeg_quality, 1, 100);
+    p.range("publish.status_interval_s", pb.status_interval_s, 0.1, 60.0);
 
     if p.0.is_empty() { Ok(()) } else { Err(p) }
 }

@@ -10,6 +10,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
+use endo_edge::net::publisher::{PublishOptions, Publisher};
+
+/// Default log filter: our own messages at info, zenoh's own only when they matter.
+const LOG_DEFAULT: &str = "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn,zenoh_link_tls=warn,\
+zenoh_link_commons=warn,zenoh_runtime=warn,zenoh_config=warn,zenoh_plugin_trait=warn";
 
 mod mesh_eval;
 mod odo_eval;
@@ -45,6 +50,38 @@ enum Command {
     /// Map a simulated run and measure the mesh against ground truth: vertices, faces,
     /// density, texture resolution, accuracy, completeness, Chamfer distance, F-scores.
     MeshEval(mesh_eval::MeshEvalArgs),
+    /// Receive the meshes, poses, status and keyframe images that towers publish over zenoh and
+    /// write them to a directory: chunk GLBs, the merged mesh (GLB and PLY), a TUM trajectory,
+    /// the newest status; prints the latency from capture to receipt.
+    Subscribe(SubscribeArgs),
+}
+
+#[derive(Args)]
+struct SubscribeArgs {
+    /// zenoh endpoint of the tower (or of a router) to connect to; repeat for several.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    connect: Vec<String>,
+    /// A zenoh configuration file (JSON5) instead of `--connect`, for routers and TLS.
+    #[arg(long, conflicts_with = "connect")]
+    zenoh_config: Option<PathBuf>,
+    /// Output directory (created).
+    #[arg(long)]
+    out: PathBuf,
+    /// Follow this device only (`device.name` of the tower); `*` follows every device.
+    #[arg(long, default_value = "*")]
+    device: String,
+    /// Stop after this many seconds (default: until Ctrl-C, or `--until-gone`).
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// Stop once every tower seen has gone (its liveliness token withdrawn).
+    #[arg(long)]
+    until_gone: bool,
+    /// Do not write keyframe images.
+    #[arg(long)]
+    no_keyframes: bool,
+    /// Print what was received as one JSON object, as the last line.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -71,6 +108,13 @@ struct RunArgs {
     /// `.ply`.
     #[arg(long)]
     mesh_out: Option<PathBuf>,
+    /// Do not publish over zenoh (overrides `publish.enabled`).
+    #[arg(long)]
+    no_publish: bool,
+    /// Listen on this zenoh endpoint instead of the configuration's (for example
+    /// `tcp/127.0.0.1:7448`, or `tcp/0.0.0.0:7447` for every interface).
+    #[arg(long)]
+    zenoh_listen: Option<String>,
 }
 
 #[derive(Args)]
@@ -102,7 +146,7 @@ fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(LOG_DEFAULT)),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
@@ -116,6 +160,7 @@ fn main() -> std::process::ExitCode {
         Command::OdoEval(args) => odo_eval::odo_eval(args),
         Command::MeshExport(args) => mesh_eval::mesh_export(args),
         Command::MeshEval(args) => mesh_eval::mesh_eval(args),
+        Command::Subscribe(args) => subscribe(args),
     };
     match result {
         Ok(code) => code,
@@ -208,7 +253,25 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
     if args.mesh_out.is_some() && !(cfg.map.enabled && cfg.odometry.enabled) {
         bail!("--mesh-out needs the map: set map.enabled = true and odometry.enabled = true");
     }
+    if args.no_publish {
+        cfg.publish.enabled = false;
+    }
     let mut source = make_source(&cfg)?;
+    let publisher = if cfg.publish.enabled {
+        let (w, h) = source.max_frame_size();
+        let scale = if cfg.enhancer.kind == config::EnhancerKind::None { 1 } else { cfg.enhancer.scale as usize };
+        let image_bytes = w as usize * h as usize * scale * scale * 3;
+        let mut opts = PublishOptions::from_config(&cfg, image_bytes)
+            .with_context(|| format!("{}: key `publish.zenoh_config`", args.config.display()))?;
+        if let Some(endpoint) = &args.zenoh_listen {
+            let list = serde_json::to_string(&[endpoint])?;
+            endo_edge::net::set_zenoh_key(&mut opts.zenoh, "listen/endpoints", &list, "--zenoh-listen")?;
+            opts.zenoh_source = format!("{}, listen = {endpoint} (--zenoh-listen)", opts.zenoh_source);
+        }
+        Some(Publisher::start(opts)?)
+    } else {
+        None
+    };
     if cfg.record.enabled {
         let format = match cfg.record.format {
             config::RecordFormatConfig::Png => RecordFormat::Png,
@@ -234,8 +297,14 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
     let tracking = standard.tracking.clone();
     let mapping = standard.mapping;
     let map_counters = mapping.as_ref().map(|m| m.counters());
-    let running = standard
-        .builder
+    let mut builder = standard.builder;
+    if let Some(p) = &publisher {
+        if let Some(m) = &mapping {
+            m.set_sink(p.chunk_sink());
+        }
+        builder = builder.sink(p.frame_sink());
+    }
+    let running = builder
         .max_frames(args.frames)
         .stop_flag(Arc::clone(&stop))
         .start()?;
@@ -243,6 +312,9 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
     let interval = Duration::from_secs_f64(cfg.stats.status_interval_s);
     let mut next_status = started + interval;
     let mut prev = StatusCursor::new();
+    let publish_interval = Duration::from_secs_f64(cfg.publish.status_interval_s);
+    let mut next_publish = started + publish_interval;
+    let mut publish_prev = (Instant::now(), 0u64);
     while !running.is_finished() {
         std::thread::sleep(Duration::from_millis(20));
         if args.seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
@@ -256,12 +328,33 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
             if let Some(m) = &map_counters {
                 line.push_str(&map_status(m));
             }
+            if let Some(p) = &publisher {
+                let r = p.report();
+                line.push_str(&format!(
+                    " | publish {} chunks ({} superseded, {} dropped, {} waiting), {} poses ({} dropped), {} keyframes",
+                    r.mesh_sent, r.mesh_superseded, r.mesh_dropped, r.mesh_waiting, r.poses_sent, r.poses_dropped, r.keyframes_sent
+                ));
+            }
             tracing::info!("{line}");
             next_status += interval;
+        }
+        if let Some(p) = &publisher
+            && Instant::now() >= next_publish
+        {
+            let now = Instant::now();
+            let done = running.monitor().completed();
+            let fps = (done - publish_prev.1.min(done)) as f64 / now.duration_since(publish_prev.0).as_secs_f64().max(1e-9);
+            publish_prev = (now, done);
+            let report = running.monitor().report();
+            let status = status_json(&cfg.device.name, &report, fps, tracking.as_deref(), p, map_counters.as_deref());
+            p.publish_status(&status);
+            next_publish += publish_interval;
         }
     }
     let report = running.join();
     let map_state = mapping.and_then(|m| m.join());
+    // The mapper's last chunks are queued now: send them, then say goodbye.
+    let publish_report = publisher.map(|p| p.finish(Duration::from_secs(3)));
     print_report(&report);
     if let Some(t) = &tracking {
         println!("tracking:{}", tracking_status(t));
@@ -275,6 +368,15 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
             r.blocks, r.max_blocks, r.blocks_evicted, r.fuse_to_chunks_ms.p50, r.fuse_to_chunks_ms.p99
         );
     }
+    if let Some(r) = &publish_report {
+        println!(
+            "publish: {} chunk versions, {} sent ({} MiB), {} superseded, {} dropped, {} deleted; {} poses sent ({} dropped); \
+             {} keyframe images ({} replaced); {} status; {} queries ({} replies); {} send errors",
+            r.mesh_updates, r.mesh_sent, r.mesh_bytes >> 20, r.mesh_superseded, r.mesh_dropped, r.mesh_deleted,
+            r.poses_sent, r.poses_dropped, r.keyframes_sent, r.keyframes_replaced, r.status_sent, r.queries,
+            r.query_replies, r.send_errors
+        );
+    }
     if let (Some(path), Some(m)) = (&args.mesh_out, &map_state) {
         pipeline::map::encode::write_file(path, &m.chunk_list())?;
         tracing::info!(file = %path.display(), chunks = m.chunks.len(), "mesh written");
@@ -286,6 +388,9 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
         }
         if let (Some(m), Some(obj)) = (&map_state, value.as_object_mut()) {
             obj.insert("map".into(), serde_json::to_value(&m.report)?);
+        }
+        if let (Some(p), Some(obj)) = (&publish_report, value.as_object_mut()) {
+            obj.insert("publish".into(), serde_json::to_value(p)?);
         }
         let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
@@ -321,6 +426,110 @@ fn map_status(m: &pipeline::map::MapCounters) -> String {
         get(&m.vertices),
         get(&m.blocks)
     )
+}
+
+/// The status message published once a period on `endo/<device>/status`
+/// (`docs/zenoh-protocol.md`).
+fn status_json(
+    device: &str,
+    r: &PipelineReport,
+    fps: f64,
+    tracking: Option<&TrackerCounters>,
+    publisher: &Publisher,
+    map: Option<&pipeline::map::MapCounters>,
+) -> serde_json::Value {
+    let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    let last = r.stages.last();
+    let stages: serde_json::Map<String, serde_json::Value> = r
+        .stages
+        .iter()
+        .map(|s| {
+            (
+                s.name.clone(),
+                serde_json::json!({
+                    "stage_p50_ms": ms(s.latency_us.p50), "stage_p99_ms": ms(s.latency_us.p99),
+                    "since_capture_p50_ms": ms(s.since_capture_us.p50), "since_capture_p99_ms": ms(s.since_capture_us.p99),
+                }),
+            )
+        })
+        .collect();
+    let drops: serde_json::Map<String, serde_json::Value> = r
+        .rings
+        .iter()
+        .map(|g| (g.name.clone(), serde_json::json!(g.overwritten + g.dropped_newest)))
+        .collect();
+    serde_json::json!({
+        "device": device,
+        "uptime_s": r.duration_s,
+        "frames": r.completed,
+        "fps": fps,
+        "source": r.source,
+        "latency_ms": {
+            "capture_to_end_p50": last.map_or(0.0, |s| ms(s.since_capture_us.p50)),
+            "capture_to_end_p99": last.map_or(0.0, |s| ms(s.since_capture_us.p99)),
+            "stages": stages,
+        },
+        "drops": { "total": r.dropped_total, "rings": drops },
+        "tracking": {
+            "state": publisher.tracking_state(),
+            "counters": tracking.map(tracking_json),
+        },
+        "map": map.map(|m| serde_json::json!({
+            "fused": get(&m.fused), "skipped": get(&m.skipped), "chunks": get(&m.chunks),
+            "vertices": get(&m.vertices), "blocks": get(&m.blocks),
+        })),
+        "publish": publisher.report(),
+        "network": { "peers": publisher.peers(), "routers": publisher.routers() },
+    })
+}
+
+fn subscribe(args: SubscribeArgs) -> Result<std::process::ExitCode> {
+    use endo_edge::net::subscriber;
+    let zenoh = match &args.zenoh_config {
+        Some(file) => endo_edge::net::load_zenoh_config(file)?,
+        None => subscriber::connect_config(&args.connect)?,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("cannot install the SIGINT/SIGTERM handler")?;
+    }
+    if let Some(s) = args.seconds
+        && !(s > 0.0 && s.is_finite())
+    {
+        bail!("--seconds {s}: must be a positive number of seconds");
+    }
+    let opts = subscriber::SubscribeOptions {
+        zenoh,
+        device: args.device.clone(),
+        out: args.out.clone(),
+        seconds: args.seconds,
+        until_gone: args.until_gone,
+        keyframes: !args.no_keyframes,
+        progress_s: 2.0,
+    };
+    let r = subscriber::run(opts, stop)?;
+    let lat = |name: &str, l: &subscriber::Latency| {
+        println!(
+            "  {name:<9} {:>6} samples  capture->receipt p50 {:8.2} ms  p99 {:8.2} ms  max {:8.2} ms",
+            l.count, l.p50_ms, l.p99_ms, l.max_ms
+        );
+    };
+    println!(
+        "subscribe: {} device(s) {:?} in {:.1} s; {} chunks held ({} vertices, {} faces): {} live, {} from the map query, {} deleted; \
+         {} poses ({} with a position), {} status, {} keyframe images, {} invalid",
+        r.devices.len(), r.devices, r.duration_s, r.chunks, r.vertices, r.faces, r.mesh_samples, r.mesh_query_replies,
+        r.mesh_deleted, r.poses, r.poses_with_position, r.status, r.keyframe_images, r.invalid
+    );
+    lat("mesh", &r.mesh_latency);
+    lat("pose", &r.pose_latency);
+    lat("keyframe", &r.keyframe_latency);
+    println!("  written to {}", args.out.display());
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    }
+    Ok(std::process::ExitCode::SUCCESS)
 }
 
 fn tracking_json(t: &TrackerCounters) -> serde_json::Value {

@@ -15,15 +15,94 @@ fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// A small, fast simulated configuration written to `dir`.
+/// A small, fast simulated configuration written to `dir`. It publishes like the default, on a
+/// loopback port the system picks, so that tests running at once do not share one.
 fn small_config(dir: &Path, extra: &str) -> PathBuf {
     let path = dir.join("small.toml");
+    let zenoh = dir.join("zenoh.json5");
+    std::fs::write(
+        &zenoh,
+        "{ mode: \"peer\", listen: { endpoints: [\"tcp/127.0.0.1:0\"] }, scouting: { multicast: { enabled: false } } }",
+    )
+    .expect("write zenoh config");
     std::fs::write(
         &path,
-        format!("[source]\nwidth = 160\nheight = 120\nfps = 30.0\n[stats]\nstatus_interval_s = 0.2\n{extra}"),
+        format!(
+            "[source]\nwidth = 160\nheight = 120\nfps = 30.0\n[stats]\nstatus_interval_s = 0.2\n\
+             [publish]\nzenoh_config = {:?}\n{extra}",
+            zenoh.display().to_string()
+        ),
     )
     .expect("write config");
     path
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
+}
+
+#[test]
+fn run_publishes_and_subscribe_writes_the_map_trajectory_and_latency() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let out = tmp.path().join("received");
+    let sub = bin()
+        .args(["subscribe", "--connect", &endpoint, "--until-gone", "--seconds", "120", "--json", "--out"])
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("subscriber starts");
+    // Real time for 4 s: the subscriber connects within its first retry, then sees it all.
+    let stats = tmp.path().join("stats.json");
+    let run = bin()
+        .args(["run", "--seconds", "4", "--zenoh-listen", &endpoint, "--config"])
+        .arg(&cfg)
+        .arg("--stats-json")
+        .arg(&stats)
+        .output()
+        .expect("runs");
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let run_out = String::from_utf8_lossy(&run.stdout);
+    assert!(run_out.contains("publish: "), "{run_out}");
+    let sub = sub.wait_with_output().expect("subscriber ends when the tower goes");
+    let text = String::from_utf8_lossy(&sub.stdout);
+    assert!(sub.status.success(), "{text}\n{}", String::from_utf8_lossy(&sub.stderr));
+    assert!(text.contains("capture->receipt p50"), "{text}");
+    let r: serde_json::Value = serde_json::from_str(text.lines().last().expect("json line")).expect("json");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let published = &json["publish"];
+    assert!(published["mesh_sent"].as_u64().unwrap_or(0) >= 1, "{published}");
+    assert!(published["status_sent"].as_u64().unwrap_or(0) >= 2, "status once a second: {published}");
+    assert_eq!(r["devices"], serde_json::json!(["tower-1"]));
+    assert_eq!(r["chunks"].as_u64(), json["map"]["chunks"].as_u64(), "{r}");
+    assert_eq!(r["invalid"], 0);
+    assert!(r["status"].as_u64().unwrap_or(0) >= 1, "{r}");
+    let dev = out.join("tower-1");
+    for f in ["mesh.glb", "mesh.ply", "trajectory.tum", "status.json"] {
+        assert!(dev.join(f).is_file(), "{f} written");
+    }
+    let status: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dev.join("status.json")).expect("status")).expect("json");
+    for k in ["fps", "latency_ms", "drops", "tracking", "publish"] {
+        assert!(status.get(k).is_some(), "status has `{k}`: {status}");
+    }
+    assert!(out.join("latency.json").is_file());
+}
+
+#[test]
+fn a_malformed_zenoh_config_stops_run_with_the_file_named() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let zenoh = tmp.path().join("bad-zenoh.json5");
+    std::fs::write(&zenoh, "{ mode: \"peer\",, listen: }").expect("write");
+    let cfg = tmp.path().join("c.toml");
+    std::fs::write(&cfg, format!("[publish]\nzenoh_config = {:?}\n", zenoh.display().to_string())).expect("write");
+    let out = bin().args(["run", "--frames", "5", "--config"]).arg(&cfg).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("c.toml: key `publish.zenoh_config`") && err.contains("bad-zenoh.json5"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
 }
 
 #[test]

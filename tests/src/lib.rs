@@ -45,3 +45,37 @@ impl Stage for SlowStage {
         Ok(())
     }
 }
+
+/// A TCP port on 127.0.0.1 that was free a moment ago (for one test's zenoh session).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+/// The default publisher zenoh configuration (loopback peer, no multicast), listening on `port`,
+/// with extra `(key, json5)` settings.
+pub fn zenoh_peer_on(port: u16, extra: &[(&str, &str)]) -> endo_edge::net::publisher::PublishOptions {
+    let cfg = config::Config::default();
+    let mut opts = endo_edge::net::publisher::PublishOptions::from_config(&cfg, 4 * 640 * 480 * 3)
+        .expect("the built-in zenoh configuration loads");
+    let listen = format!("[\"tcp/127.0.0.1:{port}\"]");
+    endo_edge::net::set_zenoh_key(&mut opts.zenoh, "listen/endpoints", &listen, "test").expect("listen endpoint");
+    for (k, v) in extra {
+        endo_edge::net::set_zenoh_key(&mut opts.zenoh, k, v, "test").expect("zenoh override");
+    }
+    opts
+}
+
+/// Polls `cond` every 20 ms for at most `limit`; true when it held.
+pub fn wait_for(limit: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let end = std::time::Instant::now() + limit;
+    while std::time::Instant::now() < end {
+        if cond() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    cond()
+}

@@ -274,6 +274,83 @@ pub fn glb(chunks: &[(ChunkMeta, &Mesh)]) -> Result<Vec<u8>, EncodeError> {
     glb.to_vec().map_err(|e| EncodeError::Json(e.to_string()))
 }
 
+/// Why a GLB could not be read.
+#[derive(Debug, thiserror::Error)]
+#[error("not a valid endo-edge GLB: {0}")]
+pub struct GlbError(String);
+
+/// Reads a GLB written by [`glb`] (or any GLB of triangle meshes): every node named
+/// `chunk <id>` becomes one chunk with its metadata from the node's `extras`; other meshes get
+/// id `0_0_0`. Positions, normals and colours are read as stored (millimetres, world frame, for
+/// endo-edge's own files). Indices that point past the vertices, a missing binary chunk and
+/// non-triangle primitives are errors: a decoded mesh is always safe to use.
+pub fn read_glb(bytes: &[u8]) -> Result<Vec<(ChunkMeta, Mesh)>, GlbError> {
+    let fail = |m: String| GlbError(m);
+    let doc = gltf::Gltf::from_slice(bytes).map_err(|e| fail(e.to_string()))?;
+    let blob = doc.blob.as_deref();
+    let mut out = Vec::new();
+    for node in doc.nodes() {
+        let Some(mesh) = node.mesh() else { continue };
+        let name = node.name().unwrap_or("");
+        let id = match name.strip_prefix("chunk ") {
+            Some(id) => id.parse::<ChunkId>().map_err(fail)?,
+            None => ChunkId([0, 0, 0]),
+        };
+        let mut meta = ChunkMeta { id, version: 0, keyframe_id: 0, t_source_s: 0.0 };
+        if let Some(extras) = node.extras() {
+            let v: serde_json::Value =
+                serde_json::from_str(extras.get()).map_err(|e| fail(format!("node `{name}` extras: {e}")))?;
+            meta.version = v["version"].as_u64().and_then(|x| u32::try_from(x).ok()).unwrap_or(0);
+            meta.keyframe_id = v["keyframe"].as_u64().and_then(|x| u32::try_from(x).ok()).unwrap_or(0);
+            meta.t_source_s = v["t_source_s"].as_f64().unwrap_or(0.0);
+        }
+        let mut m = Mesh::default();
+        for prim in mesh.primitives() {
+            if prim.mode() != gltf::mesh::Mode::Triangles {
+                return Err(fail(format!("node `{name}`: only triangle primitives are supported")));
+            }
+            let reader = prim.reader(|b| if b.index() == 0 { blob } else { None });
+            let base = m.positions.len();
+            let positions: Vec<[f32; 3]> = reader
+                .read_positions()
+                .ok_or_else(|| fail(format!("node `{name}`: no POSITION data")))?
+                .collect();
+            let n = positions.len();
+            if positions.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(fail(format!("node `{name}`: non-finite vertex position")));
+            }
+            let normals: Vec<[f32; 3]> = reader.read_normals().map(|r| r.collect()).unwrap_or_default();
+            let colours: Vec<[u8; 3]> =
+                reader.read_colors(0).map(|r| r.into_rgb_u8().collect()).unwrap_or_default();
+            let indices: Vec<u32> = match reader.read_indices() {
+                Some(r) => r.into_u32().collect(),
+                None => (0..u32::try_from(n).map_err(|_| fail("too many vertices".into()))?).collect(),
+            };
+            if !indices.len().is_multiple_of(3) {
+                return Err(fail(format!("node `{name}`: {} indices is not whole triangles", indices.len())));
+            }
+            if let Some(bad) = indices.iter().find(|&&i| i as usize >= n) {
+                return Err(fail(format!("node `{name}`: index {bad} past the {n} vertices")));
+            }
+            m.positions.extend_from_slice(&positions);
+            if normals.len() == n {
+                m.normals.extend_from_slice(&normals);
+            } else {
+                m.normals.extend(std::iter::repeat_n([0.0; 3], n));
+            }
+            if colours.len() == n {
+                m.colours.extend_from_slice(&colours);
+            } else {
+                m.colours.extend(std::iter::repeat_n([200; 3], n));
+            }
+            let base = u32::try_from(base).map_err(|_| fail("too many vertices".into()))?;
+            m.indices.extend(indices.iter().map(|i| i + base));
+        }
+        out.push((meta, m));
+    }
+    Ok(out)
+}
+
 /// Writes `mesh` as binary little-endian PLY: `x y z nx ny nz` as float, `red green blue` as
 /// uchar, faces as `uchar` counts with `uint` indices.
 pub fn write_ply(mesh: &Mesh, mut w: impl Write) -> std::io::Result<()> {
@@ -553,6 +630,27 @@ mod tests {
             colours: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9]],
             indices: vec![0, 1, 2, 0, 2, 3],
         }
+    }
+
+    #[test]
+    fn glb_round_trips_and_rejects_damage() {
+        let m = quad();
+        let meta = ChunkMeta { id: ChunkId([-2, 3, 0]), version: 7, keyframe_id: 4, t_source_s: 1.5 };
+        let bytes = glb(&[(meta, &m)]).expect("encode");
+        let back = read_glb(&bytes).expect("decode");
+        assert_eq!(back.len(), 1);
+        assert_eq!(back[0].0, meta);
+        assert_eq!(back[0].1.positions, m.positions);
+        assert_eq!(back[0].1.colours, m.colours);
+        assert_eq!(back[0].1.indices, m.indices);
+        assert!(read_glb(&bytes[..bytes.len() / 2]).is_err(), "truncated");
+        assert!(read_glb(b"not a glb at all").is_err());
+        let mut bad = bytes.clone();
+        // The last index is the final 4 bytes of the binary chunk: point it past the vertices.
+        let n = bad.len();
+        bad[n - 4..].copy_from_slice(&99u32.to_le_bytes());
+        let e = read_glb(&bad).expect_err("index past the vertices").to_string();
+        assert!(e.contains("past the 4 vertices"), "{e}");
     }
 
     #[test]
