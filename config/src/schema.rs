@@ -681,13 +681,15 @@ pub enum EnhancerKind {
     None,
     /// Bicubic upscaling (Keys, a = -0.5): the explicit baseline enhancer.
     Bicubic,
+    /// OmDF-SR super-resolution (`enhancer.model`, run by tract in tiles).
+    OmdfSr,
 }
 
 /// `[enhancer]`
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnhancerConfig {
-    /// `none` or `bicubic`. Default `bicubic`.
+    /// `none`, `bicubic` or `omdf-sr`. Default `bicubic`.
     pub kind: EnhancerKind,
     /// Upscaling factor, 2 or 4. Default 2.
     pub scale: u32,
@@ -695,11 +697,24 @@ pub struct EnhancerConfig {
     pub select: EnhanceSelect,
     /// Enhance every Nth frame, 1 to 1000, for `every-nth` or without odometry. Default 1.
     pub every_nth: u32,
+    /// The OmDF-SR network (ONNX, contract in models/omdf_sr/export.py), for `omdf-sr`; its
+    /// scale must equal `enhancer.scale`. Default `models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx`.
+    pub model: PathBuf,
+    /// Overlap of neighbouring tiles in low-resolution pixels, 0 to 32, blended seamlessly.
+    /// Default 8.
+    pub overlap: u32,
 }
 
 impl Default for EnhancerConfig {
     fn default() -> Self {
-        Self { kind: EnhancerKind::Bicubic, scale: 2, select: EnhanceSelect::Keyframes, every_nth: 1 }
+        Self {
+            kind: EnhancerKind::Bicubic,
+            scale: 2,
+            select: EnhanceSelect::Keyframes,
+            every_nth: 1,
+            model: PathBuf::from("models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx"),
+            overlap: 8,
+        }
     }
 }
 

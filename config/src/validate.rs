@@ -102,6 +102,10 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
         p.push("enhancer.scale", &e.scale, "2 or 4");
     }
     p.range("enhancer.every_nth", e.every_nth, 1, 1000);
+    p.range("enhancer.overlap", e.overlap, 0, 32);
+    if e.kind == EnhancerKind::OmdfSr && e.model.as_os_str().is_empty() {
+        p.push("enhancer.model", &"(empty)", "an ONNX file of OmDF-SR when enhancer.kind = \"omdf-sr\"");
+    }
     let c = &cfg.camera;
     if c.intrinsics == IntrinsicsSource::Config {
         p.range("camera.fx", c.fx, 1.0, 1e6);

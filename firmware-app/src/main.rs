@@ -18,6 +18,7 @@ zenoh_link_commons=warn,zenoh_runtime=warn,zenoh_config=warn,zenoh_plugin_trait=
 
 mod mesh_eval;
 mod odo_eval;
+mod sr_eval;
 
 /// endo-edge: live endoscopic video in, super-resolved keyframes, poses and meshes out.
 #[derive(Parser)]
@@ -54,6 +55,9 @@ enum Command {
     /// write them to a directory: chunk GLBs, the merged mesh (GLB and PLY), a TUM trajectory,
     /// the newest status; prints the latency from capture to receipt.
     Subscribe(SubscribeArgs),
+    /// Measure a super-resolution network against bicubic and Lanczos: PSNR and SSIM on the Y
+    /// channel, per image and mean, on a folder of images or on simulated frames.
+    SrEval(sr_eval::SrEvalArgs),
 }
 
 #[derive(Args)]
@@ -161,6 +165,7 @@ fn main() -> std::process::ExitCode {
         Command::MeshExport(args) => mesh_eval::mesh_export(args),
         Command::MeshEval(args) => mesh_eval::mesh_eval(args),
         Command::Subscribe(args) => subscribe(args),
+        Command::SrEval(args) => sr_eval::sr_eval(args),
     };
     match result {
         Ok(code) => code,

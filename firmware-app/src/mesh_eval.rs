@@ -142,9 +142,7 @@ fn configure(spec: &RunSpec) -> Result<Config> {
     match spec.enhancer {
         Some(EnhancerArg::None) => cfg.enhancer.kind = EnhancerKind::None,
         Some(EnhancerArg::Bicubic) => cfg.enhancer.kind = EnhancerKind::Bicubic,
-        Some(EnhancerArg::OmdfSr) => bail!(
-            "--enhancer omdf-sr: this build has no OmDF-SR enhancer (models/MANIFEST.toml lists no super-resolution network); use none or bicubic"
-        ),
+        Some(EnhancerArg::OmdfSr) => cfg.enhancer.kind = EnhancerKind::OmdfSr,
         None => {}
     }
     cfg.pipeline.pool_frames = cfg.pipeline.pool_frames.max(20);
@@ -318,6 +316,7 @@ pub fn mesh_eval(args: MeshEvalArgs) -> Result<std::process::ExitCode> {
     let enhancer = match run.cfg.enhancer.kind {
         EnhancerKind::None => "none".to_string(),
         EnhancerKind::Bicubic => format!("bicubic x{}", run.cfg.enhancer.scale),
+        EnhancerKind::OmdfSr => format!("omdf-sr x{} ({})", run.cfg.enhancer.scale, run.cfg.enhancer.model.display()),
     };
     println!(
         "mesh of {} ({} s, {} frames, seed {}), depth {:?}, poses {:?}, enhancer {enhancer}, evaluated: {source}",

@@ -341,13 +341,48 @@ fn mesh_eval_measures_the_mesh_against_the_truth() {
     assert_eq!(frames.len() as u64, j["map"]["fused"].as_u64().unwrap_or(0));
 
     // What is not available, or broken, is refused with a clear message.
-    let out = bin().args(["mesh-eval", "--seconds", "1", "--enhancer", "omdf-sr"]).output().expect("runs");
+    let no_model = tmp.path().join("no-model.toml");
+    std::fs::write(&no_model, "[enhancer]\nmodel = \"/nonexistent/sr.onnx\"\n").expect("write");
+    let out = bin()
+        .args(["mesh-eval", "--seconds", "1", "--enhancer", "omdf-sr", "--config"])
+        .arg(&no_model)
+        .output()
+        .expect("runs");
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("omdf-sr"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("enhancer.model") && err.contains("/nonexistent/sr.onnx"), "{err}");
     let bad = tmp.path().join("bad.ply");
     std::fs::write(&bad, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n").expect("write");
     let out = bin().args(["mesh-eval", "--seconds", "1", "--config"]).arg(&cfg).arg("--mesh").arg(&bad).output().expect("runs");
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.ply") && err.contains("x, y, z"), "{err}");
+}
+
+#[test]
+fn sr_eval_prints_psnr_and_ssim_per_image_and_as_json() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("hr");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let img = image::RgbImage::from_fn(96, 80, |x, y| image::Rgb([(x * 2) as u8, (y * 3) as u8, ((x * y) % 256) as u8]));
+    img.save(dir.join("a.png")).expect("png");
+    let model = "models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx";
+    let out = bin().args(["sr-eval", "--model", model, "--json", "--images"]).arg(&dir).output().expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("a.png") && stdout.contains("over bicubic"), "{stdout}");
+    let j: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("json")).expect("json");
+    for k in ["bicubic_psnr", "model_psnr", "psnr_gain_db", "bicubic_ssim", "model_ssim", "lanczos_psnr"] {
+        assert!(j[k].is_number(), "{k}: {j}");
+    }
+    assert_eq!(j["images"], 1);
+    let gain = j["model_psnr"].as_f64().unwrap_or(0.0) - j["bicubic_psnr"].as_f64().unwrap_or(0.0);
+    assert!((gain - j["psnr_gain_db"].as_f64().unwrap_or(99.0)).abs() < 1e-9);
+
+    let out = bin().args(["sr-eval", "--model", "/nonexistent/m.onnx", "--sim", "1"]).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/m.onnx"));
+    let out = bin().args(["sr-eval", "--model", model, "--scale", "4", "--sim", "1"]).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("upscales x2"));
 }

@@ -1,4 +1,5 @@
-//! Networks of endo-edge run with tract: monocular depth ([`depth`]), tiled image-to-image
+//! Networks of endo-edge run with tract: monocular depth ([`depth`]), OmDF-SR super-resolution
+//! with its frame-to-frame state ([`sr`]), tiled image-to-image
 //! inference with seamless blending ([`Tiler`]), and checksummed model files ([`manifest`]).
 //!
 //! Networks exported with fixed input shapes see a frame as overlapping tiles of exactly that
@@ -30,8 +31,10 @@
 
 pub mod depth;
 pub mod manifest;
+pub mod sr;
 
 pub use depth::{DepthNet, ModelError};
+pub use sr::{SrFrames, SrNet};
 
 /// Why tiling could not be set up or run.
 #[derive(Debug, thiserror::Error)]
@@ -144,6 +147,11 @@ impl Tiler {
             acc: vec![0.0; 3 * out_px],
             wsum: vec![0.0; out_px],
         })
+    }
+
+    /// Tile origins along x and y.
+    pub fn origins(&self) -> (&[u32], &[u32]) {
+        (&self.xs, &self.ys)
     }
 
     /// Number of tiles per frame.

@@ -39,6 +39,7 @@ pub mod replay;
 pub mod ring;
 pub mod runner;
 pub mod source;
+pub mod sr;
 pub mod stage;
 pub mod stats;
 #[cfg(feature = "v4l2")]
@@ -145,6 +146,24 @@ pub fn standard_pipeline(
                     bicubic::BicubicEnhancer::new(cfg.enhancer.scale, cfg.enhancer.every_nth, px)
                         .on_keyframes(on_keyframes),
                 ),
+            );
+        }
+        EnhancerKind::OmdfSr => {
+            let e = &cfg.enhancer;
+            let net = models::SrNet::load(&e.model).map_err(|err| runner::PipelineError::Setup(format!("enhancer.model: {err}")))?;
+            if net.scale() != e.scale {
+                return Err(runner::PipelineError::Setup(format!(
+                    "enhancer.model {} upscales x{}, but enhancer.scale = {}",
+                    e.model.display(),
+                    net.scale(),
+                    e.scale
+                )));
+            }
+            b = b.max_scale(e.scale).stage(
+                "enhance",
+                rings.enhance.capacity,
+                rings.enhance.when_full,
+                Box::new(sr::SrEnhancer::new(net, e.overlap, e.every_nth).on_keyframes(on_keyframes)),
             );
         }
         EnhancerKind::None => {}

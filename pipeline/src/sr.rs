@@ -1,0 +1,66 @@
+//! The OmDF-SR enhancer stage: the preprocessed image of keyframes (or of every Nth frame)
+//! super-resolved by the network (`models::SrFrames`: tract, tiled, seamless), the DAFM state
+//! carried from one enhanced frame to the next.
+
+use crate::frame::Frame;
+use crate::stage::{Stage, StageError};
+
+/// The network enhancer stage.
+pub struct SrEnhancer {
+    sr: models::SrFrames,
+    every_nth: u64,
+    on_keyframes: bool,
+}
+
+impl SrEnhancer {
+    /// A stage running `net` (tiles overlapping by `overlap` pixels) every `every_nth` frame.
+    pub fn new(net: models::SrNet, overlap: u32, every_nth: u32) -> Self {
+        Self {
+            sr: models::SrFrames::new(net, overlap),
+            every_nth: u64::from(every_nth.max(1)),
+            on_keyframes: false,
+        }
+    }
+
+    /// Enhances the frames the tracker marked as keyframes instead of every Nth frame.
+    pub fn on_keyframes(mut self, on: bool) -> Self {
+        self.on_keyframes = on;
+        self
+    }
+}
+
+impl Stage for SrEnhancer {
+    fn name(&self) -> &'static str {
+        "enhance-omdf-sr"
+    }
+
+    fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
+        let chosen = if self.on_keyframes {
+            frame.pose.keyframe
+        } else {
+            frame.seq.is_multiple_of(self.every_nth)
+        };
+        if !chosen {
+            return Ok(());
+        }
+        let Frame {
+            pre, enhanced, seq, ..
+        } = frame;
+        let fail = |reason: String| StageError::Frame {
+            stage: "enhance-omdf-sr",
+            seq: *seq,
+            reason,
+        };
+        let s = self.sr.net().scale();
+        let (w, h) = (pre.width(), pre.height());
+        enhanced
+            .set_size(w * s, h * s)
+            .map_err(|e| fail(e.to_string()))?;
+        if w == 0 || h == 0 {
+            return Ok(());
+        }
+        self.sr
+            .run(pre.as_bytes(), w, h, enhanced.as_bytes_mut())
+            .map_err(|e| fail(e.to_string()))
+    }
+}

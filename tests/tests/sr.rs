@@ -1,0 +1,261 @@
+//! OmDF-SR end to end: the shipped networks, run by tract in tiles, against bicubic on freshly
+//! rendered simulator frames; tiling seams; the enhancer stage in the pipeline; start-up errors.
+
+use config::{Config, EnhancerKind};
+use image::imageops::FilterType;
+use models::sr::metrics::psnr_y;
+use models::{SrFrames, SrNet};
+use std::path::{Path, PathBuf};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+const LITE_INT8: &str = "models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx";
+const PAPER_INT8: &str = "models/omdf_sr/omdf-sr-paper-x2-128.int8.onnx";
+
+/// The smallest PSNR-Y gain over bicubic the shipped int8 paper network must keep on a fresh
+/// simulator frame: the target (its measured gain, about 7 dB on held-out frames, is in
+/// models/MANIFEST.toml).
+const MARGIN_DB: f64 = 1.5;
+
+/// A clean HR simulator frame (the 2x noise-free view) of `seed`, and its bicubic-downscaled LR.
+fn sim_pair(seed: u64, seq: u64, lr_w: u32, lr_h: u32) -> (Vec<u8>, Vec<u8>) {
+    let mut cfg = Config::default();
+    cfg.sim.seed = seed;
+    let sim = hil_sim::Simulator::new(&cfg.sim, lr_w, lr_h, 30.0);
+    let hr = sim.render_frame_threads(seq, 2, 2).rgb;
+    let img = image::RgbImage::from_raw(lr_w * 2, lr_h * 2, hr.clone()).expect("HR buffer");
+    let lr = image::imageops::resize(&img, lr_w, lr_h, FilterType::CatmullRom).into_raw();
+    (hr, lr)
+}
+
+fn bicubic_up(lr: &[u8], w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_raw(w, h, lr.to_vec()).expect("LR buffer");
+    image::imageops::resize(&img, w * 2, h * 2, FilterType::CatmullRom).into_raw()
+}
+
+#[test]
+fn the_shipped_int8_network_beats_bicubic_on_a_freshly_rendered_frame() {
+    let net = SrNet::load(&repo().join(PAPER_INT8)).expect("the shipped int8 network loads");
+    assert!(
+        matches!(net.verified(), models::manifest::Verified::Listed(_)),
+        "it is in the manifest"
+    );
+    assert_eq!(net.scale(), 2);
+    let mut sr = SrFrames::new(net, 8);
+    // Seed 9: neither the training seed (101) nor the validation one (7).
+    let (w, h) = (320, 240);
+    let (hr, lr) = sim_pair(9, 45, w, h);
+    let mut out = vec![0u8; hr.len()];
+    sr.run(&lr, w, h, &mut out).expect("runs");
+    let model = psnr_y(&out, &hr, 2 * w as usize, 2 * h as usize, 2);
+    let bicubic = psnr_y(
+        &bicubic_up(&lr, w, h),
+        &hr,
+        2 * w as usize,
+        2 * h as usize,
+        2,
+    );
+    assert!(
+        model >= bicubic + MARGIN_DB,
+        "model {model:.2} dB, bicubic {bicubic:.2} dB"
+    );
+    // The state the next frame reads is finite and moved away from zero.
+    let st = sr.net().carried_state();
+    assert!(st.iter().all(|v| v.is_finite()) && st.iter().any(|v| *v != 0.0));
+}
+
+#[test]
+fn one_tile_covering_the_frame_equals_the_untiled_run() {
+    let mut net = SrNet::load(&repo().join(LITE_INT8)).expect("loads");
+    let (th, tw) = net.tile();
+    let (hr, lr) = sim_pair(9, 10, tw, th);
+    assert_eq!(hr.len(), lr.len() * 4);
+    // Untiled: the network on the whole frame as one input.
+    let plane = (tw * th) as usize;
+    let mut input = vec![0f32; 3 * plane];
+    for (i, px) in lr.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            input[c * plane + i] = f32::from(px[c]) / 255.0;
+        }
+    }
+    let mut direct = vec![0f32; 3 * plane * 4];
+    net.run_tile(&input, &mut direct).expect("runs");
+    net.reset();
+    let mut sr = SrFrames::new(net, 8);
+    let mut tiled = vec![0u8; lr.len() * 4];
+    sr.run(&lr, tw, th, &mut tiled).expect("runs");
+    let oplane = plane * 4;
+    let worst = tiled
+        .chunks_exact(3)
+        .enumerate()
+        .flat_map(|(i, px)| (0..3).map(move |c| (px[c], i, c)))
+        .map(|(v, i, c)| (f32::from(v) - (direct[c * oplane + i].clamp(0.0, 1.0) * 255.0)).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst <= 1.0,
+        "tiled and untiled differ by {worst} grey levels"
+    );
+}
+
+#[test]
+fn error_near_tile_borders_is_not_higher_than_inside() {
+    let net = SrNet::load(&repo().join(LITE_INT8)).expect("loads");
+    let mut sr = SrFrames::new(net, 8);
+    let (w, h) = (320u32, 240u32);
+    let (hr, lr) = sim_pair(9, 90, w, h);
+    let mut out = vec![0u8; hr.len()];
+    sr.run(&lr, w, h, &mut out).expect("runs");
+    let (xs, ys) = sr.tile_origins().expect("tiled");
+    let (tw, th) = (sr.net().tile().1, sr.net().tile().0);
+    assert!(
+        xs.len() > 1 && ys.len() > 1,
+        "the frame needs several tiles: {xs:?} {ys:?}"
+    );
+    // Seams: where a tile's edge lies inside the frame, in HR pixels.
+    let mut seams_x: Vec<u32> = xs
+        .iter()
+        .skip(1)
+        .map(|x| x * 2)
+        .chain(xs.iter().map(|x| (x + tw) * 2).filter(|&e| e < 2 * w))
+        .collect();
+    let mut seams_y: Vec<u32> = ys
+        .iter()
+        .skip(1)
+        .map(|y| y * 2)
+        .chain(ys.iter().map(|y| (y + th) * 2).filter(|&e| e < 2 * h))
+        .collect();
+    seams_x.sort_unstable();
+    seams_y.sort_unstable();
+    let near = |v: u32, seams: &[u32]| seams.iter().any(|&s| v.abs_diff(s) <= 8);
+    let luma =
+        |p: &[u8]| 0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2]);
+    let (mut band, mut nb, mut inside, mut ni) = (0.0, 0usize, 0.0, 0usize);
+    for y in 4..2 * h - 4 {
+        for x in 4..2 * w - 4 {
+            let i = ((y * 2 * w + x) * 3) as usize;
+            if luma(&hr[i..i + 3]) < 20.0 {
+                continue; // outside the optics' circle
+            }
+            let e = (luma(&out[i..i + 3]) - luma(&hr[i..i + 3])).abs();
+            if near(x, &seams_x) || near(y, &seams_y) {
+                band += e;
+                nb += 1;
+            } else {
+                inside += e;
+                ni += 1;
+            }
+        }
+    }
+    let (band, inside) = (band / nb.max(1) as f64, inside / ni.max(1) as f64);
+    assert!(nb > 1000 && ni > 1000);
+    assert!(
+        band <= inside * 1.15 + 0.05,
+        "mean |error| near seams {band:.3} vs inside {inside:.3}"
+    );
+}
+
+#[test]
+fn the_pipeline_super_resolves_keyframes_with_the_omdf_sr_enhancer() {
+    let mut cfg = tests::small_sim_config(160, 128);
+    cfg.pipeline.lockstep = true;
+    cfg.enhancer.kind = EnhancerKind::OmdfSr;
+    cfg.enhancer.model = repo().join(LITE_INT8);
+    let std = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg))
+        .expect("starts with the network");
+    let mapper = std.mapping.expect("map");
+    let enhanced: std::sync::Arc<std::sync::Mutex<Vec<(u32, u32, u32, u32)>>> =
+        std::sync::Arc::default();
+    let seen = std::sync::Arc::clone(&enhanced);
+    let report = std
+        .builder
+        .max_frames(Some(40))
+        .sink(Box::new(move |f: &pipeline::frame::Frame| {
+            if f.pose.keyframe {
+                seen.lock().expect("lock").push((
+                    f.pre.width(),
+                    f.pre.height(),
+                    f.enhanced.width(),
+                    f.enhanced.height(),
+                ));
+            }
+        }))
+        .start()
+        .expect("runs")
+        .join();
+    let state = mapper.join().expect("mapper");
+    assert_eq!(report.completed, 40);
+    let names: Vec<&str> = report.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(names.contains(&"enhance-omdf-sr"), "{names:?}");
+    let sizes = enhanced.lock().expect("lock").clone();
+    assert!(
+        // The preprocessed image (cropped to the optics' circle), twice as large.
+        !sizes.is_empty()
+            && sizes
+                .iter()
+                .all(|&(pw, ph, ew, eh)| pw > 0 && (ew, eh) == (2 * pw, 2 * ph)),
+        "{sizes:?}"
+    );
+    assert!(state.report.fused >= 1);
+}
+
+#[test]
+fn missing_corrupt_wrong_shape_and_wrong_scale_sr_models_fail_at_start_up_naming_the_file() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut cfg = tests::small_sim_config(160, 128);
+    cfg.enhancer.kind = EnhancerKind::OmdfSr;
+    let start = |cfg: &Config| {
+        pipeline::standard_pipeline(cfg, tests::sim_source(cfg))
+            .err()
+            .map(|e| e.to_string())
+    };
+
+    cfg.enhancer.model = dir.path().join("absent.onnx");
+    let err = start(&cfg).expect("missing file refused");
+    assert!(
+        err.contains("enhancer.model")
+            && err.contains("absent.onnx")
+            && err.contains("cannot read"),
+        "{err}"
+    );
+
+    let corrupt = dir.path().join("corrupt.onnx");
+    std::fs::write(&corrupt, b"\x08\x07this is not a protobuf model").expect("write");
+    cfg.enhancer.model = corrupt;
+    let err = start(&cfg).expect("corrupt file refused");
+    assert!(
+        err.contains("corrupt.onnx") && err.contains("not a usable ONNX model"),
+        "{err}"
+    );
+
+    cfg.enhancer.model = repo().join("models/testdata/wrong-shape.onnx");
+    let err = start(&cfg).expect("wrong shape refused");
+    assert!(
+        err.contains("wrong-shape.onnx") && err.contains("state_in"),
+        "{err}"
+    );
+
+    // The shipped network, truncated: its manifest checksum no longer matches.
+    let bytes = std::fs::read(repo().join(LITE_INT8)).expect("the shipped network");
+    let copy_dir = dir.path().join("omdf_sr");
+    std::fs::create_dir_all(&copy_dir).expect("dir");
+    let copy = copy_dir.join("omdf-sr-lite-x2-128.int8.onnx");
+    std::fs::write(&copy, &bytes[..bytes.len() / 2]).expect("write");
+    let manifest = std::fs::read_to_string(repo().join("models/MANIFEST.toml")).expect("manifest");
+    std::fs::write(dir.path().join("MANIFEST.toml"), manifest).expect("write");
+    cfg.enhancer.model = copy;
+    let err = start(&cfg).expect("truncated file refused");
+    assert!(
+        err.contains("omdf-sr-lite-x2-128.int8.onnx") && err.contains("SHA-256"),
+        "{err}"
+    );
+
+    cfg.enhancer.model = repo().join(LITE_INT8);
+    cfg.enhancer.scale = 4;
+    let err = start(&cfg).expect("scale mismatch refused");
+    assert!(
+        err.contains("upscales x2") && err.contains("enhancer.scale = 4"),
+        "{err}"
+    );
+}
