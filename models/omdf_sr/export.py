@@ -36,7 +36,9 @@ from model import OmDFSR, count_parameters, macs_per_lr_pixel  # noqa: E402
 
 
 def origins(size: int, tile: int, overlap: int):
-    """Tile origins covering [0, size): step tile - overlap, the last one flush with the edge."""
+    """Tile origins covering [0, size): step tile - overlap, the last one flush with the edge (as
+    many tiles as endo-edge's Tiler, which spreads them evenly instead; the reported metrics were
+    computed with these)."""
     if size <= tile:
         return [0]
     out, x = [], 0
