@@ -698,11 +698,14 @@ pub struct EnhancerConfig {
     /// Enhance every Nth frame, 1 to 1000, for `every-nth` or without odometry. Default 1.
     pub every_nth: u32,
     /// The OmDF-SR network (ONNX, contract in models/omdf_sr/export.py), for `omdf-sr`; its
-    /// scale must equal `enhancer.scale`. Default `models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx`.
+    /// scale must equal `enhancer.scale`. Default `models/omdf_sr/omdf-sr-lite-x2-248x328.onnx`.
     pub model: PathBuf,
     /// Overlap of neighbouring tiles in low-resolution pixels, 0 to 32, blended seamlessly.
     /// Default 8.
     pub overlap: u32,
+    /// Threads that run the tiles of an enhanced frame, 1 to 16, for `omdf-sr`; the image does
+    /// not depend on it. Default 2.
+    pub threads: u32,
 }
 
 impl Default for EnhancerConfig {
@@ -712,8 +715,9 @@ impl Default for EnhancerConfig {
             scale: 2,
             select: EnhanceSelect::Keyframes,
             every_nth: 1,
-            model: PathBuf::from("models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx"),
+            model: PathBuf::from("models/omdf_sr/omdf-sr-lite-x2-248x328.onnx"),
             overlap: 8,
+            threads: 2,
         }
     }
 }

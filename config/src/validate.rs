@@ -103,6 +103,7 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     }
     p.range("enhancer.every_nth", e.every_nth, 1, 1000);
     p.range("enhancer.overlap", e.overlap, 0, 32);
+    p.range("enhancer.threads", e.threads, 1, 16);
     if e.kind == EnhancerKind::OmdfSr && e.model.as_os_str().is_empty() {
         p.push("enhancer.model", &"(empty)", "an ONNX file of OmDF-SR when enhancer.kind = \"omdf-sr\"");
     }

@@ -37,6 +37,9 @@ pub struct SrEvalArgs {
     /// Tile overlap in LR pixels.
     #[arg(long, default_value_t = 8)]
     overlap: u32,
+    /// Threads that run the tiles (1 to 16); the result does not depend on it.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
+    threads: u32,
     /// Print the means as one JSON object, as the last line.
     #[arg(long)]
     json: bool,
@@ -127,7 +130,7 @@ pub fn sr_eval(args: SrEvalArgs) -> Result<std::process::ExitCode> {
         );
     }
     let tile = net.tile();
-    let mut sr = models::SrFrames::new(net, args.overlap);
+    let mut sr = models::SrFrames::with_threads(net, args.overlap, args.threads as usize)?;
     let s = args.scale;
     let images = hr_images(&args)?;
     let mut rows = Vec::new();
@@ -149,7 +152,7 @@ pub fn sr_eval(args: SrEvalArgs) -> Result<std::process::ExitCode> {
         let bic = resize(&lr, lw, lh, w, h, FilterType::CatmullRom)?;
         let lan = resize(&lr, lw, lh, w, h, FilterType::Lanczos3)?;
         let mut out = vec![0u8; hr.len()];
-        sr.net_mut().reset();
+        sr.reset();
         let t = Instant::now();
         sr.run(&lr, lw, lh, &mut out)
             .with_context(|| format!("{name}: super-resolution failed"))?;

@@ -366,7 +366,7 @@ fn sr_eval_prints_psnr_and_ssim_per_image_and_as_json() {
     std::fs::create_dir_all(&dir).expect("dir");
     let img = image::RgbImage::from_fn(96, 80, |x, y| image::Rgb([(x * 2) as u8, (y * 3) as u8, ((x * y) % 256) as u8]));
     img.save(dir.join("a.png")).expect("png");
-    let model = "models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx";
+    let model = "models/omdf_sr/omdf-sr-lite-x2-248x328.int8.onnx";
     let out = bin().args(["sr-eval", "--model", model, "--json", "--images"]).arg(&dir).output().expect("runs");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);

@@ -1,7 +1,6 @@
 #!/usr/bin/env python3
 """onnxruntime's time per 640x480 frame for OmDF-SR ONNX files, tiled as endo-edge tiles (same
-tile shape, overlap 8 and tile count; the last tile here sits flush with the edge, where
-endo-edge spreads the tiles evenly), on a fixed number of threads; and the machine's dense fp32
+tile shape, overlap 8, tile count and placement), on a fixed number of threads; and the machine's dense fp32
 matrix-multiply rate (numpy 4096x4096 sgemm) in the same run, as the ceiling to compare with.
 
     python models/omdf_sr/bench_speed.py --threads 2 FILE.onnx [FILE.int8.onnx ...]

@@ -36,17 +36,12 @@ from model import OmDFSR, count_parameters, macs_per_lr_pixel  # noqa: E402
 
 
 def origins(size: int, tile: int, overlap: int):
-    """Tile origins covering [0, size): step tile - overlap, the last one flush with the edge (as
-    many tiles as endo-edge's Tiler, which spreads them evenly instead; the reported metrics were
-    computed with these)."""
+    """Tile origins covering [0, size) as endo-edge's `models::Tiler` places them: as few tiles
+    as an overlap of at least `overlap` allows, spread evenly from 0 to size - tile."""
     if size <= tile:
         return [0]
-    out, x = [], 0
-    while x + tile < size:
-        out.append(x)
-        x += tile - overlap
-    out.append(size - tile)
-    return out
+    n = -(-(size - tile) // (tile - overlap)) + 1
+    return [i * (size - tile) // (n - 1) for i in range(n)]
 
 
 def ramp(n: int, r: int):
@@ -161,6 +156,14 @@ def main():
     ap.add_argument("--real", help="a folder of real frames (downscaled, then super-resolved)")
     ap.add_argument("--train-log", help="the training log (JSON) to summarise in the report")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fp32-nodes", nargs="*", default=["/head/Conv", "/body_conv/Conv", "/deaf/edge/Conv", "/rec/Conv"],
+                    help="nodes left in float32 by the int8 quantisation (default: the first convolution and the last three)")
+    ap.add_argument("--calibration", choices=["minmax", "percentile", "entropy"], default="percentile",
+                    help="how activation ranges are calibrated for int8 (percentile and entropy hold every "
+                         "activation of the calibration tiles: the paper network needs minmax in 24 GiB)")
+    ap.add_argument("--quantise-attention", action="store_true",
+                    help="also quantise the attention products (QK^T, A_s V, K^T Q, V A_c); by default they stay "
+                         "float32: an attention map in uint8 has steps of 1/255 where its weights are about 1/64")
     ap.add_argument("--out", required=True, help="output path without extension")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -191,11 +194,23 @@ def main():
 
     pre = f"{args.out}.pre.onnx"
     quant_pre_process(fp32, pre, skip_symbolic_shape=True)
+    keep = list(args.fp32_nodes)
+    # The layers on pooled vectors (squeeze-excitation, DAFM's weights) cost nothing and set
+    # gains for whole feature maps: they stay float32.
+    keep += [nd.name for nd in onnx.load(pre).graph.node
+             if nd.op_type in ("Conv", "Gemm", "MatMul") and ("/se/" in nd.name or "/dafm/" in nd.name)]
+    if not args.quantise_attention:
+        # The attention products are the MatMuls of an OSA other than its qkv projection.
+        keep += [nd.name for nd in onnx.load(pre).graph.node
+                 if nd.op_type == "MatMul" and "/osa/" in nd.name and "/qkv/" not in nd.name]
+    args.fp32_nodes = keep
     calib = sim_hr_frames(args.calib, s)
     t0 = time.time()
     quantize_static(pre, int8, Calib(calib, (th, tw), s, n, c), quant_format=QuantFormat.QDQ, per_channel=False,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    op_types_to_quantize=["Conv", "MatMul", "Gemm"], calibrate_method=CalibrationMethod.MinMax)
+                    op_types_to_quantize=["Conv", "MatMul", "Gemm"], nodes_to_exclude=args.fp32_nodes,
+                    calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+                                      "entropy": CalibrationMethod.Entropy}[args.calibration])
     Path(pre).unlink()
     print(f"{int8}: quantised in {time.time() - t0:.0f} s", flush=True)
     sess8 = ort.InferenceSession(int8, so, providers=["CPUExecutionProvider"])
@@ -209,7 +224,8 @@ def main():
         "parameters": count_parameters(model), "macs_per_lr_pixel": round(macs_per_lr_pixel(model)),
         "onnx_vs_pytorch_max_abs": max_abs, "int8_vs_pytorch_max_abs": max_abs8,
         "ops_fp32": op_histogram(fp32)[0], "high_rank_transposes_fp32": op_histogram(fp32)[1],
-        "ops_int8": op_histogram(int8)[0],
+        "ops_int8": op_histogram(int8)[0], "int8_fp32_nodes": args.fp32_nodes,
+        "int8_calibration": args.calibration,
         "sha256": {Path(fp32).name: sha256(fp32), Path(int8).name: sha256(int8)},
     }
     for name, se in (("fp32", sess), ("int8", sess8)):

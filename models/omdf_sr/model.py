@@ -54,14 +54,32 @@ class Preset:
     ffn_expand: float
     lcb_expand: float
     esa_channels: int
+    # "exact": softmax as usual. "clipped": exp of the logits clipped to +-LOGIT_CLIP over their
+    # sum, without the row maximum (see `attention_softmax`).
+    softmax: str = "exact"
 
 
 PRESETS = {
     # The paper's sizes (Omni-SR's: 64 channels, 5 OSAGs of one block, window 8).
     "paper": Preset("paper", channels=64, groups=5, window=8, ffn_expand=2.0, lcb_expand=2.0, esa_channels=16),
-    # Sized for a 640x480 keyframe on two CPU cores (see models/omdf_sr/README.md).
-    "lite": Preset("lite", channels=24, groups=2, window=8, ffn_expand=1.5, lcb_expand=1.5, esa_channels=8),
+    # Sized for a 640x480 keyframe on two CPU cores in tract (see models/omdf_sr/README.md): one
+    # OSAG (Meso + Global OSA, DAFM, LCB, ESA), 16 channels, the clipped softmax.
+    "lite": Preset("lite", channels=16, groups=1, window=8, ffn_expand=1.0, lcb_expand=1.0, esa_channels=4,
+                   softmax="clipped"),
 }
+
+LOGIT_CLIP = 30.0
+
+
+def attention_softmax(x, kind: str):
+    """Softmax over the last axis. `clipped` is softmax(clip(x, -30, 30)) computed as exp / sum
+    without subtracting the row maximum: the clip alone keeps exp finite and the sum positive
+    (e^30 * 64 fits float32), and it exports to element-wise ops and one sum, where tract's
+    row maximum over rows of 16-64 values cost more than the rest of the softmax."""
+    if kind == "exact":
+        return torch.softmax(x, dim=-1)
+    e = torch.exp(torch.clamp(x, -LOGIT_CLIP, LOGIT_CLIP))
+    return e / e.sum(dim=-1, keepdim=True)
 
 
 class LayerNorm2d(nn.Module):
@@ -74,9 +92,10 @@ class LayerNorm2d(nn.Module):
         self.eps = eps
 
     def forward(self, x):
-        mu = x.mean(dim=1, keepdim=True)
-        var = (x - mu).pow(2).mean(dim=1, keepdim=True)
-        return (x - mu) / torch.sqrt(var + self.eps) * self.weight + self.bias
+        d = x - x.mean(dim=1, keepdim=True)
+        # The reciprocal is taken on the one-channel variance, not divided into every channel.
+        r = torch.rsqrt((d * d).mean(dim=1, keepdim=True) + self.eps)
+        return d * r * self.weight + self.bias
 
 
 class SqueezeExcitation(nn.Module):
@@ -109,10 +128,16 @@ class LCB(nn.Module):
         return x + self.project(y)
 
 
+def dims(x):
+    """The shape as Python ints: an exported graph then has constant shapes instead of
+    Shape/Gather chains (the tile shape is fixed at export)."""
+    return tuple(int(v) for v in x.shape)
+
+
 def partition(x, p: int, mode: str):
     """(B, C, H, W) -> (B * H*W/p^2, p^2, C): P x P windows (`meso`) or a dilated grid with
     p x p points spread over the frame (`global`)."""
-    b, c, h, w = x.shape
+    b, c, h, w = dims(x)
     if mode == "meso":
         x = x.view(b, c, h // p, p, w // p, p).permute(0, 2, 4, 3, 5, 1)
     else:
@@ -132,16 +157,18 @@ def merge(t, b: int, c: int, h: int, w: int, p: int, mode: str):
 class OSA(nn.Module):
     """Omni self-attention on tokens (eq. 1-4): spatial and channel streams, before fusion."""
 
-    def __init__(self, c: int):
+    def __init__(self, c: int, softmax: str = "exact"):
         super().__init__()
         self.qkv = nn.Linear(c, 3 * c)  # W^Q, W^K, W^V (eq. 1)
         self.c = c
+        self.softmax = softmax
 
     def forward(self, tokens):
-        n = tokens.shape[1]
+        n = int(tokens.shape[1])
         q, k, v = self.qkv(tokens).split(self.c, dim=-1)
-        a_s = torch.softmax(q @ k.transpose(1, 2) / math.sqrt(self.c), dim=-1)  # (eq. 2) N x N
-        a_c = torch.softmax(k.transpose(1, 2) @ q / math.sqrt(n), dim=-1)  # (eq. 3) C x C
+        # 1/sqrt(C) scales Q (N x C values) rather than the N x N product: the same result.
+        a_s = attention_softmax((q * (1.0 / math.sqrt(self.c))) @ k.transpose(1, 2), self.softmax)  # (eq. 2) N x N
+        a_c = attention_softmax(k.transpose(1, 2) @ q / math.sqrt(n), self.softmax)  # (eq. 3) C x C
         return a_s @ v, v @ a_c  # the two streams of eq. 4
 
 
@@ -171,10 +198,10 @@ class DAFM(nn.Module):
 class OSAB(nn.Module):
     """One OSA block (Meso on windows or Global on a dilated grid) with its FFN."""
 
-    def __init__(self, c: int, window: int, mode: str, ffn_expand: float):
+    def __init__(self, c: int, window: int, mode: str, ffn_expand: float, softmax: str = "exact"):
         super().__init__()
         self.norm1 = LayerNorm2d(c)
-        self.osa = OSA(c)
+        self.osa = OSA(c, softmax)
         self.dafm = DAFM(c)
         self.proj = nn.Conv2d(c, c, 1)
         self.norm2 = LayerNorm2d(c)
@@ -184,7 +211,7 @@ class OSAB(nn.Module):
         self.mode = mode
 
     def forward(self, x, state):
-        b, c, hh, ww = x.shape
+        b, c, hh, ww = dims(x)
         y = self.norm1(x)
         ys, yc = self.osa(partition(y, self.window, self.mode))
         # Both streams go back to NCHW in one rearrangement.
@@ -210,7 +237,7 @@ class ESA(nn.Module):
     def forward(self, x):
         c1 = self.conv1(x)
         c2 = F.max_pool2d(self.conv2(c1), kernel_size=7, stride=3)
-        c3 = F.interpolate(self.conv3(c2), size=x.shape[2:], mode="bilinear", align_corners=False)
+        c3 = F.interpolate(self.conv3(c2), size=dims(x)[2:], mode="bilinear", align_corners=False)
         return x * torch.sigmoid(self.conv4(c3 + self.conv_f(c1)))
 
 
@@ -219,8 +246,8 @@ class OSAG(nn.Module):
         super().__init__()
         c = p.channels
         self.lcb = LCB(c, p.lcb_expand)
-        self.meso = OSAB(c, p.window, "meso", p.ffn_expand)
-        self.glob = OSAB(c, p.window, "global", p.ffn_expand)
+        self.meso = OSAB(c, p.window, "meso", p.ffn_expand, p.softmax)
+        self.glob = OSAB(c, p.window, "global", p.ffn_expand, p.softmax)
         self.conv = nn.Conv2d(c, c, 3, padding=1)
         self.esa = ESA(c, p.esa_channels)
 
@@ -282,8 +309,11 @@ class OmDFSR(nn.Module):
             x, sm, sg = g(x, state[:, 2 * i], state[:, 2 * i + 1])
             new += [sm, sg]
         xdf = self.deaf(self.body_conv(x))
-        # Nearest enlargement as channel repeat + the same pixel shuffle: no resize operator.
-        near = self.shuffle(lr.repeat_interleave(self.scale * self.scale, dim=1))
+        # Nearest enlargement as a channel repeat (broadcast, then reshape) + the same pixel
+        # shuffle: no resize operator.
+        b, _, h, w = dims(lr)
+        ss = self.scale * self.scale
+        near = self.shuffle(lr[:, :, None].expand(b, 3, ss, h, w).reshape(b, 3 * ss, h, w))
         hr = self.shuffle(self.rec(x0 + xdf)) + near  # (eq. 11)
         return hr, torch.stack(new, dim=1)
 

@@ -13,8 +13,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from data import bicubic_down, psnr_y, y_channel  # noqa: E402
-from model import (DAFM, DEAF, LCB, OSA, OSAB, OSAG, OmDFSR, PRESETS, count_parameters, merge,  # noqa: E402
-                   partition)
+from model import (DAFM, DEAF, LCB, LOGIT_CLIP, OSA, OSAB, OSAG, OmDFSR, PRESETS,  # noqa: E402
+                   attention_softmax, count_parameters, merge, partition)
 
 torch.manual_seed(0)
 
@@ -41,6 +41,17 @@ def test_untrained_network_starts_at_the_nearest_enlargement():
     hr, _ = m(x, m.zero_state())
     near = x.repeat_interleave(2, dim=2).repeat_interleave(2, dim=3)
     assert (hr - near).abs().max() < 0.05
+
+
+def test_clipped_softmax_is_the_softmax_of_clipped_logits_and_stays_finite():
+    x = torch.randn(7, 64, 64) * 5
+    assert torch.allclose(attention_softmax(x, "clipped"), torch.softmax(x, dim=-1), atol=1e-6)
+    # Far outside the clip: no overflow, no 0/0, rows still sum to one.
+    big = torch.tensor([[1e4, -1e4, 0.0], [-1e4, -1e4, -1e4]])
+    y = attention_softmax(big, "clipped")
+    assert torch.isfinite(y).all()
+    assert torch.allclose(y.sum(-1), torch.ones(2))
+    assert torch.allclose(y, torch.softmax(big.clamp(-LOGIT_CLIP, LOGIT_CLIP), dim=-1))
 
 
 @pytest.mark.parametrize("mode", ["meso", "global"])

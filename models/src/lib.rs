@@ -105,6 +105,17 @@ fn weight(p: u32, start: u32, tile: u32, len: u32, ramp: f32) -> f32 {
 /// Cuts frames into fixed-shape tiles, runs a model on each and blends the results.
 #[derive(Debug)]
 pub struct Tiler {
+    geo: Geometry,
+    /// Input and output tile buffers, one pair per worker (more are added, once, when a run
+    /// asks for more workers than before).
+    bufs: Vec<(Vec<f32>, Vec<f32>)>,
+    acc: Vec<f32>,
+    wsum: Vec<f32>,
+}
+
+/// The fixed geometry of a [`Tiler`].
+#[derive(Debug, Clone)]
+struct Geometry {
     width: u32,
     height: u32,
     tile_w: u32,
@@ -113,10 +124,60 @@ pub struct Tiler {
     xs: Vec<u32>,
     ys: Vec<u32>,
     ramp: f32,
-    input: Vec<f32>,
-    output: Vec<f32>,
-    acc: Vec<f32>,
-    wsum: Vec<f32>,
+}
+
+impl Geometry {
+    fn origin(&self, tile: usize) -> (u32, u32) {
+        (self.xs[tile % self.xs.len()], self.ys[tile / self.xs.len()])
+    }
+
+    /// Copies the tile at `(x0, y0)` of the RGB8 frame into planar `[0, 1]` values, replicating
+    /// the frame's edge where the tile reaches past it.
+    fn fill(&self, frame: &[u8], (x0, y0): (u32, u32), input: &mut [f32]) {
+        let (w, h, tw, th) = (self.width, self.height, self.tile_w, self.tile_h);
+        let tile_px = (tw * th) as usize;
+        for ty in 0..th {
+            let sy = (y0 + ty).min(h - 1);
+            for tx in 0..tw {
+                let sx = (x0 + tx).min(w - 1);
+                let i = ((sy * w + sx) * 3) as usize;
+                let t = (ty * tw + tx) as usize;
+                for c in 0..3 {
+                    input[c * tile_px + t] = f32::from(frame[i + c]) / 255.0;
+                }
+            }
+        }
+    }
+
+    /// Adds a tile's planar output, weighted, into the frame's accumulators.
+    fn blend(&self, (x0, y0): (u32, u32), output: &[f32], acc: &mut [f32], wsum: &mut [f32]) {
+        let (w, h, tw, th, s) = (self.width, self.height, self.tile_w, self.tile_h, self.scale);
+        let (ow, oh) = (w * s, h * s);
+        let (otw, oth) = (tw * s, th * s);
+        let out_tile_px = (otw * oth) as usize;
+        // Only the part of the tile inside the frame contributes.
+        let (vw, vh) = ((w - x0).min(tw) * s, (h - y0).min(th) * s);
+        for oy in 0..vh {
+            let gy = y0 * s + oy;
+            let wy = weight(gy, y0 * s, oth, oh, self.ramp);
+            for ox in 0..vw {
+                let gx = x0 * s + ox;
+                let wgt = wy * weight(gx, x0 * s, otw, ow, self.ramp);
+                let g = (gy * ow + gx) as usize;
+                let t = (oy * otw + ox) as usize;
+                for c in 0..3 {
+                    acc[g * 3 + c] += wgt * output[c * out_tile_px + t];
+                }
+                wsum[g] += wgt;
+            }
+        }
+    }
+}
+
+/// What the workers of a parallel run share: whose turn it is to blend, and the first error.
+struct Turn<E: std::error::Error> {
+    next: usize,
+    failed: Option<TileError<E>>,
 }
 
 impl Tiler {
@@ -134,16 +195,17 @@ impl Tiler {
         let tile_px = tile_w as usize * tile_h as usize;
         let out_px = width as usize * height as usize * s * s;
         Ok(Self {
-            width,
-            height,
-            tile_w,
-            tile_h,
-            scale,
-            xs: origins(width, tile_w, overlap),
-            ys: origins(height, tile_h, overlap),
-            ramp: (overlap.max(1) * scale) as f32,
-            input: vec![0.0; 3 * tile_px],
-            output: vec![0.0; 3 * tile_px * s * s],
+            geo: Geometry {
+                width,
+                height,
+                tile_w,
+                tile_h,
+                scale,
+                xs: origins(width, tile_w, overlap),
+                ys: origins(height, tile_h, overlap),
+                ramp: (overlap.max(1) * scale) as f32,
+            },
+            bufs: vec![(vec![0.0; 3 * tile_px], vec![0.0; 3 * tile_px * s * s])],
             acc: vec![0.0; 3 * out_px],
             wsum: vec![0.0; out_px],
         })
@@ -151,68 +213,101 @@ impl Tiler {
 
     /// Tile origins along x and y.
     pub fn origins(&self) -> (&[u32], &[u32]) {
-        (&self.xs, &self.ys)
+        (&self.geo.xs, &self.geo.ys)
     }
 
     /// Number of tiles per frame.
     pub fn tiles(&self) -> usize {
-        self.xs.len() * self.ys.len()
+        self.geo.xs.len() * self.geo.ys.len()
     }
 
     /// Runs `model` on every tile of the RGB8 frame `frame` (`3 × width × height` bytes) and
     /// writes the blended RGB8 result to `out` (`3 × width·scale × height·scale` bytes). The model
     /// reads planar `[0, 1]` input and writes planar output of `scale` × the tile's size.
-    pub fn run<E, F>(&mut self, frame: &[u8], out: &mut [u8], mut model: F) -> Result<(), TileError<E>>
+    pub fn run<E, F>(&mut self, frame: &[u8], out: &mut [u8], model: F) -> Result<(), TileError<E>>
     where
-        E: std::error::Error,
-        F: FnMut(&[f32], &mut [f32]) -> Result<(), E>,
+        E: std::error::Error + Send,
+        F: FnMut(&[f32], &mut [f32]) -> Result<(), E> + Send,
     {
-        let (w, h, tw, th, s) = (self.width, self.height, self.tile_w, self.tile_h, self.scale);
-        let expect_in = w as usize * h as usize * 3;
+        self.run_parallel(frame, out, &mut [model])
+    }
+
+    /// [`Tiler::run`] with one model per worker, each on its own thread (tiles are dealt out in
+    /// turn: worker `k` takes tiles `k`, `k + n`, …). Tiles are blended in the same order as by
+    /// one worker, so the result does not depend on the number of workers or their timing. One
+    /// worker runs on the calling thread. The first model error stops every worker.
+    pub fn run_parallel<E, F>(&mut self, frame: &[u8], out: &mut [u8], workers: &mut [F]) -> Result<(), TileError<E>>
+    where
+        E: std::error::Error + Send,
+        F: FnMut(&[f32], &mut [f32]) -> Result<(), E> + Send,
+    {
+        let geo = &self.geo;
+        let expect_in = geo.width as usize * geo.height as usize * 3;
         if frame.len() != expect_in {
             return Err(TileError::Buffer { what: "frame", expected: expect_in, got: frame.len() });
         }
-        let expect_out = expect_in * (s * s) as usize;
+        let expect_out = expect_in * (geo.scale * geo.scale) as usize;
         if out.len() != expect_out {
             return Err(TileError::Buffer { what: "output", expected: expect_out, got: out.len() });
         }
+        if workers.is_empty() {
+            return Err(TileError::Buffer { what: "workers", expected: 1, got: 0 });
+        }
+        while self.bufs.len() < workers.len() {
+            let pair = self.bufs[0].clone();
+            self.bufs.push(pair);
+        }
         self.acc.fill(0.0);
         self.wsum.fill(0.0);
-        let (ow, oh) = (w * s, h * s);
-        let (otw, oth) = (tw * s, th * s);
-        let tile_px = (tw * th) as usize;
-        let out_tile_px = (otw * oth) as usize;
-        for yi in 0..self.ys.len() {
-            for xi in 0..self.xs.len() {
-                let (x0, y0) = (self.xs[xi], self.ys[yi]);
-                for ty in 0..th {
-                    let sy = (y0 + ty).min(h - 1);
-                    for tx in 0..tw {
-                        let sx = (x0 + tx).min(w - 1);
-                        let i = ((sy * w + sx) * 3) as usize;
-                        let t = (ty * tw + tx) as usize;
-                        for c in 0..3 {
-                            self.input[c * tile_px + t] = f32::from(frame[i + c]) / 255.0;
+        let tiles = self.tiles();
+        let n = workers.len().min(tiles);
+        if n == 1 {
+            let (input, output) = &mut self.bufs[0];
+            for t in 0..tiles {
+                let o = geo.origin(t);
+                geo.fill(frame, o, input);
+                workers[0](input, output).map_err(|source| TileError::Model { x: o.0, y: o.1, source })?;
+                geo.blend(o, output, &mut self.acc, &mut self.wsum);
+            }
+        } else {
+            let shared = std::sync::Mutex::new((Turn { next: 0, failed: None }, &mut self.acc, &mut self.wsum));
+            let turn_changed = std::sync::Condvar::new();
+            std::thread::scope(|scope| {
+                for (k, (model, (input, output))) in workers.iter_mut().zip(self.bufs.iter_mut()).take(n).enumerate() {
+                    let (shared, turn_changed) = (&shared, &turn_changed);
+                    scope.spawn(move || {
+                        for t in (k..tiles).step_by(n) {
+                            let o = geo.origin(t);
+                            geo.fill(frame, o, input);
+                            let result = model(input, output);
+                            // A poisoned lock means another worker panicked; the scope
+                            // re-raises that panic, so this one just stops.
+                            let Ok(mut guard) = shared.lock() else { return };
+                            if let Err(source) = result {
+                                guard.0.failed.get_or_insert(TileError::Model { x: o.0, y: o.1, source });
+                                turn_changed.notify_all();
+                                return;
+                            }
+                            while guard.0.next != t && guard.0.failed.is_none() {
+                                guard = match turn_changed.wait(guard) {
+                                    Ok(g) => g,
+                                    Err(_) => return,
+                                };
+                            }
+                            if guard.0.failed.is_some() {
+                                return;
+                            }
+                            let (turn, acc, wsum) = &mut *guard;
+                            geo.blend(o, output, acc, wsum);
+                            turn.next += 1;
+                            turn_changed.notify_all();
                         }
-                    }
+                    });
                 }
-                model(&self.input, &mut self.output).map_err(|source| TileError::Model { x: x0, y: y0, source })?;
-                // Only the part of the tile inside the frame contributes.
-                let (vw, vh) = ((w - x0).min(tw) * s, (h - y0).min(th) * s);
-                for oy in 0..vh {
-                    let gy = y0 * s + oy;
-                    let wy = weight(gy, y0 * s, oth, oh, self.ramp);
-                    for ox in 0..vw {
-                        let gx = x0 * s + ox;
-                        let wgt = wy * weight(gx, x0 * s, otw, ow, self.ramp);
-                        let g = (gy * ow + gx) as usize;
-                        let t = (oy * otw + ox) as usize;
-                        for c in 0..3 {
-                            self.acc[g * 3 + c] += wgt * self.output[c * out_tile_px + t];
-                        }
-                        self.wsum[g] += wgt;
-                    }
-                }
+            });
+            let (turn, _, _) = shared.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner);
+            if let Some(e) = turn.failed {
+                return Err(e);
             }
         }
         for (g, &ws) in self.wsum.iter().enumerate() {
@@ -270,6 +365,59 @@ mod tests {
         assert_eq!(one.tiles(), 1);
         one.run(&f, &mut whole, repeat(w, h, 2)).expect("runs");
         assert_eq!(tiled, whole);
+    }
+
+    /// A model whose output depends on its whole tile (a tile mean added to every pixel), so
+    /// blending order and overlaps matter.
+    fn nonlocal(tw: usize, th: usize, s: usize) -> impl FnMut(&[f32], &mut [f32]) -> Result<(), Infallible> + Send {
+        let mut inner = repeat(tw, th, s);
+        move |input, output| {
+            inner(input, output)?;
+            let mean = input.iter().sum::<f32>() / input.len() as f32;
+            output.iter_mut().for_each(|v| *v = (*v * 0.7 + mean * 0.3).min(1.0));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn parallel_workers_give_the_single_worker_result_exactly() {
+        let (w, h) = (101, 67);
+        let f = frame(w, h);
+        let mut t = Tiler::new(w as u32, h as u32, 24, 16, 6, 2).expect("geometry");
+        let mut one = vec![0u8; w * h * 12];
+        t.run(&f, &mut one, nonlocal(24, 16, 2)).expect("runs");
+        for n in [2, 3, 7, 64] {
+            let mut workers: Vec<_> = (0..n).map(|_| nonlocal(24, 16, 2)).collect();
+            let mut many = vec![0u8; w * h * 12];
+            t.run_parallel(&f, &mut many, &mut workers).expect("runs");
+            assert_eq!(one, many, "{n} workers");
+        }
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("tile refused")]
+    struct Refused;
+
+    #[test]
+    fn a_failing_worker_stops_the_run_with_its_tile() {
+        let (w, h) = (64, 48);
+        let f = frame(w, h);
+        let mut t = Tiler::new(w as u32, h as u32, 16, 16, 4, 2).expect("geometry");
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        let mut workers: Vec<_> = (0..2)
+            .map(|k| {
+                let calls = &calls;
+                move |_: &[f32], _: &mut [f32]| {
+                    let c = calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    if k == 1 && c >= 2 { Err(Refused) } else { Ok(()) }
+                }
+            })
+            .collect();
+        let mut out = vec![0u8; w * h * 12];
+        let e = t.run_parallel(&f, &mut out, &mut workers).expect_err("a worker fails");
+        assert!(matches!(e, TileError::Model { .. }), "{e}");
+        assert!(e.to_string().ends_with("tile refused"), "{e}");
+        assert!(calls.load(std::sync::atomic::Ordering::SeqCst) < t.tiles(), "the run stopped early");
     }
 
     #[test]

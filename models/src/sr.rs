@@ -298,6 +298,16 @@ impl SrNet {
         Ok(())
     }
 
+    /// Moves the tile states `other` has gathered this frame into this network's.
+    fn absorb(&mut self, other: &mut SrNet) {
+        for (a, b) in self.acc.iter_mut().zip(other.acc.iter_mut()) {
+            *a += *b;
+            *b = 0.0;
+        }
+        self.tiles_in_frame += other.tiles_in_frame;
+        other.tiles_in_frame = 0;
+    }
+
     /// Ends a frame: the mean of its tiles' states becomes the state the next frame reads.
     /// Non-finite states are dropped (the next frame starts from zeros).
     pub fn end_frame(&mut self) {
@@ -313,27 +323,52 @@ impl SrNet {
     }
 }
 
-/// A whole-frame super-resolver: an [`SrNet`] with a [`Tiler`] for one frame size.
+/// A whole-frame super-resolver: an [`SrNet`] with a [`Tiler`] for one frame size, and
+/// optionally more copies of the network so tiles run on several threads.
 #[derive(Debug)]
 pub struct SrFrames {
-    net: SrNet,
+    /// The first network and its copies, one per worker thread; all carry the same state.
+    nets: Vec<SrNet>,
     tiler: Option<(u32, u32, Tiler)>,
     overlap: u32,
 }
 
 impl SrFrames {
-    /// Tiles overlapping by `overlap` LR pixels (at most half a tile).
+    /// Tiles overlapping by `overlap` LR pixels (at most half a tile), run on one thread.
     pub fn new(net: SrNet, overlap: u32) -> Self {
         Self {
-            net,
+            nets: vec![net],
             tiler: None,
             overlap,
         }
     }
 
+    /// As [`SrFrames::new`], with the tiles of each frame run on `threads` threads (at least
+    /// one); each thread has its own copy of the network's run state, the optimised plan is
+    /// shared. A frame's image does not depend on the number of threads (tiles are blended in
+    /// a fixed order); the carried state only to float rounding (tile states are summed per
+    /// thread first).
+    pub fn with_threads(net: SrNet, overlap: u32, threads: usize) -> Result<Self, ModelError> {
+        let mut nets = Vec::with_capacity(threads.max(1));
+        for _ in 1..threads.max(1) {
+            nets.push(net.try_clone()?);
+        }
+        nets.insert(0, net);
+        Ok(Self {
+            nets,
+            tiler: None,
+            overlap,
+        })
+    }
+
+    /// The number of threads that run a frame's tiles.
+    pub fn threads(&self) -> usize {
+        self.nets.len()
+    }
+
     /// The network.
     pub fn net(&self) -> &SrNet {
-        &self.net
+        &self.nets[0]
     }
 
     /// Tile origins (x, then y, in LR pixels) of the last frame size run.
@@ -341,13 +376,14 @@ impl SrFrames {
         self.tiler.as_ref().map(|(_, _, t)| t.origins())
     }
 
-    /// The network, mutable (to reset its state).
-    pub fn net_mut(&mut self) -> &mut SrNet {
-        &mut self.net
+    /// Forgets the previous frames' state (a new sequence starts).
+    pub fn reset(&mut self) {
+        self.nets.iter_mut().for_each(SrNet::reset);
     }
 
     /// Super-resolves an RGB8 frame of `w × h` into `out` (`3 · w·s · h·s` bytes). The tiler is
-    /// (re)made only when the frame size changes.
+    /// (re)made only when the frame size changes. The mean state of all the frame's tiles, over
+    /// every thread, becomes the state the next frame reads.
     pub fn run(
         &mut self,
         rgb: &[u8],
@@ -355,19 +391,31 @@ impl SrFrames {
         h: u32,
         out: &mut [u8],
     ) -> Result<(), TileError<ModelError>> {
-        let (th, tw) = self.net.tile();
+        let (th, tw) = self.nets[0].tile();
         let mut slot = match self.tiler.take() {
             Some(t) if (t.0, t.1) == (w, h) => t,
             _ => (
                 w,
                 h,
-                Tiler::new(w, h, tw, th, self.overlap, self.net.scale()).map_err(widen)?,
+                Tiler::new(w, h, tw, th, self.overlap, self.nets[0].scale()).map_err(widen)?,
             ),
         };
-        let net = &mut self.net;
-        let r = slot.2.run(rgb, out, |i, o| net.run_tile(i, o));
+        let mut workers: Vec<_> = self
+            .nets
+            .iter_mut()
+            .map(|net| move |i: &[f32], o: &mut [f32]| net.run_tile(i, o))
+            .collect();
+        let r = slot.2.run_parallel(rgb, out, &mut workers);
+        drop(workers);
         self.tiler = Some(slot);
-        self.net.end_frame();
+        let (first, rest) = self.nets.split_at_mut(1);
+        for other in rest.iter_mut() {
+            first[0].absorb(other);
+        }
+        first[0].end_frame();
+        for other in rest.iter_mut() {
+            other.carried.copy_from_slice(&first[0].carried);
+        }
         r
     }
 }

@@ -159,11 +159,13 @@ pub fn standard_pipeline(
                     e.scale
                 )));
             }
+            let frames = models::SrFrames::with_threads(net, e.overlap, e.threads as usize)
+                .map_err(|err| runner::PipelineError::Setup(format!("enhancer.model: {err}")))?;
             b = b.max_scale(e.scale).stage(
                 "enhance",
                 rings.enhance.capacity,
                 rings.enhance.when_full,
-                Box::new(sr::SrEnhancer::new(net, e.overlap, e.every_nth).on_keyframes(on_keyframes)),
+                Box::new(sr::SrEnhancer::new(frames, e.every_nth).on_keyframes(on_keyframes)),
             );
         }
         EnhancerKind::None => {}

@@ -13,10 +13,10 @@ pub struct SrEnhancer {
 }
 
 impl SrEnhancer {
-    /// A stage running `net` (tiles overlapping by `overlap` pixels) every `every_nth` frame.
-    pub fn new(net: models::SrNet, overlap: u32, every_nth: u32) -> Self {
+    /// A stage running `sr` every `every_nth` frame.
+    pub fn new(sr: models::SrFrames, every_nth: u32) -> Self {
         Self {
-            sr: models::SrFrames::new(net, overlap),
+            sr,
             every_nth: u64::from(every_nth.max(1)),
             on_keyframes: false,
         }

@@ -11,7 +11,8 @@ fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-const LITE_INT8: &str = "models/omdf_sr/omdf-sr-lite-x2-128.int8.onnx";
+const LITE: &str = "models/omdf_sr/omdf-sr-lite-x2-248x328.onnx";
+const LITE_INT8: &str = "models/omdf_sr/omdf-sr-lite-x2-248x328.int8.onnx";
 const PAPER_INT8: &str = "models/omdf_sr/omdf-sr-paper-x2-128.int8.onnx";
 
 /// The smallest PSNR-Y gain over bicubic the shipped int8 paper network must keep on a fresh
@@ -103,7 +104,7 @@ fn one_tile_covering_the_frame_equals_the_untiled_run() {
 fn error_near_tile_borders_is_not_higher_than_inside() {
     let net = SrNet::load(&repo().join(LITE_INT8)).expect("loads");
     let mut sr = SrFrames::new(net, 8);
-    let (w, h) = (320u32, 240u32);
+    let (w, h) = (640u32, 480u32);
     let (hr, lr) = sim_pair(9, 90, w, h);
     let mut out = vec![0u8; hr.len()];
     sr.run(&lr, w, h, &mut out).expect("runs");
@@ -154,6 +155,35 @@ fn error_near_tile_borders_is_not_higher_than_inside() {
         band <= inside * 1.15 + 0.05,
         "mean |error| near seams {band:.3} vs inside {inside:.3}"
     );
+}
+
+#[test]
+fn tiles_on_two_threads_give_the_one_thread_image_and_state() {
+    let net = SrNet::load(&repo().join(LITE)).expect("loads");
+    let mut two = SrFrames::with_threads(net.try_clone().expect("clone"), 8, 2).expect("threads");
+    let mut one = SrFrames::new(net, 8);
+    assert_eq!((one.threads(), two.threads()), (1, 2));
+    let (w, h) = (640u32, 480u32);
+    let mut a = vec![0u8; (w * h * 12) as usize];
+    let mut b = a.clone();
+    // Two consecutive frames, so the second one reads the state the first left.
+    for seq in [30, 31] {
+        let (_, lr) = sim_pair(9, seq, w, h);
+        one.run(&lr, w, h, &mut a).expect("one thread");
+        two.run(&lr, w, h, &mut b).expect("two threads");
+        assert!(two.tile_origins().is_some_and(|(xs, ys)| xs.len() * ys.len() > 1));
+        let differ = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+        // The image of the first frame is exactly the same; the second reads a state summed
+        // in another order (float rounding), which may move a value by one grey level.
+        let worst = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0);
+        assert!(
+            (seq == 30 && differ == 0) || (seq == 31 && worst <= 1 && differ < a.len() / 1000),
+            "frame {seq}: {differ} values differ, by up to {worst}"
+        );
+        let (sa, sb) = (one.net().carried_state(), two.net().carried_state());
+        let gap = sa.iter().zip(sb).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(gap < 1e-5, "states differ by {gap}");
+    }
 }
 
 #[test]
@@ -240,14 +270,14 @@ fn missing_corrupt_wrong_shape_and_wrong_scale_sr_models_fail_at_start_up_naming
     let bytes = std::fs::read(repo().join(LITE_INT8)).expect("the shipped network");
     let copy_dir = dir.path().join("omdf_sr");
     std::fs::create_dir_all(&copy_dir).expect("dir");
-    let copy = copy_dir.join("omdf-sr-lite-x2-128.int8.onnx");
+    let copy = copy_dir.join("omdf-sr-lite-x2-248x328.int8.onnx");
     std::fs::write(&copy, &bytes[..bytes.len() / 2]).expect("write");
     let manifest = std::fs::read_to_string(repo().join("models/MANIFEST.toml")).expect("manifest");
     std::fs::write(dir.path().join("MANIFEST.toml"), manifest).expect("write");
     cfg.enhancer.model = copy;
     let err = start(&cfg).expect("truncated file refused");
     assert!(
-        err.contains("omdf-sr-lite-x2-128.int8.onnx") && err.contains("SHA-256"),
+        err.contains("omdf-sr-lite-x2-248x328.int8.onnx") && err.contains("SHA-256"),
         "{err}"
     );
 
