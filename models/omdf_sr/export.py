@@ -158,6 +158,7 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--fp32-nodes", nargs="*", default=["/head/Conv", "/body_conv/Conv", "/deaf/edge/Conv", "/rec/Conv"],
                     help="nodes left in float32 by the int8 quantisation (default: the first convolution and the last three)")
+    ap.add_argument("--calib-tiles", type=int, default=48, help="calibration tiles for int8")
     ap.add_argument("--calibration", choices=["minmax", "percentile", "entropy"], default="percentile",
                     help="how activation ranges are calibrated for int8 (percentile and entropy hold every "
                          "activation of the calibration tiles: the paper network needs minmax in 24 GiB)")
@@ -206,7 +207,7 @@ def main():
     args.fp32_nodes = keep
     calib = sim_hr_frames(args.calib, s)
     t0 = time.time()
-    quantize_static(pre, int8, Calib(calib, (th, tw), s, n, c), quant_format=QuantFormat.QDQ, per_channel=False,
+    quantize_static(pre, int8, Calib(calib, (th, tw), s, n, c, count=args.calib_tiles), quant_format=QuantFormat.QDQ, per_channel=False,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                     op_types_to_quantize=["Conv", "MatMul", "Gemm"], nodes_to_exclude=args.fp32_nodes,
                     calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
@@ -225,7 +226,7 @@ def main():
         "onnx_vs_pytorch_max_abs": max_abs, "int8_vs_pytorch_max_abs": max_abs8,
         "ops_fp32": op_histogram(fp32)[0], "high_rank_transposes_fp32": op_histogram(fp32)[1],
         "ops_int8": op_histogram(int8)[0], "int8_fp32_nodes": args.fp32_nodes,
-        "int8_calibration": args.calibration,
+        "int8_calibration": args.calibration, "int8_calibration_tiles": args.calib_tiles,
         "sha256": {Path(fp32).name: sha256(fp32), Path(int8).name: sha256(int8)},
     }
     for name, se in (("fp32", sess), ("int8", sess8)):
