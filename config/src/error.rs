@@ -52,19 +52,13 @@ pub struct Problem {
 fn render_invalid(file: &str, problems: &[Problem]) -> String {
     problems
         .iter()
-        .map(|p| {
-            format!("{file}: key `{}` = {} is out of range; allowed: {}", p.key, p.value, p.allowed)
-        })
+        .map(|p| format!("{file}: key `{}` = {} is out of range; allowed: {}", p.key, p.value, p.allowed))
         .collect::<Vec<_>>()
         .join("\n")
 }
 
 /// Turns a deserialisation error into one that names the key and its line.
-pub(crate) fn parse_error(
-    file: &str,
-    text: &str,
-    err: serde_path_to_error::Error<toml::de::Error>,
-) -> ConfigError {
+pub(crate) fn parse_error(file: &str, text: &str, err: serde_path_to_error::Error<toml::de::Error>) -> ConfigError {
     let mut key = err.path().to_string();
     let inner = err.into_inner();
     let mut message = inner.message().trim().to_string();

@@ -42,18 +42,14 @@ impl Config {
     pub fn load(path: impl AsRef<Path>) -> ConfigResult<Self> {
         let path = path.as_ref();
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read {
-            file: file.clone(),
-            error,
-        })?;
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read { file: file.clone(), error })?;
         Self::from_toml_str(&file, &text)
     }
 
     /// Parses and validates configuration text; `file` names it in error messages.
     pub fn from_toml_str(file: &str, text: &str) -> ConfigResult<Self> {
         let de = toml::Deserializer::new(text);
-        let cfg: Config = serde_path_to_error::deserialize(de)
-            .map_err(|e| error::parse_error(file, text, e))?;
+        let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| error::parse_error(file, text, e))?;
         validate::validate(&cfg).map_err(|v| v.into_error(file))?;
         Ok(cfg)
     }
@@ -111,10 +107,7 @@ mod tests {
     #[test]
     fn out_of_range_names_key_value_and_range() {
         let e = err("[pipeline]\npool_frames = 1000\n");
-        assert_eq!(
-            e,
-            "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64"
-        );
+        assert_eq!(e, "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64");
         let e = err("[pipeline.rings.capture]\ncapacity = 0\n");
         assert!(e.contains("`pipeline.rings.capture.capacity` = 0"), "{e}");
     }
@@ -128,9 +121,7 @@ mod tests {
 
     #[test]
     fn pool_must_cover_the_rings() {
-        let e = err(
-            "[pipeline]\npool_frames = 4\n[pipeline.rings.capture]\ncapacity = 8\n",
-        );
+        let e = err("[pipeline]\npool_frames = 4\n[pipeline.rings.capture]\ncapacity = 8\n");
         assert!(e.contains("`pipeline.pool_frames`"), "{e}");
     }
 
@@ -153,7 +144,10 @@ mod tests {
         // The default needs 15 frames; without the map and the enhancer, 9.
         let e = err("[pipeline]\npool_frames = 12\n");
         assert!(e.contains("`pipeline.pool_frames` = 12") && e.contains("15 to 64"), "{e}");
-        let ok = Config::from_toml_str("t.toml", "[pipeline]\npool_frames = 9\n[map]\nenabled = false\n[enhancer]\nkind = \"none\"\n");
+        let ok = Config::from_toml_str(
+            "t.toml",
+            "[pipeline]\npool_frames = 9\n[map]\nenabled = false\n[enhancer]\nkind = \"none\"\n",
+        );
         assert!(ok.is_ok(), "{ok:?}");
     }
 

@@ -104,8 +104,7 @@ pub enum MotionProfile {
 
 impl MotionProfile {
     /// Every profile, in documentation order.
-    pub const ALL: [MotionProfile; 4] =
-        [Self::SlowSurvey, Self::FastPan, Self::PushIn, Self::Tremor];
+    pub const ALL: [MotionProfile; 4] = [Self::SlowSurvey, Self::FastPan, Self::PushIn, Self::Tremor];
 
     /// The profile's name as written in the config and on the command line.
     pub fn name(self) -> &'static str {
@@ -121,12 +120,10 @@ impl MotionProfile {
 impl std::str::FromStr for MotionProfile {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL.into_iter().find(|p| p.name() == s).ok_or_else(|| {
-            format!(
-                "unknown motion profile `{s}`; allowed: {}",
-                Self::ALL.map(|p| p.name()).join(", ")
-            )
-        })
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown motion profile `{s}`; allowed: {}", Self::ALL.map(|p| p.name()).join(", ")))
     }
 }
 
@@ -223,7 +220,12 @@ pub struct RecordConfig {
 
 impl Default for RecordConfig {
     fn default() -> Self {
-        Self { enabled: false, dir: PathBuf::from("recordings/latest"), budget_mib: 4096, format: RecordFormatConfig::Png }
+        Self {
+            enabled: false,
+            dir: PathBuf::from("recordings/latest"),
+            budget_mib: 4096,
+            format: RecordFormatConfig::Png,
+        }
     }
 }
 
@@ -261,7 +263,13 @@ pub struct V4l2Config {
 
 impl Default for V4l2Config {
     fn default() -> Self {
-        Self { device: PathBuf::from("/dev/video0"), pixel_format: PixelFormat::Yuyv, buffers: 4, exposure: None, gain: None }
+        Self {
+            device: PathBuf::from("/dev/video0"),
+            pixel_format: PixelFormat::Yuyv,
+            buffers: 4,
+            exposure: None,
+            gain: None,
+        }
     }
 }
 
@@ -417,14 +425,7 @@ pub struct BrightnessConfig {
 
 impl Default for BrightnessConfig {
     fn default() -> Self {
-        Self {
-            enabled: true,
-            target_mean: 110.0,
-            min_gain: 0.5,
-            max_gain: 4.0,
-            highlight_level: 245,
-            smoothing: 0.0,
-        }
+        Self { enabled: true, target_mean: 110.0, min_gain: 0.5, max_gain: 4.0, highlight_level: 245, smoothing: 0.0 }
     }
 }
 

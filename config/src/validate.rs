@@ -2,7 +2,9 @@
 
 use crate::error::{ConfigError, Problem};
 use crate::schema::*;
-use crate::{MAX_BLOCKS, MAX_FEATURES, MAX_FRAME_SIDE, MAX_KEYFRAMES, MAX_POOL_FRAMES, MAX_PUBLISH_QUEUE, MAX_RING_CAPACITY};
+use crate::{
+    MAX_BLOCKS, MAX_FEATURES, MAX_FRAME_SIDE, MAX_KEYFRAMES, MAX_POOL_FRAMES, MAX_PUBLISH_QUEUE, MAX_RING_CAPACITY,
+};
 use std::fmt::Display;
 
 /// Collects every problem so that one run of `check-config` reports them all.
@@ -29,15 +31,10 @@ impl Problems {
 pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     let mut p = Problems::default();
     let name = &cfg.device.name;
-    let name_ok = !name.is_empty()
-        && name.len() <= 64
-        && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    let name_ok =
+        !name.is_empty() && name.len() <= 64 && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
     if !name_ok {
-        p.push(
-            "device.name",
-            &format!("{name:?}"),
-            "1 to 64 characters of letters, digits, `-` and `_`",
-        );
+        p.push("device.name", &format!("{name:?}"), "1 to 64 characters of letters, digits, `-` and `_`");
     }
 
     let s = &cfg.source;
@@ -114,9 +111,13 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
         p.range("camera.cx", c.cx, 0.0, f64::from(MAX_FRAME_SIDE));
         p.range("camera.cy", c.cy, 0.0, f64::from(MAX_FRAME_SIDE));
     }
-    for (key, v, lim) in
-        [("camera.k1", c.k1, 2.0), ("camera.k2", c.k2, 2.0), ("camera.p1", c.p1, 0.5), ("camera.p2", c.p2, 0.5), ("camera.k3", c.k3, 2.0)]
-    {
+    for (key, v, lim) in [
+        ("camera.k1", c.k1, 2.0),
+        ("camera.k2", c.k2, 2.0),
+        ("camera.p1", c.p1, 0.5),
+        ("camera.p2", c.p2, 0.5),
+        ("camera.k3", c.k3, 2.0),
+    ] {
         p.range(key, v, -lim, lim);
     }
     let d = &cfg.depth;

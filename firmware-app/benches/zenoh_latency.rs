@@ -24,11 +24,7 @@ fn payload(bytes: usize) -> Vec<u8> {
     let mut m = Mesh::default();
     for y in 0..side {
         for x in 0..side {
-            m.positions.push([
-                x as f32 * 0.5,
-                y as f32 * 0.5,
-                40.0 + ((x * y) % 7) as f32 * 0.1,
-            ]);
+            m.positions.push([x as f32 * 0.5, y as f32 * 0.5, 40.0 + ((x * y) % 7) as f32 * 0.1]);
             m.normals.push([0.0, 0.0, -1.0]);
             m.colours.push([(x % 256) as u8, (y % 256) as u8, 128]);
         }
@@ -37,16 +33,10 @@ fn payload(bytes: usize) -> Vec<u8> {
         for x in 0..side - 1 {
             let i = (y * side + x) as u32;
             let s = side as u32;
-            m.indices
-                .extend_from_slice(&[i, i + 1, i + s, i + 1, i + s + 1, i + s]);
+            m.indices.extend_from_slice(&[i, i + 1, i + s, i + 1, i + s + 1, i + s]);
         }
     }
-    let meta = ChunkMeta {
-        id: ChunkId([0, 0, 0]),
-        version: 1,
-        keyframe_id: 0,
-        t_source_s: 0.0,
-    };
+    let meta = ChunkMeta { id: ChunkId([0, 0, 0]), version: 1, keyframe_id: 0, t_source_s: 0.0 };
     glb(&[(meta, &m)]).expect("encodes")
 }
 
@@ -55,11 +45,7 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
-fn zenoh_round(
-    rt: &tokio::runtime::Runtime,
-    port: u16,
-    payloads: &[(Vec<u8>, usize)],
-) -> Vec<Vec<f64>> {
+fn zenoh_round(rt: &tokio::runtime::Runtime, port: u16, payloads: &[(Vec<u8>, usize)]) -> Vec<Vec<f64>> {
     rt.block_on(async {
         let mut a = zenoh::Config::from_json5(
             r#"{ mode: "peer", listen: { endpoints: [] }, scouting: { multicast: { enabled: false } } }"#,
@@ -139,8 +125,7 @@ fn tcp_round(payloads: &[(Vec<u8>, usize)]) -> Vec<Vec<f64>> {
     for (bytes, n) in payloads {
         for _ in 0..n + 5 {
             sent.push(Instant::now());
-            s.write_all(&(bytes.len() as u64).to_le_bytes())
-                .expect("length");
+            s.write_all(&(bytes.len() as u64).to_le_bytes()).expect("length");
             s.write_all(bytes).expect("payload");
             let mut ack = [0u8; 1];
             s.read_exact(&mut ack).expect("ack");
@@ -150,10 +135,8 @@ fn tcp_round(payloads: &[(Vec<u8>, usize)]) -> Vec<Vec<f64>> {
     let mut out = Vec::new();
     let mut k = 0;
     for (_, n) in payloads {
-        let lat: Vec<f64> = (0..n + 5)
-            .map(|i| got[k + i].duration_since(sent[k + i]).as_secs_f64() * 1e3)
-            .skip(5)
-            .collect();
+        let lat: Vec<f64> =
+            (0..n + 5).map(|i| got[k + i].duration_since(sent[k + i]).as_secs_f64() * 1e3).skip(5).collect();
         k += n + 5;
         out.push(lat);
     }
@@ -163,24 +146,13 @@ fn tcp_round(payloads: &[(Vec<u8>, usize)]) -> Vec<Vec<f64>> {
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let scale = if quick { 4 } else { 1 };
-    let payloads: Vec<(Vec<u8>, usize)> = [(100_000, 400), (1_000_000, 200), (5_000_000, 60)]
-        .iter()
-        .map(|&(b, n)| (payload(b), n / scale))
-        .collect();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .expect("runtime");
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("port");
+    let payloads: Vec<(Vec<u8>, usize)> =
+        [(100_000, 400), (1_000_000, 200), (5_000_000, 60)].iter().map(|&(b, n)| (payload(b), n / scale)).collect();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("port");
     let mut z = zenoh_round(&rt, port, &payloads);
     let mut t = tcp_round(&payloads);
-    println!(
-        "zenoh publish-to-receive on loopback (CongestionControl::Block), GLB payloads, one at a time"
-    );
+    println!("zenoh publish-to-receive on loopback (CongestionControl::Block), GLB payloads, one at a time");
     println!(
         "{:>10} {:>6} {:>12} {:>12} {:>12} {:>12} {:>10}",
         "bytes", "n", "zenoh p50", "zenoh p99", "tcp p50", "tcp p99", "p50 ratio"

@@ -4,13 +4,13 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use config::{Config, MotionProfile, SourceKind};
+use endo_edge::net::publisher::{PublishOptions, Publisher};
 use pipeline::prelude::*;
 use pipeline::stats::PipelineReport;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-use endo_edge::net::publisher::{PublishOptions, Publisher};
 
 /// Default log filter: our own messages at info, zenoh's own only when they matter.
 const LOG_DEFAULT: &str = "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn,zenoh_link_tls=warn,\
@@ -212,12 +212,9 @@ fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
             Box::new(ReplaySource::open_with_timing(dir, cfg.source.fps, cfg.replay.looping, recorded)?)
         }
         #[cfg(feature = "v4l2")]
-        SourceKind::V4l2 => Box::new(pipeline::v4l2::V4l2Source::open(
-            &cfg.v4l2,
-            cfg.source.width,
-            cfg.source.height,
-            cfg.source.fps,
-        )?),
+        SourceKind::V4l2 => {
+            Box::new(pipeline::v4l2::V4l2Source::open(&cfg.v4l2, cfg.source.width, cfg.source.height, cfg.source.fps)?)
+        }
         #[cfg(not(feature = "v4l2"))]
         SourceKind::V4l2 => bail!(
             "source.kind = \"v4l2\" ({}): this endo-edge was built without the `v4l2` feature",
@@ -309,10 +306,7 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
         }
         builder = builder.sink(p.frame_sink());
     }
-    let running = builder
-        .max_frames(args.frames)
-        .stop_flag(Arc::clone(&stop))
-        .start()?;
+    let running = builder.max_frames(args.frames).stop_flag(Arc::clone(&stop)).start()?;
     let started = Instant::now();
     let interval = Duration::from_secs_f64(cfg.stats.status_interval_s);
     let mut next_status = started + interval;
@@ -337,7 +331,13 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
                 let r = p.report();
                 line.push_str(&format!(
                     " | publish {} chunks ({} superseded, {} dropped, {} waiting), {} poses ({} dropped), {} keyframes",
-                    r.mesh_sent, r.mesh_superseded, r.mesh_dropped, r.mesh_waiting, r.poses_sent, r.poses_dropped, r.keyframes_sent
+                    r.mesh_sent,
+                    r.mesh_superseded,
+                    r.mesh_dropped,
+                    r.mesh_waiting,
+                    r.poses_sent,
+                    r.poses_dropped,
+                    r.keyframes_sent
                 ));
             }
             tracing::info!("{line}");
@@ -348,7 +348,8 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
         {
             let now = Instant::now();
             let done = running.monitor().completed();
-            let fps = (done - publish_prev.1.min(done)) as f64 / now.duration_since(publish_prev.0).as_secs_f64().max(1e-9);
+            let fps =
+                (done - publish_prev.1.min(done)) as f64 / now.duration_since(publish_prev.0).as_secs_f64().max(1e-9);
             publish_prev = (now, done);
             let report = running.monitor().report();
             let status = status_json(&cfg.device.name, &report, fps, tracking.as_deref(), p, map_counters.as_deref());
@@ -369,17 +370,39 @@ fn run(args: RunArgs) -> Result<std::process::ExitCode> {
         println!(
             "map: {} keyframes fused ({} skipped, {} without depth), {} held of {}; {} chunks, {} vertices, {} faces; \
              blocks {} of {} ({} evicted); keyframe to chunks p50 {:.1} ms, p99 {:.1} ms",
-            r.fused, r.skipped, r.without_depth, r.keyframes, r.capacity, r.chunks, r.vertices, r.faces,
-            r.blocks, r.max_blocks, r.blocks_evicted, r.fuse_to_chunks_ms.p50, r.fuse_to_chunks_ms.p99
+            r.fused,
+            r.skipped,
+            r.without_depth,
+            r.keyframes,
+            r.capacity,
+            r.chunks,
+            r.vertices,
+            r.faces,
+            r.blocks,
+            r.max_blocks,
+            r.blocks_evicted,
+            r.fuse_to_chunks_ms.p50,
+            r.fuse_to_chunks_ms.p99
         );
     }
     if let Some(r) = &publish_report {
         println!(
             "publish: {} chunk versions, {} sent ({} MiB), {} superseded, {} dropped, {} deleted; {} poses sent ({} dropped); \
              {} keyframe images ({} replaced); {} status; {} queries ({} replies); {} send errors",
-            r.mesh_updates, r.mesh_sent, r.mesh_bytes >> 20, r.mesh_superseded, r.mesh_dropped, r.mesh_deleted,
-            r.poses_sent, r.poses_dropped, r.keyframes_sent, r.keyframes_replaced, r.status_sent, r.queries,
-            r.query_replies, r.send_errors
+            r.mesh_updates,
+            r.mesh_sent,
+            r.mesh_bytes >> 20,
+            r.mesh_superseded,
+            r.mesh_dropped,
+            r.mesh_deleted,
+            r.poses_sent,
+            r.poses_dropped,
+            r.keyframes_sent,
+            r.keyframes_replaced,
+            r.status_sent,
+            r.queries,
+            r.query_replies,
+            r.send_errors
         );
     }
     if let (Some(path), Some(m)) = (&args.mesh_out, &map_state) {
@@ -458,11 +481,8 @@ fn status_json(
             )
         })
         .collect();
-    let drops: serde_json::Map<String, serde_json::Value> = r
-        .rings
-        .iter()
-        .map(|g| (g.name.clone(), serde_json::json!(g.overwritten + g.dropped_newest)))
-        .collect();
+    let drops: serde_json::Map<String, serde_json::Value> =
+        r.rings.iter().map(|g| (g.name.clone(), serde_json::json!(g.overwritten + g.dropped_newest))).collect();
     serde_json::json!({
         "device": device,
         "uptime_s": r.duration_s,
@@ -524,8 +544,20 @@ fn subscribe(args: SubscribeArgs) -> Result<std::process::ExitCode> {
     println!(
         "subscribe: {} device(s) {:?} in {:.1} s; {} chunks held ({} vertices, {} faces): {} live, {} from the map query, {} deleted; \
          {} poses ({} with a position), {} status, {} keyframe images, {} invalid",
-        r.devices.len(), r.devices, r.duration_s, r.chunks, r.vertices, r.faces, r.mesh_samples, r.mesh_query_replies,
-        r.mesh_deleted, r.poses, r.poses_with_position, r.status, r.keyframe_images, r.invalid
+        r.devices.len(),
+        r.devices,
+        r.duration_s,
+        r.chunks,
+        r.vertices,
+        r.faces,
+        r.mesh_samples,
+        r.mesh_query_replies,
+        r.mesh_deleted,
+        r.poses,
+        r.poses_with_position,
+        r.status,
+        r.keyframe_images,
+        r.invalid
     );
     lat("mesh", &r.mesh_latency);
     lat("pose", &r.pose_latency);
@@ -564,7 +596,10 @@ fn print_report(r: &PipelineReport) {
         r.source.late,
         if r.lockstep { "lockstep" } else { "real-time" }
     );
-    println!("{:<18} {:>8} {:>9} {:>9} {:>9} {:>12} {:>12} {:>12}", "stage", "frames", "p50 ms", "p99 ms", "max ms", "cap p50 ms", "cap p99 ms", "cap max ms");
+    println!(
+        "{:<18} {:>8} {:>9} {:>9} {:>9} {:>12} {:>12} {:>12}",
+        "stage", "frames", "p50 ms", "p99 ms", "max ms", "cap p50 ms", "cap p99 ms", "cap max ms"
+    );
     for s in &r.stages {
         println!(
             "{:<18} {:>8} {:>9.2} {:>9.2} {:>9.2} {:>12.2} {:>12.2} {:>12.2}",
@@ -611,10 +646,8 @@ fn sim_export(args: SimExportArgs) -> Result<std::process::ExitCode> {
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
     let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
     let t0 = Instant::now();
-    let summary = hil_sim::export_sequence(
-        &sim,
-        &hil_sim::ExportOptions { out: args.out.clone(), frames, hr_scales, threads },
-    )?;
+    let summary =
+        hil_sim::export_sequence(&sim, &hil_sim::ExportOptions { out: args.out.clone(), frames, hr_scales, threads })?;
     println!(
         "wrote {} frames of {} ({}x{}, HR {:?}) to {} in {:.1} s",
         summary.frames,

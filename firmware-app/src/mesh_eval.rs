@@ -168,11 +168,7 @@ fn map_run(spec: &RunSpec, collect_truth: bool) -> Result<MapRun> {
     let collected: Arc<Mutex<Collected>> = Arc::default();
     let sink_data = Arc::clone(&collected);
     let (min_mm, max_mm) = (cfg.mesh.min_depth_mm as f32, cfg.mesh.max_depth_mm as f32);
-    let scale = if cfg.enhancer.kind == EnhancerKind::None {
-        1.0
-    } else {
-        f64::from(cfg.enhancer.scale)
-    };
+    let scale = if cfg.enhancer.kind == EnhancerKind::None { 1.0 } else { f64::from(cfg.enhancer.scale) };
     let t0 = Instant::now();
     let report = std
         .builder
@@ -185,11 +181,7 @@ fn map_run(spec: &RunSpec, collect_truth: bool) -> Result<MapRun> {
             if !(f.pose.keyframe && f.pose.has_pose() && f.truth.valid) {
                 return;
             }
-            let tex = if f.enhanced.is_empty() {
-                &f.pre
-            } else {
-                &f.enhanced
-            };
+            let tex = if f.enhanced.is_empty() { &f.pre } else { &f.enhanced };
             c.texture = (tex.width(), tex.height());
             c.fx = f.truth.intrinsics.fx * scale;
             c.keyframes.push(KeyframeTruth {
@@ -215,15 +207,10 @@ fn map_run(spec: &RunSpec, collect_truth: bool) -> Result<MapRun> {
     if let Some(e) = &report.source_error {
         bail!("the simulator stopped: {e}");
     }
-    let state = mapper
-        .join()
-        .context("the mapper thread stopped unexpectedly")?;
+    let state = mapper.join().context("the mapper thread stopped unexpectedly")?;
     let mut c = std::mem::take(&mut *collected.lock().map_err(|_| anyhow::anyhow!("poisoned"))?);
     c.depths.sort_by(f32::total_cmp);
-    let median_depth_mm = c
-        .depths
-        .get(c.depths.len() / 2)
-        .map_or(0.0, |&d| f64::from(d));
+    let median_depth_mm = c.depths.get(c.depths.len() / 2).map_or(0.0, |&d| f64::from(d));
     let reference = thin(&c.reference, 0.25);
     Ok(MapRun {
         state,
@@ -276,43 +263,20 @@ pub fn mesh_eval(args: MeshEvalArgs) -> Result<std::process::ExitCode> {
         encode::write_file(out, &run.state.chunk_list())?;
     }
     if let Some(path) = &args.keyframes_out {
-        let list: String = run
-            .keyframes
-            .iter()
-            .map(|k| format!("{}\n", k.seq))
-            .collect();
+        let list: String = run.keyframes.iter().map(|k| format!("{}\n", k.seq)).collect();
         std::fs::write(path, list).with_context(|| format!("cannot write {}", path.display()))?;
     }
     let (mesh, align, source) = match &args.mesh {
-        Some(path) => (
-            encode::read_ply(path)?,
-            Isometry3::identity(),
-            path.display().to_string(),
-        ),
-        None => (
-            run.state.merged_mesh(),
-            alignment(&run, args.run.poses),
-            "the map".to_string(),
-        ),
+        Some(path) => (encode::read_ply(path)?, Isometry3::identity(), path.display().to_string()),
+        None => (run.state.merged_mesh(), alignment(&run, args.run.poses), "the map".to_string()),
     };
     let align32 = align.cast::<f32>();
-    let samples: Vec<Point3<f32>> = sample_surface(&mesh, 0.25)
-        .iter()
-        .map(|p| align32 * p)
-        .collect();
+    let samples: Vec<Point3<f32>> = sample_surface(&mesh, 0.25).iter().map(|p| align32 * p).collect();
     let e: SurfaceErrors = surface_errors(&samples, &run.reference);
     let area_mm2 = mesh.area_mm2();
-    let density = if area_mm2 > 0.0 {
-        mesh.positions.len() as f64 / (area_mm2 / 100.0)
-    } else {
-        0.0
-    };
+    let density = if area_mm2 > 0.0 { mesh.positions.len() as f64 / (area_mm2 / 100.0) } else { 0.0 };
     let r = &run.state.report;
-    let texels_per_mm = if run.median_depth_mm > 0.0 {
-        run.fx / run.median_depth_mm
-    } else {
-        0.0
-    };
+    let texels_per_mm = if run.median_depth_mm > 0.0 { run.fx / run.median_depth_mm } else { 0.0 };
     let enhancer = match run.cfg.enhancer.kind {
         EnhancerKind::None => "none".to_string(),
         EnhancerKind::Bicubic => format!("bicubic x{}", run.cfg.enhancer.scale),
@@ -336,23 +300,11 @@ pub fn mesh_eval(args: MeshEvalArgs) -> Result<std::process::ExitCode> {
         "  texture        {}x{} per keyframe, {texels_per_mm:.1} texels per mm at the median keyframe centre depth {:.1} mm",
         run.texture.0, run.texture.1, run.median_depth_mm
     );
-    println!(
-        "  accuracy       {:.3} mm (mesh to truth, mean)",
-        e.accuracy_mm
-    );
-    println!(
-        "  completeness   {:.3} mm (truth to mesh, mean)",
-        e.completeness_mm
-    );
+    println!("  accuracy       {:.3} mm (mesh to truth, mean)", e.accuracy_mm);
+    println!("  completeness   {:.3} mm (truth to mesh, mean)", e.completeness_mm);
     println!("  Chamfer        {:.3} mm", e.chamfer_mm);
-    println!(
-        "  F-score 1 mm   {:.3} (precision {:.3}, recall {:.3})",
-        e.fscore_1mm, e.precision_1mm, e.recall_1mm
-    );
-    println!(
-        "  F-score 2 mm   {:.3} (precision {:.3}, recall {:.3})",
-        e.fscore_2mm, e.precision_2mm, e.recall_2mm
-    );
+    println!("  F-score 1 mm   {:.3} (precision {:.3}, recall {:.3})", e.fscore_1mm, e.precision_1mm, e.recall_1mm);
+    println!("  F-score 2 mm   {:.3} (precision {:.3}, recall {:.3})", e.fscore_2mm, e.precision_2mm, e.recall_2mm);
     println!(
         "  keyframes      {} fused, {} held of {}, {} evicted redundant, {} oldest; blocks {} of {}, {} evicted",
         r.fused,

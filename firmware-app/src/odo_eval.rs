@@ -116,7 +116,14 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
     let pairs: Vec<PosePair> = rows
         .iter()
         .filter(|r| r.pose.has_pose())
-        .filter_map(|r| r.truth.map(|t| PosePair { seq: r.seq, segment: r.pose.segment, estimate: r.pose.world_from_camera, truth: t }))
+        .filter_map(|r| {
+            r.truth.map(|t| PosePair {
+                seq: r.seq,
+                segment: r.pose.segment,
+                estimate: r.pose.world_from_camera,
+                truth: t,
+            })
+        })
         .collect();
     let errors = trajectory_errors(&pairs);
     let tracked = rows.iter().filter(|r| r.pose.has_pose()).count();
@@ -131,7 +138,12 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
         let mut f = std::io::BufWriter::new(
             std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
         );
-        writeln!(f, "# endo-edge odometry, {} ({} depth), T_world_camera, mm: t tx ty tz qx qy qz qw", args.profile.name(), depth_name(args.depth))?;
+        writeln!(
+            f,
+            "# endo-edge odometry, {} ({} depth), T_world_camera, mm: t tx ty tz qx qy qz qw",
+            args.profile.name(),
+            depth_name(args.depth)
+        )?;
         for r in rows.iter().filter(|r| r.pose.has_pose()) {
             let p = r.pose.world_from_camera;
             let (t, q) = (p.translation.vector, p.rotation.coords);
@@ -143,7 +155,10 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
         let mut f = std::io::BufWriter::new(
             std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
         );
-        writeln!(f, "seq,t_s,state,keyframe,keyframe_id,segment,features,features_3d,matches,inliers,residual_mm,tx,ty,tz,true_tx,true_ty,true_tz")?;
+        writeln!(
+            f,
+            "seq,t_s,state,keyframe,keyframe_id,segment,features,features_3d,matches,inliers,residual_mm,tx,ty,tz,true_tx,true_ty,true_tz"
+        )?;
         for r in &rows {
             let p = &r.pose;
             let t = p.world_from_camera.translation.vector;
@@ -151,8 +166,23 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
             writeln!(
                 f,
                 "{},{:.6},{:?},{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4}",
-                r.seq, r.t, p.state, p.keyframe, p.keyframe_id, p.segment, p.features, p.features_3d, p.matches, p.inliers,
-                p.residual_mm, t.x, t.y, t.z, g[0], g[1], g[2]
+                r.seq,
+                r.t,
+                p.state,
+                p.keyframe,
+                p.keyframe_id,
+                p.segment,
+                p.features,
+                p.features_3d,
+                p.matches,
+                p.inliers,
+                p.residual_mm,
+                t.x,
+                t.y,
+                t.z,
+                g[0],
+                g[1],
+                g[2]
             )?;
         }
     }
@@ -168,8 +198,14 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
         if args.anchored { "anchored on the tool" } else { "unanchored" }
     );
     println!("  tracked        {tracked} of {} frames ({:.1}%)", rows.len(), 100.0 * tracked as f64 / n as f64);
-    println!("  ATE RMSE       {:.3} mm (max {:.3} mm, {} poses of the largest segment)", errors.ate_rmse_mm, errors.ate_max_mm, errors.poses);
-    println!("  RPE            {:.4} mm, {:.4} deg per frame ({} pairs)", errors.rpe_trans_mm, errors.rpe_rot_deg, errors.rpe_pairs);
+    println!(
+        "  ATE RMSE       {:.3} mm (max {:.3} mm, {} poses of the largest segment)",
+        errors.ate_rmse_mm, errors.ate_max_mm, errors.poses
+    );
+    println!(
+        "  RPE            {:.4} mm, {:.4} deg per frame ({} pairs)",
+        errors.rpe_trans_mm, errors.rpe_rot_deg, errors.rpe_pairs
+    );
     println!(
         "  tracking time  p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms per frame",
         ms(track.latency_us.p50),

@@ -68,9 +68,9 @@ fn hr_images(args: &SrEvalArgs) -> Result<Vec<(String, u32, u32, Vec<u8>)>> {
             .with_context(|| format!("--images {}: cannot read the folder", dir.display()))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
-                p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
-                    matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
-                })
+                p.extension()
+                    .and_then(|e| e.to_str())
+                    .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
             })
             .collect();
         files.sort();
@@ -79,13 +79,8 @@ fn hr_images(args: &SrEvalArgs) -> Result<Vec<(String, u32, u32, Vec<u8>)>> {
         }
         let mut out = Vec::new();
         for f in files {
-            let img = image::open(&f)
-                .with_context(|| format!("{}: cannot decode", f.display()))?
-                .to_rgb8();
-            let name = f
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
+            let img = image::open(&f).with_context(|| format!("{}: cannot decode", f.display()))?.to_rgb8();
+            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             out.push((name, img.width(), img.height(), img.into_raw()));
         }
         return Ok(out);
@@ -97,24 +92,14 @@ fn hr_images(args: &SrEvalArgs) -> Result<Vec<(String, u32, u32, Vec<u8>)>> {
     let mut cfg = config::Config::load(&args.config)?;
     cfg.sim.seed = args.seed;
     cfg.sim.profile = args.profile;
-    let sim = hil_sim::Simulator::new(
-        &cfg.sim,
-        cfg.source.width,
-        cfg.source.height,
-        cfg.source.fps,
-    );
+    let sim = hil_sim::Simulator::new(&cfg.sim, cfg.source.width, cfg.source.height, cfg.source.fps);
     let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
     // Frames spread over the first ten seconds of the motion.
     let step = ((10.0 * cfg.source.fps) as u64 / u64::from(n)).max(1);
     Ok((0..u64::from(n))
         .map(|i| {
             let f = sim.render_frame_threads(i * step, args.scale, threads);
-            (
-                format!("sim seed {} frame {}", args.seed, i * step),
-                f.intrinsics.width,
-                f.intrinsics.height,
-                f.rgb,
-            )
+            (format!("sim seed {} frame {}", args.seed, i * step), f.intrinsics.width, f.intrinsics.height, f.rgb)
         })
         .collect())
 }
@@ -122,12 +107,7 @@ fn hr_images(args: &SrEvalArgs) -> Result<Vec<(String, u32, u32, Vec<u8>)>> {
 pub fn sr_eval(args: SrEvalArgs) -> Result<std::process::ExitCode> {
     let net = models::SrNet::load(&args.model)?;
     if net.scale() != args.scale {
-        bail!(
-            "--model {} upscales x{}, not x{} (--scale)",
-            args.model.display(),
-            net.scale(),
-            args.scale
-        );
+        bail!("--model {} upscales x{}, not x{} (--scale)", args.model.display(), net.scale(), args.scale);
     }
     let tile = net.tile();
     let mut sr = models::SrFrames::with_threads(net, args.overlap, args.threads as usize)?;
@@ -144,9 +124,7 @@ pub fn sr_eval(args: SrEvalArgs) -> Result<std::process::ExitCode> {
             bail!("{name}: {fw}x{fh} is too small for x{s}");
         }
         let full = image::RgbImage::from_raw(fw, fh, rgb).context("image buffer size")?;
-        let hr = image::imageops::crop_imm(&full, 0, 0, w, h)
-            .to_image()
-            .into_raw();
+        let hr = image::imageops::crop_imm(&full, 0, 0, w, h).to_image().into_raw();
         let (lw, lh) = (w / s, h / s);
         let lr = resize(&hr, w, h, lw, lh, FilterType::CatmullRom)?;
         let bic = resize(&lr, lw, lh, w, h, FilterType::CatmullRom)?;
@@ -154,8 +132,7 @@ pub fn sr_eval(args: SrEvalArgs) -> Result<std::process::ExitCode> {
         let mut out = vec![0u8; hr.len()];
         sr.reset();
         let t = Instant::now();
-        sr.run(&lr, lw, lh, &mut out)
-            .with_context(|| format!("{name}: super-resolution failed"))?;
+        sr.run(&lr, lw, lh, &mut out).with_context(|| format!("{name}: super-resolution failed"))?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let (wu, hu, b) = (w as usize, h as usize, s as usize);
         let r = Row {
@@ -195,14 +172,7 @@ pub fn sr_eval(args: SrEvalArgs) -> Result<std::process::ExitCode> {
     };
     println!(
         "{:<28} {:>6.2} dB {:>6.2} dB {:>6.2} dB {:>8.4} {:>8.4} {:>8.4} {:>9.1}",
-        m.name,
-        m.bicubic_psnr,
-        m.lanczos_psnr,
-        m.model_psnr,
-        m.bicubic_ssim,
-        m.lanczos_ssim,
-        m.model_ssim,
-        m.model_ms
+        m.name, m.bicubic_psnr, m.lanczos_psnr, m.model_psnr, m.bicubic_ssim, m.lanczos_ssim, m.model_ssim, m.model_ms
     );
     println!(
         "model {} (x{s}, tiles {}x{}, overlap {}): {:+.2} dB PSNR-Y over bicubic, {:+.2} dB over Lanczos, on {} images",

@@ -84,7 +84,8 @@ fn run_publishes_and_subscribe_writes_the_map_trajectory_and_latency() {
     for f in ["mesh.glb", "mesh.ply", "trajectory.tum", "status.json"] {
         assert!(dev.join(f).is_file(), "{f} written");
     }
-    let status: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dev.join("status.json")).expect("status")).expect("json");
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dev.join("status.json")).expect("status")).expect("json");
     for k in ["fps", "latency_ms", "drops", "tracking", "publish"] {
         assert!(status.get(k).is_some(), "status has `{k}`: {status}");
     }
@@ -121,7 +122,10 @@ fn check_config_names_file_key_and_range() {
     let out = bin().arg("check-config").arg(&bad).output().expect("runs");
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("bad.toml") && err.contains("`pipeline.pool_frames` = 200") && err.contains("3 to 64"), "{err}");
+    assert!(
+        err.contains("bad.toml") && err.contains("`pipeline.pool_frames` = 200") && err.contains("3 to 64"),
+        "{err}"
+    );
 
     let out = bin().args(["check-config", "/nonexistent.toml"]).output().expect("runs");
     assert_eq!(out.status.code(), Some(1));
@@ -149,7 +153,8 @@ fn run_writes_statistics_per_stage() {
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
     assert_eq!(json["completed"], 60);
     assert_eq!(json["dropped_total"], 0);
-    let stages: Vec<&str> = json["stages"].as_array().expect("stages").iter().filter_map(|s| s["name"].as_str()).collect();
+    let stages: Vec<&str> =
+        json["stages"].as_array().expect("stages").iter().filter_map(|s| s["name"].as_str()).collect();
     assert_eq!(stages, ["capture", "preprocess", "track", "enhance-bicubic", "map"]);
     assert!(json["map"]["fused"].as_u64().unwrap_or(0) >= 1, "{}", json["map"]);
     assert!(json["map"]["vertices"].as_u64().unwrap_or(0) > 0, "{}", json["map"]);
@@ -195,7 +200,8 @@ fn sigterm_drains_writes_statistics_and_exits_zero() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "{status:?}");
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats written")).expect("json");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats written")).expect("json");
     assert!(json["completed"].as_u64().is_some_and(|n| n > 5), "{json}");
 }
 
@@ -254,7 +260,8 @@ fn sim_export_writes_a_sequence_outside_tools_can_read() {
         let qn = (p[4] * p[4] + p[5] * p[5] + p[6] * p[6] + p[7] * p[7]).sqrt();
         assert!((qn - 1.0).abs() < 1e-6);
     }
-    let k: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("intrinsics.json")).expect("json")).expect("json");
+    let k: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("intrinsics.json")).expect("json")).expect("json");
     assert_eq!(k["width"], 160);
     assert_eq!(k["depth_unit_mm"], 0.1);
     assert!(std::fs::read_to_string(out_dir.join("cameras.txt")).expect("colmap").contains("1 PINHOLE 160 120"));
@@ -284,7 +291,8 @@ fn run_records_what_it_captures() {
     let index = std::fs::read_to_string(rec.join("index.tsv")).expect("index");
     assert_eq!(index.lines().filter(|l| !l.starts_with('#')).count(), 12);
     // Recording again into the same directory is refused, naming it.
-    let out = bin().args(["run", "--frames", "1", "--config"]).arg(&cfg).arg("--record").arg(&rec).output().expect("runs");
+    let out =
+        bin().args(["run", "--frames", "1", "--config"]).arg(&cfg).arg("--record").arg(&rec).output().expect("runs");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("already holds a recording"));
 }
@@ -304,13 +312,20 @@ fn mesh_export_writes_a_valid_glb_and_ply() {
         .expect("runs");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let g = gltf::Gltf::open(&glb).expect("valid glTF 2.0");
-    let chunks: Vec<String> = g.nodes().filter(|n| n.mesh().is_some()).filter_map(|n| n.name().map(String::from)).collect();
+    let chunks: Vec<String> =
+        g.nodes().filter(|n| n.mesh().is_some()).filter_map(|n| n.name().map(String::from)).collect();
     assert!(!chunks.is_empty() && chunks.iter().all(|n| n.starts_with("chunk ")), "{chunks:?}");
     let root = g.nodes().find(|n| n.name() == Some("endo-world")).expect("root node");
     assert_eq!(root.children().count(), chunks.len());
 
     let ply = tmp.path().join("map.ply");
-    let out = bin().args(["mesh-export", "--seconds", "3", "--config"]).arg(&cfg).arg("--out").arg(&ply).output().expect("runs");
+    let out = bin()
+        .args(["mesh-export", "--seconds", "3", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&ply)
+        .output()
+        .expect("runs");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let head = std::fs::read(&ply).expect("ply");
     assert!(head.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
@@ -353,7 +368,13 @@ fn mesh_eval_measures_the_mesh_against_the_truth() {
     assert!(err.contains("enhancer.model") && err.contains("/nonexistent/sr.onnx"), "{err}");
     let bad = tmp.path().join("bad.ply");
     std::fs::write(&bad, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n").expect("write");
-    let out = bin().args(["mesh-eval", "--seconds", "1", "--config"]).arg(&cfg).arg("--mesh").arg(&bad).output().expect("runs");
+    let out = bin()
+        .args(["mesh-eval", "--seconds", "1", "--config"])
+        .arg(&cfg)
+        .arg("--mesh")
+        .arg(&bad)
+        .output()
+        .expect("runs");
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.ply") && err.contains("x, y, z"), "{err}");
@@ -364,7 +385,8 @@ fn sr_eval_prints_psnr_and_ssim_per_image_and_as_json() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("hr");
     std::fs::create_dir_all(&dir).expect("dir");
-    let img = image::RgbImage::from_fn(96, 80, |x, y| image::Rgb([(x * 2) as u8, (y * 3) as u8, ((x * y) % 256) as u8]));
+    let img =
+        image::RgbImage::from_fn(96, 80, |x, y| image::Rgb([(x * 2) as u8, (y * 3) as u8, ((x * y) % 256) as u8]));
     img.save(dir.join("a.png")).expect("png");
     let model = "models/omdf_sr/omdf-sr-lite-x2-248x328.int8.onnx";
     let out = bin().args(["sr-eval", "--model", model, "--json", "--images"]).arg(&dir).output().expect("runs");

@@ -15,7 +15,13 @@ fn main() {
     for seq in 0..n {
         let view = sim.view(seq, 1);
         let t0 = std::time::Instant::now();
-        renderer.render_rows(&view, sim.rays(), 0, 480, &mut Target { rgb: &mut rgb, depth: Some(&mut depth), mask: Some(&mut mask) });
+        renderer.render_rows(
+            &view,
+            sim.rays(),
+            0,
+            480,
+            &mut Target { rgb: &mut rgb, depth: Some(&mut depth), mask: Some(&mut mask) },
+        );
         let t = t0.elapsed().as_secs_f64() * 1e3;
         best = best.min(t);
         total += t;

@@ -117,7 +117,12 @@ pub fn export_sequence(sim: &Simulator, opts: &ExportOptions) -> Result<ExportSu
         return Err(e);
     }
     write_metadata(sim, opts)?;
-    Ok(ExportSummary { out: opts.out.clone(), frames: opts.frames, intrinsics: sim.intrinsics(), hr_scales: opts.hr_scales.clone() })
+    Ok(ExportSummary {
+        out: opts.out.clone(),
+        frames: opts.frames,
+        intrinsics: sim.intrinsics(),
+        hr_scales: opts.hr_scales.clone(),
+    })
 }
 
 fn export_frame(sim: &Simulator, rays: &[RayTable], seq: u64, out: &Path, hr: &[u32]) -> Result<(), ExportError> {
@@ -139,7 +144,8 @@ fn export_frame(sim: &Simulator, rays: &[RayTable], seq: u64, out: &Path, hr: &[
         ImageBuffer::from_raw(k.width, k.height, depth).ok_or_else(|| write_err(&path, "buffer size mismatch"))?;
     img.save(&path).map_err(|e| write_err(&path, e))?;
     let path = out.join("mask").join(&name);
-    let img = GrayImage::from_raw(k.width, k.height, f.tool_mask).ok_or_else(|| write_err(&path, "buffer size mismatch"))?;
+    let img =
+        GrayImage::from_raw(k.width, k.height, f.tool_mask).ok_or_else(|| write_err(&path, "buffer size mismatch"))?;
     img.save(&path).map_err(|e| write_err(&path, e))?;
     for (k, &s) in hr.iter().enumerate() {
         let view = sim.view(seq, s);
@@ -153,7 +159,9 @@ fn export_frame(sim: &Simulator, rays: &[RayTable], seq: u64, out: &Path, hr: &[
 
 fn write_metadata(sim: &Simulator, opts: &ExportOptions) -> Result<(), ExportError> {
     let k = sim.intrinsics();
-    let mut traj = String::from("# world_from_camera, millimetres; camera axes x right, y down, z forward\n# timestamp tx ty tz qx qy qz qw\n");
+    let mut traj = String::from(
+        "# world_from_camera, millimetres; camera axes x right, y down, z forward\n# timestamp tx ty tz qx qy qz qw\n",
+    );
     let mut rgb_list = String::from("# timestamp filename\n");
     let mut depth_list = String::from("# timestamp filename (16-bit, 0.1 mm per count)\n");
     for seq in 0..opts.frames {

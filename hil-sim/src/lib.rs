@@ -156,8 +156,23 @@ impl Simulator {
         let mut depth = vec![0f32; w * h];
         let mut mask = vec![0u8; w * h];
         let rays = self.rays_at(scale);
-        render_parallel(&Renderer::new(&self.scene), &view, &rays, &mut rgb, Some(&mut depth), Some(&mut mask), threads);
-        SimFrame { rgb, depth_mm: depth, tool_mask: mask, intrinsics: k, world_from_camera: view.world_from_camera, time_s: view.time_s }
+        render_parallel(
+            &Renderer::new(&self.scene),
+            &view,
+            &rays,
+            &mut rgb,
+            Some(&mut depth),
+            Some(&mut mask),
+            threads,
+        );
+        SimFrame {
+            rgb,
+            depth_mm: depth,
+            tool_mask: mask,
+            intrinsics: k,
+            world_from_camera: view.world_from_camera,
+            time_s: view.time_s,
+        }
     }
 }
 

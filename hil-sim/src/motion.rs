@@ -29,9 +29,8 @@ impl Motion {
     /// The path of `profile` for `seed`.
     pub fn new(profile: MotionProfile, seed: u64) -> Self {
         let s = crate::noise::hash((seed ^ (seed >> 32)) as u32 ^ 0x6d6f_7469);
-        let phase = std::array::from_fn(|k| {
-            f64::from(crate::noise::hash(s ^ (k as u32 * 0x9e37)) >> 8) / 16_777_216.0 * TAU
-        });
+        let phase =
+            std::array::from_fn(|k| f64::from(crate::noise::hash(s ^ (k as u32 * 0x9e37)) >> 8) / 16_777_216.0 * TAU);
         Self { profile, phase }
     }
 
@@ -82,8 +81,8 @@ impl Motion {
         let (forward, right) = heading(yaw, pitch);
         let down = forward.cross(&right);
         let basis = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[right, down, forward]));
-        let rolled = UnitQuaternion::from_rotation_matrix(&basis)
-            * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
+        let rolled =
+            UnitQuaternion::from_rotation_matrix(&basis) * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
         Isometry3::from_parts(Translation3::from(eye), rolled)
     }
 }

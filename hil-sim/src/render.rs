@@ -214,7 +214,6 @@ fn line(dist: f32, w: f32, fp: f32) -> f32 {
     (overlap.max(0.0) / (2.0 * h)).min(1.0)
 }
 
-
 impl<'s> Renderer<'s> {
     /// A renderer of `scene`.
     pub fn new(scene: &'s Scene) -> Self {
@@ -288,7 +287,8 @@ impl<'s> Renderer<'s> {
                             tool = true;
                             above2[x] = 0.0;
                             above[x] = 0.0;
-                            radiance[x] = self.shade_tool(&lp, &ln, part, &d, th, th * inv * fp_per_mm).map(|c| c * vig);
+                            radiance[x] =
+                                self.shade_tool(&lp, &ln, part, &d, th, th * inv * fp_per_mm).map(|c| c * vig);
                             depth = th * inv;
                         }
                         None => {
@@ -354,7 +354,9 @@ impl<'s> Renderer<'s> {
                 let mut x = v + F4::splat(0.5);
                 if noisy {
                     // Inside the optics the noise grows with the signal; outside, a dark floor.
-                    let amp = F4::new(inside).simd_gt(F4::ZERO).select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
+                    let amp = F4::new(inside)
+                        .simd_gt(F4::ZERO)
+                        .select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
                     x += sigma * amp * rng.noise4();
                 }
                 // Clamped to [0.5, 255.5): truncation then gives the rounded byte.
@@ -470,9 +472,7 @@ impl<'s> Renderer<'s> {
             (F4::splat(p0) + F4::splat(p1 - p0) * tint) * mottle
         });
         // Vessel fields: gradients per mm along φ (arc r·sv) and v (arc r/sv).
-        let field = |k: usize| {
-            (smp.vessel[k].0, smp.vessel[k].1 * ktp, smp.vessel[k].2 * ktv)
-        };
+        let field = |k: usize| (smp.vessel[k].0, smp.vessel[k].1 * ktp, smp.vessel[k].2 * ktv);
         let n1 = field(0);
         let region = smoothstep4(-0.15, 0.2, tint_raw + F4::splat(0.25 * 18.0) * n1.1);
         let c1 = line4(contour4(n1), 0.8, fp) * region;
@@ -504,7 +504,15 @@ impl<'s> Renderer<'s> {
         map4(|i| [out[0][i], out[1][i], out[2][i]])
     }
 
-    fn shade_tool(&self, lp: &Point3<f32>, ln: &Vector3<f32>, part: ToolPart, d: &Vector3<f32>, s: f32, fp: f32) -> [f32; 3] {
+    fn shade_tool(
+        &self,
+        lp: &Point3<f32>,
+        ln: &Vector3<f32>,
+        part: ToolPart,
+        d: &Vector3<f32>,
+        s: f32,
+        fp: f32,
+    ) -> [f32; 3] {
         let Some(tool) = self.scene.tool.as_ref() else { return [0.0; 3] };
         let nw = tool.world_from_tool.rotation * ln;
         let l = -d;
@@ -519,7 +527,8 @@ impl<'s> Renderer<'s> {
                 let ring = line(((x + 5.0).rem_euclid(10.0) - 5.0).abs(), 0.9, fp);
                 let (cx, cy) = ((x / 1.3).floor(), ((theta + PI) / 0.22).floor());
                 let in_band = (theta.abs() < 0.45) as u32 as f32;
-                let glyph = (hash(seed ^ hash(cx as i32 as u32) ^ hash((cy as i32 as u32) << 8)) & 3 == 0) as u32 as f32;
+                let glyph =
+                    (hash(seed ^ hash(cx as i32 as u32) ^ hash((cy as i32 as u32) << 8)) & 3 == 0) as u32 as f32;
                 let frac_x = (x / 1.3).fract();
                 let block = glyph * in_band * (frac_x > 0.15 && frac_x < 0.85) as u32 as f32;
                 let white = ring.max(block * 0.9);

@@ -149,8 +149,8 @@ impl Scene {
                 let base = 1.0 / e.sqrt();
                 // Folds: broad undulation plus finer ridges, a few millimetres deep.
                 let p = [u[0] * 75.0, u[1] * 75.0, u[2] * 75.0];
-                let folds = 9.0 * fbm3(s ^ 0xf01d, p, 1.0 / 40.0, 3, 0.5)
-                    + 2.4 * fbm3(s ^ 0x5eed, p, 1.0 / 9.0, 3, 0.55);
+                let folds =
+                    9.0 * fbm3(s ^ 0xf01d, p, 1.0 / 40.0, 3, 0.5) + 2.4 * fbm3(s ^ 0x5eed, p, 1.0 / 9.0, 3, 0.55);
                 raw[j * MAP_W + i] = base + folds;
                 tint[j * MAP_W + i] = fbm3(s ^ 0x7147, p, 1.0 / 25.0, 4, 0.55);
                 // Vessels: zero sets of domain-warped gradient noise over the surface
@@ -405,7 +405,11 @@ impl Tool {
         let rot = UnitQuaternion::rotation_between(&Vector3::x(), &axis).unwrap_or_else(UnitQuaternion::identity);
         let roll = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.9 + 0.3 * jitter(15));
         let world_from_tool = Isometry3::from_parts(Translation3::from(tip), rot * roll);
-        Self { tool_from_world: world_from_tool.inverse(), world_from_tool, visible_len: JAW_LEN + COLLAR_LEN + SHAFT_LEN }
+        Self {
+            tool_from_world: world_from_tool.inverse(),
+            world_from_tool,
+            visible_len: JAW_LEN + COLLAR_LEN + SHAFT_LEN,
+        }
     }
 
     /// Nearest hit of the ray `o + t d` (world frame, `d` unit) with the tool: distance along
@@ -416,7 +420,11 @@ impl Tool {
 
     /// [`Tool::intersect`] for a ray already in tool coordinates.
     #[inline]
-    pub fn intersect_local(&self, lo: &Point3<f32>, ld: &Vector3<f32>) -> Option<(f32, Point3<f32>, Vector3<f32>, ToolPart)> {
+    pub fn intersect_local(
+        &self,
+        lo: &Point3<f32>,
+        ld: &Vector3<f32>,
+    ) -> Option<(f32, Point3<f32>, Vector3<f32>, ToolPart)> {
         let (lo, ld) = (*lo, *ld);
         // Everything lies inside a cylinder of radius BOUND_R about the axis, between x = 0 and
         // the length inside the cavity: reject rays that miss that bound with one quadratic.
@@ -444,7 +452,10 @@ impl Tool {
                 }
             }
         };
-        take(ray_cylinder_x(&lo, &ld, SHAFT_R, JAW_LEN + COLLAR_LEN, JAW_LEN + COLLAR_LEN + SHAFT_LEN), ToolPart::Shaft);
+        take(
+            ray_cylinder_x(&lo, &ld, SHAFT_R, JAW_LEN + COLLAR_LEN, JAW_LEN + COLLAR_LEN + SHAFT_LEN),
+            ToolPart::Shaft,
+        );
         take(ray_cylinder_x(&lo, &ld, COLLAR_R, JAW_LEN, JAW_LEN + COLLAR_LEN), ToolPart::Collar);
         take(ray_box(&lo, &ld, ANVIL.0, ANVIL.1), ToolPart::Anvil);
         take(ray_box(&lo, &ld, CARTRIDGE.0, CARTRIDGE.1), ToolPart::Cartridge);

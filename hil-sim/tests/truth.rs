@@ -120,8 +120,14 @@ fn views_at_2x_and_4x_match_the_native_view() {
                 continue;
             }
             let hw = 2 * w;
-            let block = [hi.depth_mm[2 * y * hw + 2 * x], hi.depth_mm[2 * y * hw + 2 * x + 1], hi.depth_mm[(2 * y + 1) * hw + 2 * x], hi.depth_mm[(2 * y + 1) * hw + 2 * x + 1]];
-            let hb = [2 * y * hw + 2 * x, 2 * y * hw + 2 * x + 1, (2 * y + 1) * hw + 2 * x, (2 * y + 1) * hw + 2 * x + 1];
+            let block = [
+                hi.depth_mm[2 * y * hw + 2 * x],
+                hi.depth_mm[2 * y * hw + 2 * x + 1],
+                hi.depth_mm[(2 * y + 1) * hw + 2 * x],
+                hi.depth_mm[(2 * y + 1) * hw + 2 * x + 1],
+            ];
+            let hb =
+                [2 * y * hw + 2 * x, 2 * y * hw + 2 * x + 1, (2 * y + 1) * hw + 2 * x, (2 * y + 1) * hw + 2 * x + 1];
             if block.iter().any(|&b| b <= 0.0) || hb.iter().any(|&i| hi.tool_mask[i] != 0) {
                 continue;
             }

@@ -7,14 +7,9 @@
 use std::time::Instant;
 
 fn main() {
-    let args: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| !a.starts_with("--"))
-        .collect();
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let Some(model) = args.first() else {
-        eprintln!(
-            "usage: cargo bench -p models --bench sr -- MODEL.onnx [MACS_PER_LR_PIXEL] [RUNS] [THREADS]"
-        );
+        eprintln!("usage: cargo bench -p models --bench sr -- MODEL.onnx [MACS_PER_LR_PIXEL] [RUNS] [THREADS]");
         std::process::exit(2);
     };
     let macs: f64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(0.0);
@@ -27,9 +22,7 @@ fn main() {
     let s = net.scale();
     let (w, h) = (640u32, 480u32);
     // A deterministic textured frame (the timing does not depend on the content).
-    let frame: Vec<u8> = (0..w * h * 3)
-        .map(|i| ((i * 2654435761u32) >> 24) as u8 / 2 + 64)
-        .collect();
+    let frame: Vec<u8> = (0..w * h * 3).map(|i| ((i * 2654435761u32) >> 24) as u8 / 2 + 64).collect();
     let mut out = vec![0u8; frame.len() * (s * s) as usize];
     let mut sr = models::SrFrames::with_threads(net, 8, threads).unwrap_or_else(|e| {
         eprintln!("{e}");
@@ -45,10 +38,7 @@ fn main() {
         .collect();
     ms.sort_by(f64::total_cmp);
     let median = ms[ms.len() / 2];
-    let (xs, ys) = sr
-        .tile_origins()
-        .map(|(x, y)| (x.len(), y.len()))
-        .unwrap_or((0, 0));
+    let (xs, ys) = sr.tile_origins().map(|(x, y)| (x.len(), y.len())).unwrap_or((0, 0));
     let (th, tw) = sr.net().tile();
     let tiled_px = (xs * ys) as f64 * f64::from(th * tw);
     let gmacs = macs * tiled_px / 1e9;

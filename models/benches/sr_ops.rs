@@ -9,10 +9,7 @@ use std::time::Instant;
 use tract_onnx::prelude::*;
 
 fn main() -> TractResult<()> {
-    let args: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| !a.starts_with("--"))
-        .collect();
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let Some(file) = args.first() else {
         eprintln!("usage: cargo bench -p models --bench sr_ops -- MODEL.onnx [RUNS]");
         std::process::exit(2);
@@ -35,9 +32,7 @@ fn main() -> TractResult<()> {
             .iter()
             .map(|s| {
                 let n: usize = s.iter().product();
-                let v: Vec<f32> = (0..n)
-                    .map(|i| ((i * 2654435761) % 1000) as f32 / 1000.0)
-                    .collect();
+                let v: Vec<f32> = (0..n).map(|i| ((i * 2654435761) % 1000) as f32 / 1000.0).collect();
                 Ok(Tensor::from_shape(s, &v)?.into_tvalue())
             })
             .collect()
@@ -75,10 +70,7 @@ fn main() -> TractResult<()> {
         plan.model().nodes().len()
     );
     for (op, (ms, n)) in rows {
-        println!(
-            "  {op:<28} {ms:>8.2} ms {:>5.1} %  ({n} nodes)",
-            100.0 * ms / total
-        );
+        println!("  {op:<28} {ms:>8.2} ms {:>5.1} %  ({n} nodes)", 100.0 * ms / total);
     }
     let mut nodes: Vec<(&usize, &f64)> = per_node[med].iter().collect();
     nodes.sort_by(|a, b| b.1.total_cmp(a.1));
@@ -87,12 +79,7 @@ fn main() -> TractResult<()> {
         let node = plan.model().node(id);
         let facts = plan.model().node_input_facts(id)?;
         let shapes: Vec<String> = facts.iter().map(|f| format!("{:?}", f.shape)).collect();
-        println!(
-            "  {ms:>8.2} ms  {} {}  in {}",
-            node.op().name(),
-            node.name,
-            shapes.join(" ")
-        );
+        println!("  {ms:>8.2} ms  {} {}  in {}", node.op().name(), node.name, shapes.join(" "));
     }
     Ok(())
 }

@@ -90,12 +90,17 @@ impl DepthNet {
             )));
         }
         let fact = model.input_fact(0).map_err(parse)?.clone();
-        let shape: Vec<usize> = fact
-            .shape
-            .as_concrete()
-            .map(<[usize]>::to_vec)
-            .ok_or_else(|| contract(format!("input shape {:?} is not fixed; export it as [1, 3, H, W]", fact.shape)))?;
-        if fact.datum_type != f32::datum_type() || shape.len() != 4 || shape[0] != 1 || shape[1] != 3 || shape[2] < 8 || shape[3] < 8 {
+        let shape: Vec<usize> =
+            fact.shape.as_concrete().map(<[usize]>::to_vec).ok_or_else(|| {
+                contract(format!("input shape {:?} is not fixed; export it as [1, 3, H, W]", fact.shape))
+            })?;
+        if fact.datum_type != f32::datum_type()
+            || shape.len() != 4
+            || shape[0] != 1
+            || shape[1] != 3
+            || shape[2] < 8
+            || shape[3] < 8
+        {
             return Err(contract(format!(
                 "input is {:?} {:?}; the contract is float32 [1, 3, H, W] with H, W >= 8",
                 fact.datum_type, shape
@@ -142,7 +147,8 @@ impl DepthNet {
 
     fn infer(&mut self) -> Result<(), ModelError> {
         let run = |reason: String| ModelError::Run { file: self.file.clone(), reason };
-        let input = Tensor::from_shape(&[1, 3, self.height, self.width], &self.input).map_err(|e| run(format!("{e:#}")))?;
+        let input =
+            Tensor::from_shape(&[1, 3, self.height, self.width], &self.input).map_err(|e| run(format!("{e:#}")))?;
         let out = self.state.run(tvec!(input.into_tvalue())).map_err(|e| run(format!("{e:#}")))?;
         let t = out.first().ok_or_else(|| run("no output".into()))?;
         let view = t.to_plain_array_view::<f32>().map_err(|e| run(format!("output is not float32: {e:#}")))?;

@@ -425,7 +425,10 @@ mod tests {
         let (w, h) = (10, 7);
         let f = frame(w, h);
         let mut out = vec![0u8; w * h * 3 * 4];
-        Tiler::new(w as u32, h as u32, 16, 16, 4, 2).expect("geometry").run(&f, &mut out, repeat(16, 16, 2)).expect("runs");
+        Tiler::new(w as u32, h as u32, 16, 16, 4, 2)
+            .expect("geometry")
+            .run(&f, &mut out, repeat(16, 16, 2))
+            .expect("runs");
         assert_eq!(&out[..3], &f[..3]);
         let last_in = &f[f.len() - 3..];
         assert_eq!(&out[out.len() - 3..], last_in);

@@ -20,7 +20,9 @@ pub enum ManifestError {
         reason: String,
     },
     /// The file's checksum differs from the manifest's.
-    #[error("model file {file}: SHA-256 is {actual}, but {manifest} lists {expected}: the file is corrupt or not the one shipped")]
+    #[error(
+        "model file {file}: SHA-256 is {actual}, but {manifest} lists {expected}: the file is corrupt or not the one shipped"
+    )]
     Mismatch {
         /// The model file.
         file: PathBuf,
@@ -106,7 +108,10 @@ mod tests {
         let sum = sha256_hex(b"weights");
         std::fs::write(dir.join("MANIFEST.toml"), format!("[[model]]\nfile = \"sub/net.onnx\"\nsha256 = \"{sum}\"\n"))
             .expect("write");
-        assert_eq!(verify(&f, b"weights").expect("ok"), Verified::Listed(std::fs::canonicalize(dir.join("MANIFEST.toml")).expect("c")));
+        assert_eq!(
+            verify(&f, b"weights").expect("ok"),
+            Verified::Listed(std::fs::canonicalize(dir.join("MANIFEST.toml")).expect("c"))
+        );
         let err = verify(&f, b"weightz").expect_err("mismatch").to_string();
         assert!(err.contains("net.onnx") && err.contains("corrupt"), "{err}");
         let other = dir.join("sub/own.onnx");

@@ -53,28 +53,14 @@ fn concrete(fact: &TypedFact) -> Option<Vec<usize>> {
 impl SrNet {
     /// Loads, verifies, optimises and test-runs the model in `file`.
     pub fn load(file: &Path) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(file).map_err(|source| ModelError::Read {
-            file: file.to_path_buf(),
-            source,
-        })?;
+        let bytes = std::fs::read(file).map_err(|source| ModelError::Read { file: file.to_path_buf(), source })?;
         let verified = manifest::verify(file, &bytes)?;
         if verified == Verified::Unlisted {
-            tracing::warn!(
-                "model file {} is not listed in a MANIFEST.toml; loading it unverified",
-                file.display()
-            );
+            tracing::warn!("model file {} is not listed in a MANIFEST.toml; loading it unverified", file.display());
         }
-        let parse = |e: TractError| ModelError::Parse {
-            file: file.to_path_buf(),
-            reason: format!("{e:#}"),
-        };
-        let contract = |reason: String| ModelError::Contract {
-            file: file.to_path_buf(),
-            reason,
-        };
-        let model = tract_onnx::onnx()
-            .model_for_read(&mut bytes.as_slice())
-            .map_err(parse)?;
+        let parse = |e: TractError| ModelError::Parse { file: file.to_path_buf(), reason: format!("{e:#}") };
+        let contract = |reason: String| ModelError::Contract { file: file.to_path_buf(), reason };
+        let model = tract_onnx::onnx().model_for_read(&mut bytes.as_slice()).map_err(parse)?;
         let model = model.into_typed().map_err(parse)?;
         const SHAPE: &str = "the contract is lr float32 [1, 3, TH, TW] and state_in [1, N, C] in, \
                              hr [1, 3, TH*s, TW*s] (s = 2 or 4) and state_out [1, N, C] out";
@@ -88,34 +74,16 @@ impl SrNet {
         let mut ins = Vec::new();
         for i in 0..2 {
             let f = model.input_fact(i).map_err(parse)?;
-            let shape = concrete(f).ok_or_else(|| {
-                contract(format!(
-                    "input {i} has no fixed shape ({:?}); {SHAPE}",
-                    f.shape
-                ))
-            })?;
+            let shape = concrete(f)
+                .ok_or_else(|| contract(format!("input {i} has no fixed shape ({:?}); {SHAPE}", f.shape)))?;
             if f.datum_type != f32::datum_type() {
-                return Err(contract(format!(
-                    "input {i} is {:?}; {SHAPE}",
-                    f.datum_type
-                )));
+                return Err(contract(format!("input {i} is {:?}; {SHAPE}", f.datum_type)));
             }
             ins.push(shape);
         }
         let lr_first = ins[0].len() == 4;
-        let (lr, st) = if lr_first {
-            (&ins[0], &ins[1])
-        } else {
-            (&ins[1], &ins[0])
-        };
-        if lr.len() != 4
-            || lr[0] != 1
-            || lr[1] != 3
-            || lr[2] < 8
-            || lr[3] < 8
-            || lr[2] > 2048
-            || lr[3] > 2048
-        {
+        let (lr, st) = if lr_first { (&ins[0], &ins[1]) } else { (&ins[1], &ins[0]) };
+        if lr.len() != 4 || lr[0] != 1 || lr[1] != 3 || lr[2] < 8 || lr[3] < 8 || lr[2] > 2048 || lr[3] > 2048 {
             return Err(contract(format!("input shapes {ins:?}; {SHAPE}")));
         }
         if st.len() != 3 || st[0] != 1 || st[1] == 0 || st[2] == 0 || st[1] * st[2] > 65_536 {
@@ -124,41 +92,24 @@ impl SrNet {
         let mut outs = Vec::new();
         for i in 0..2 {
             let f = model.output_fact(i).map_err(parse)?;
-            let shape = concrete(f)
-                .ok_or_else(|| contract(format!("output {i} has no fixed shape; {SHAPE}")))?;
+            let shape = concrete(f).ok_or_else(|| contract(format!("output {i} has no fixed shape; {SHAPE}")))?;
             outs.push(shape);
         }
         let hr_first = outs[0].len() == 4;
-        let (hr, so) = if hr_first {
-            (&outs[0], &outs[1])
-        } else {
-            (&outs[1], &outs[0])
-        };
-        let scale = if hr.len() == 4 && lr[2] > 0 {
-            hr[2] / lr[2]
-        } else {
-            0
-        };
+        let (hr, so) = if hr_first { (&outs[0], &outs[1]) } else { (&outs[1], &outs[0]) };
+        let scale = if hr.len() == 4 && lr[2] > 0 { hr[2] / lr[2] } else { 0 };
         if hr.len() != 4
             || hr[1] != 3
             || !(scale == 2 || scale == 4)
             || hr[2] != lr[2] * scale
             || hr[3] != lr[3] * scale
         {
-            return Err(contract(format!(
-                "output shapes {outs:?} for input shapes {ins:?}; {SHAPE}"
-            )));
+            return Err(contract(format!("output shapes {outs:?} for input shapes {ins:?}; {SHAPE}")));
         }
         if so != st {
-            return Err(contract(format!(
-                "state_out {so:?} differs from state_in {st:?}; {SHAPE}"
-            )));
+            return Err(contract(format!("state_out {so:?} differs from state_in {st:?}; {SHAPE}")));
         }
-        let plan: Arc<TypedSimplePlan> = model
-            .into_optimized()
-            .map_err(parse)?
-            .into_runnable()
-            .map_err(parse)?;
+        let plan: Arc<TypedSimplePlan> = model.into_optimized().map_err(parse)?.into_runnable().map_err(parse)?;
         let state = plan.spawn().map_err(parse)?;
         let n = st[1] * st[2];
         let mut net = Self {
@@ -224,10 +175,8 @@ impl SrNet {
 
     /// A fresh copy of the network (the same optimised plan, its own state), for another thread.
     pub fn try_clone(&self) -> Result<Self, ModelError> {
-        let state = self.plan.spawn().map_err(|e| ModelError::Parse {
-            file: self.file.clone(),
-            reason: format!("{e:#}"),
-        })?;
+        let state =
+            self.plan.spawn().map_err(|e| ModelError::Parse { file: self.file.clone(), reason: format!("{e:#}") })?;
         Ok(Self {
             file: self.file.clone(),
             plan: Arc::clone(&self.plan),
@@ -247,46 +196,26 @@ impl SrNet {
     /// Runs one tile: `input` planar `3 × TH × TW` in `[0, 1]`, `output` planar
     /// `3 × TH·s × TW·s`. Reads the carried state and adds this tile's new state to the frame's.
     pub fn run_tile(&mut self, input: &[f32], output: &mut [f32]) -> Result<(), ModelError> {
-        let run = |reason: String| ModelError::Run {
-            file: self.file.clone(),
-            reason,
-        };
+        let run = |reason: String| ModelError::Run { file: self.file.clone(), reason };
         let (th, tw) = self.tile;
         let s = self.scale;
         if input.len() != 3 * th * tw || output.len() != 3 * th * tw * s * s {
-            return Err(run(format!(
-                "tile buffers of {} and {} values",
-                input.len(),
-                output.len()
-            )));
+            return Err(run(format!("tile buffers of {} and {} values", input.len(), output.len())));
         }
         let lr = Tensor::from_shape(&[1, 3, th, tw], input).map_err(|e| run(format!("{e:#}")))?;
         let (n, c) = self.state_shape;
-        let st =
-            Tensor::from_shape(&[1, n, c], &self.carried).map_err(|e| run(format!("{e:#}")))?;
+        let st = Tensor::from_shape(&[1, n, c], &self.carried).map_err(|e| run(format!("{e:#}")))?;
         let inputs = if self.lr_first {
             tvec!(lr.into_tvalue(), st.into_tvalue())
         } else {
             tvec!(st.into_tvalue(), lr.into_tvalue())
         };
         let out = self.state.run(inputs).map_err(|e| run(format!("{e:#}")))?;
-        let (hr, so) = if self.hr_first {
-            (&out[0], &out[1])
-        } else {
-            (&out[1], &out[0])
-        };
-        let hr = hr
-            .to_plain_array_view::<f32>()
-            .map_err(|e| run(format!("hr is not float32: {e:#}")))?;
-        let so = so
-            .to_plain_array_view::<f32>()
-            .map_err(|e| run(format!("state_out is not float32: {e:#}")))?;
+        let (hr, so) = if self.hr_first { (&out[0], &out[1]) } else { (&out[1], &out[0]) };
+        let hr = hr.to_plain_array_view::<f32>().map_err(|e| run(format!("hr is not float32: {e:#}")))?;
+        let so = so.to_plain_array_view::<f32>().map_err(|e| run(format!("state_out is not float32: {e:#}")))?;
         if hr.len() != output.len() || so.len() != self.acc.len() {
-            return Err(run(format!(
-                "outputs of {} and {} values",
-                hr.len(),
-                so.len()
-            )));
+            return Err(run(format!("outputs of {} and {} values", hr.len(), so.len())));
         }
         for (o, v) in output.iter_mut().zip(hr.iter()) {
             *o = *v;
@@ -336,11 +265,7 @@ pub struct SrFrames {
 impl SrFrames {
     /// Tiles overlapping by `overlap` LR pixels (at most half a tile), run on one thread.
     pub fn new(net: SrNet, overlap: u32) -> Self {
-        Self {
-            nets: vec![net],
-            tiler: None,
-            overlap,
-        }
+        Self { nets: vec![net], tiler: None, overlap }
     }
 
     /// As [`SrFrames::new`], with the tiles of each frame run on `threads` threads (at least
@@ -354,11 +279,7 @@ impl SrFrames {
             nets.push(net.try_clone()?);
         }
         nets.insert(0, net);
-        Ok(Self {
-            nets,
-            tiler: None,
-            overlap,
-        })
+        Ok(Self { nets, tiler: None, overlap })
     }
 
     /// The number of threads that run a frame's tiles.
@@ -384,27 +305,14 @@ impl SrFrames {
     /// Super-resolves an RGB8 frame of `w × h` into `out` (`3 · w·s · h·s` bytes). The tiler is
     /// (re)made only when the frame size changes. The mean state of all the frame's tiles, over
     /// every thread, becomes the state the next frame reads.
-    pub fn run(
-        &mut self,
-        rgb: &[u8],
-        w: u32,
-        h: u32,
-        out: &mut [u8],
-    ) -> Result<(), TileError<ModelError>> {
+    pub fn run(&mut self, rgb: &[u8], w: u32, h: u32, out: &mut [u8]) -> Result<(), TileError<ModelError>> {
         let (th, tw) = self.nets[0].tile();
         let mut slot = match self.tiler.take() {
             Some(t) if (t.0, t.1) == (w, h) => t,
-            _ => (
-                w,
-                h,
-                Tiler::new(w, h, tw, th, self.overlap, self.nets[0].scale()).map_err(widen)?,
-            ),
+            _ => (w, h, Tiler::new(w, h, tw, th, self.overlap, self.nets[0].scale()).map_err(widen)?),
         };
-        let mut workers: Vec<_> = self
-            .nets
-            .iter_mut()
-            .map(|net| move |i: &[f32], o: &mut [f32]| net.run_tile(i, o))
-            .collect();
+        let mut workers: Vec<_> =
+            self.nets.iter_mut().map(|net| move |i: &[f32], o: &mut [f32]| net.run_tile(i, o)).collect();
         let r = slot.2.run_parallel(rgb, out, &mut workers);
         drop(workers);
         self.tiler = Some(slot);
@@ -422,30 +330,10 @@ impl SrFrames {
 
 fn widen(e: TileError) -> TileError<ModelError> {
     match e {
-        TileError::Geometry {
-            width,
-            height,
-            tile_w,
-            tile_h,
-            overlap,
-            reason,
-        } => TileError::Geometry {
-            width,
-            height,
-            tile_w,
-            tile_h,
-            overlap,
-            reason,
-        },
-        TileError::Buffer {
-            what,
-            expected,
-            got,
-        } => TileError::Buffer {
-            what,
-            expected,
-            got,
-        },
+        TileError::Geometry { width, height, tile_w, tile_h, overlap, reason } => {
+            TileError::Geometry { width, height, tile_w, tile_h, overlap, reason }
+        }
+        TileError::Buffer { what, expected, got } => TileError::Buffer { what, expected, got },
         TileError::Model { source, .. } => match source {},
     }
 }
@@ -456,12 +344,7 @@ pub mod metrics {
     /// BT.601 luma in [16, 235] of every pixel, f64.
     fn luma(rgb: &[u8]) -> Vec<f64> {
         rgb.chunks_exact(3)
-            .map(|p| {
-                16.0 + (65.481 * f64::from(p[0])
-                    + 128.553 * f64::from(p[1])
-                    + 24.966 * f64::from(p[2]))
-                    / 255.0
-            })
+            .map(|p| 16.0 + (65.481 * f64::from(p[0]) + 128.553 * f64::from(p[1]) + 24.966 * f64::from(p[2])) / 255.0)
             .collect()
     }
 
@@ -478,12 +361,7 @@ pub mod metrics {
     pub fn psnr_y(a: &[u8], b: &[u8], w: usize, h: usize, border: usize) -> f64 {
         let (ya, _, _) = crop(&luma(a), w, h, border);
         let (yb, _, _) = crop(&luma(b), w, h, border);
-        let mse = ya
-            .iter()
-            .zip(&yb)
-            .map(|(x, y)| (x - y) * (x - y))
-            .sum::<f64>()
-            / ya.len().max(1) as f64;
+        let mse = ya.iter().zip(&yb).map(|(x, y)| (x - y) * (x - y)).sum::<f64>() / ya.len().max(1) as f64;
         10.0 * (255.0f64 * 255.0 / mse.max(1e-12)).log10()
     }
 
@@ -492,9 +370,7 @@ pub mod metrics {
     pub fn ssim_y(a: &[u8], b: &[u8], w: usize, h: usize, border: usize) -> f64 {
         let (x, cw, ch) = crop(&luma(a), w, h, border);
         let (y, _, _) = crop(&luma(b), w, h, border);
-        let g: Vec<f64> = (-5..=5)
-            .map(|i: i32| (-f64::from(i * i) / (2.0 * 1.5 * 1.5)).exp())
-            .collect();
+        let g: Vec<f64> = (-5..=5).map(|i: i32| (-f64::from(i * i) / (2.0 * 1.5 * 1.5)).exp()).collect();
         let gs: f64 = g.iter().sum();
         let g: Vec<f64> = g.iter().map(|v| v / gs).collect();
         // Separable Gaussian filter, valid region only.
@@ -529,11 +405,7 @@ pub mod metrics {
         }
         (0..n)
             .map(|i| {
-                let (vx, vy, cxy) = (
-                    sxx[i] - mx[i] * mx[i],
-                    syy[i] - my[i] * my[i],
-                    sxy[i] - mx[i] * my[i],
-                );
+                let (vx, vy, cxy) = (sxx[i] - mx[i] * mx[i], syy[i] - my[i] * my[i], sxy[i] - mx[i] * my[i]);
                 ((2.0 * mx[i] * my[i] + c1) * (2.0 * cxy + c2))
                     / ((mx[i] * mx[i] + my[i] * my[i] + c1) * (vx + vy + c2))
             })
@@ -551,11 +423,7 @@ pub mod metrics {
             let a: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7) % 256) as u8).collect();
             assert!(psnr_y(&a, &a, w, h, 2) > 100.0);
             assert!((ssim_y(&a, &a, w, h, 2) - 1.0).abs() < 1e-9);
-            let b: Vec<u8> = a
-                .iter()
-                .enumerate()
-                .map(|(i, &v)| v.saturating_add((i % 5) as u8 * 3))
-                .collect();
+            let b: Vec<u8> = a.iter().enumerate().map(|(i, &v)| v.saturating_add((i % 5) as u8 * 3)).collect();
             let p = psnr_y(&a, &b, w, h, 2);
             assert!(p > 20.0 && p < 60.0, "{p}");
             assert!(ssim_y(&a, &b, w, h, 2) < 1.0);

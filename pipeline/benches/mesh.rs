@@ -18,13 +18,7 @@ const W: u32 = 640;
 const H: u32 = 480;
 
 fn camera() -> CameraModel {
-    CameraModel {
-        fx: 457.0,
-        fy: 457.0,
-        cx: 319.5,
-        cy: 239.5,
-        distortion: [0.0; 5],
-    }
+    CameraModel { fx: 457.0, fy: 457.0, cx: 319.5, cy: 239.5, distortion: [0.0; 5] }
 }
 
 /// A wall 60 mm away with folds a few millimetres deep.
@@ -34,8 +28,7 @@ fn wall_depth() -> Vec<f32> {
     for y in 0..H {
         for x in 0..W {
             let (nx, ny) = ((f64::from(x) - k.cx) / k.fx, (f64::from(y) - k.cy) / k.fy);
-            d[(y * W + x) as usize] =
-                (60.0 + 4.0 * (nx * 9.0).sin() * (ny * 7.0).cos() + 10.0 * nx * nx) as f32;
+            d[(y * W + x) as usize] = (60.0 + 4.0 * (nx * 9.0).sin() * (ny * 7.0).cos() + 10.0 * nx * nx) as f32;
         }
     }
     d
@@ -53,11 +46,7 @@ fn keyframe(id: u32, pose: Isometry3<f64>, depth: &[f32]) -> Keyframe {
     for (i, b) in k.texture.as_bytes_mut().iter_mut().enumerate() {
         *b = (i * 7 % 251) as u8;
     }
-    k.mapping = TextureMapping {
-        x0: 0.0,
-        y0: 0.0,
-        scale: 2.0,
-    };
+    k.mapping = TextureMapping { x0: 0.0, y0: 0.0, scale: 2.0 };
     k.depth.extend_from_slice(depth);
     k.depth_width = W;
     k.depth_height = H;
@@ -78,11 +67,7 @@ fn mapping(c: &mut Criterion) {
             )
         })
         .collect();
-    let kfs: Vec<Keyframe> = poses
-        .iter()
-        .enumerate()
-        .map(|(i, p)| keyframe(i as u32, *p, &depth))
-        .collect();
+    let kfs: Vec<Keyframe> = poses.iter().enumerate().map(|(i, p)| keyframe(i as u32, *p, &depth)).collect();
     let mut group = c.benchmark_group("map");
     group.sample_size(20);
     group.bench_function("fuse one 640x480 keyframe into the TSDF", |b| {
@@ -129,27 +114,19 @@ fn mapping(c: &mut Criterion) {
         b.iter(|| black_box(colour_from_keyframes(&mut mesh, &map, busiest, 1.0)))
     });
     group.bench_function("GLB of that chunk", |b| {
-        let meta = ChunkMeta {
-            id: busiest,
-            version: 1,
-            keyframe_id: 0,
-            t_source_s: 0.0,
-        };
+        let meta = ChunkMeta { id: busiest, version: 1, keyframe_id: 0, t_source_s: 0.0 };
         b.iter(|| black_box(glb(&[(meta, &mesh)]).map(|v| v.len())))
     });
-    group.bench_function(
-        "insert a keyframe into a full map (redundancy check)",
-        |b| {
-            let mut i = 100;
-            let mut kf = kfs[0].clone();
-            b.iter(|| {
-                i += 1;
-                kf.id = i;
-                kf.world_from_camera = poses[(i % 8) as usize];
-                black_box(map.insert(&kf).map(|x| x.slot))
-            })
-        },
-    );
+    group.bench_function("insert a keyframe into a full map (redundancy check)", |b| {
+        let mut i = 100;
+        let mut kf = kfs[0].clone();
+        b.iter(|| {
+            i += 1;
+            kf.id = i;
+            kf.world_from_camera = poses[(i % 8) as usize];
+            black_box(map.insert(&kf).map(|x| x.slot))
+        })
+    });
     group.finish();
 }
 

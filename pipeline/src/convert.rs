@@ -117,7 +117,13 @@ pub fn nv12_to_rgb(src: &[u8], width: u32, height: u32, stride: usize, dst: &mut
 }
 
 /// Packed 8-bit RGB, `stride` bytes per row.
-pub fn rgb24_to_rgb(src: &[u8], width: u32, height: u32, stride: usize, dst: &mut RgbImage) -> Result<(), ConvertError> {
+pub fn rgb24_to_rgb(
+    src: &[u8],
+    width: u32,
+    height: u32,
+    stride: usize,
+    dst: &mut RgbImage,
+) -> Result<(), ConvertError> {
     const F: &str = "RGB24";
     let (row, stride) = packed(src, width, height, stride, 3, F, dst)?;
     let out = dst.as_bytes_mut();
@@ -227,7 +233,8 @@ pub fn mjpeg_to_rgb(src: &[u8], expected: Option<(u32, u32)>, dst: &mut RgbImage
 fn decode_jpeg(src: &[u8], expected: Option<(u32, u32)>, dst: &mut RgbImage) -> Result<(), ConvertError> {
     use image::ImageDecoder;
     const F: &str = "MJPEG";
-    let decoder = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(src)).map_err(|e| err(F, e.to_string()))?;
+    let decoder =
+        image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(src)).map_err(|e| err(F, e.to_string()))?;
     let (w, h) = decoder.dimensions();
     if let Some((ew, eh)) = expected {
         if (w, h) != (ew, eh) {
@@ -338,13 +345,12 @@ mod tests {
             *p = image::Rgb([(x * 8) as u8, (y * 10) as u8, 100]);
         }
         let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
-            .encode_image(&img)
-            .expect("encode");
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95).encode_image(&img).expect("encode");
         let mut out = RgbImage::with_capacity(32 * 24);
         mjpeg_to_rgb(&jpeg, Some((32, 24)), &mut out).expect("decodes");
-        let err: f64 = out.as_bytes().iter().zip(img.as_raw()).map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs()).sum::<f64>()
-            / out.as_bytes().len() as f64;
+        let err: f64 =
+            out.as_bytes().iter().zip(img.as_raw()).map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs()).sum::<f64>()
+                / out.as_bytes().len() as f64;
         assert!(err < 4.0, "mean abs error {err}");
         assert!(mjpeg_to_rgb(&jpeg[..jpeg.len() / 3], None, &mut out).is_err(), "truncated");
         assert!(mjpeg_to_rgb(b"\xFF\xD8garbage", None, &mut out).is_err(), "garbage after SOI");

@@ -49,8 +49,8 @@ pub mod v4l2;
 pub mod prelude {
     pub use crate::bicubic::{Bicubic, BicubicEnhancer};
     pub use crate::frame::{CropInfo, Frame, GroundTruth, Intrinsics, PoseEstimate, TrackState};
-    pub use crate::odometry::{CameraModel, DepthProvider, Tracker, TrackerCounters};
     pub use crate::image::RgbImage;
+    pub use crate::odometry::{CameraModel, DepthProvider, Tracker, TrackerCounters};
     pub use crate::pool::{FrameHandle, FramePool};
     pub use crate::preprocess::Preprocess;
     pub use crate::record::{RecordFormat, RecordingSource};
@@ -111,7 +111,8 @@ pub fn standard_pipeline(
         let depth: Box<dyn odometry::DepthProvider> = match cfg.depth.kind {
             // The network runs in its own stage, so inference and tracking overlap.
             config::DepthKind::Model => {
-                let model = odometry::ModelDepth::new(&cfg.depth).map_err(|e| runner::PipelineError::Setup(e.to_string()))?;
+                let model =
+                    odometry::ModelDepth::new(&cfg.depth).map_err(|e| runner::PipelineError::Setup(e.to_string()))?;
                 let stage = odometry::DepthStage::new(model);
                 b = b.depth_pixels(stage.map_pixels()).stage(
                     "depth",
@@ -121,8 +122,9 @@ pub fn standard_pipeline(
                 );
                 Box::new(odometry::FrameDepth::new(&cfg.depth))
             }
-            config::DepthKind::Truth => odometry::depth::provider(&cfg.depth, truth)
-                .map_err(|e| runner::PipelineError::Setup(e.to_string()))?,
+            config::DepthKind::Truth => {
+                odometry::depth::provider(&cfg.depth, truth).map_err(|e| runner::PipelineError::Setup(e.to_string()))?
+            }
         };
         let tracker = odometry::Tracker::new(
             &cfg.odometry,
@@ -150,7 +152,8 @@ pub fn standard_pipeline(
         }
         EnhancerKind::OmdfSr => {
             let e = &cfg.enhancer;
-            let net = models::SrNet::load(&e.model).map_err(|err| runner::PipelineError::Setup(format!("enhancer.model: {err}")))?;
+            let net = models::SrNet::load(&e.model)
+                .map_err(|err| runner::PipelineError::Setup(format!("enhancer.model: {err}")))?;
             if net.scale() != e.scale {
                 return Err(runner::PipelineError::Setup(format!(
                     "enhancer.model {} upscales x{}, but enhancer.scale = {}",

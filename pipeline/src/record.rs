@@ -101,13 +101,22 @@ impl<S: FrameSource> RecordingSource<S> {
             inner.name(),
             std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
         );
-        std::fs::write(dir.join("recording.json"), meta).map_err(|e| fail(format!("cannot write recording.json: {e}")))?;
-        let mut index = std::fs::File::create(dir.join("index.tsv")).map_err(|e| fail(format!("cannot write index.tsv: {e}")))?;
+        std::fs::write(dir.join("recording.json"), meta)
+            .map_err(|e| fail(format!("cannot write recording.json: {e}")))?;
+        let mut index =
+            std::fs::File::create(dir.join("index.tsv")).map_err(|e| fail(format!("cannot write index.tsv: {e}")))?;
         writeln!(index, "# seq\tt_capture_ns\tfile").map_err(|e| fail(e.to_string()))?;
         let px = w as usize * h as usize;
         let free = ArrayQueue::new(QUEUE);
         for _ in 0..QUEUE {
-            let job = Job { seq: 0, t_ns: 0, width: 0, height: 0, rgb: Vec::with_capacity(px * 3), encoded: Vec::with_capacity(px) };
+            let job = Job {
+                seq: 0,
+                t_ns: 0,
+                width: 0,
+                height: 0,
+                rgb: Vec::with_capacity(px * 3),
+                encoded: Vec::with_capacity(px),
+            };
             // Cannot fail: the queue was made for QUEUE jobs.
             let _ = free.push(job);
         }
@@ -134,7 +143,14 @@ impl<S: FrameSource> RecordingSource<S> {
     }
 }
 
-fn write_loop(shared: &Shared, dir: &Path, mut index: std::fs::File, budget: u64, format: RecordFormat, parker: &Parker) {
+fn write_loop(
+    shared: &Shared,
+    dir: &Path,
+    mut index: std::fs::File,
+    budget: u64,
+    format: RecordFormat,
+    parker: &Parker,
+) {
     let c = &shared.counters;
     // Once the budget is reached the recording ends there, without gaps from smaller frames.
     let mut budget_reached = false;
@@ -192,9 +208,13 @@ fn write_loop(shared: &Shared, dir: &Path, mut index: std::fs::File, budget: u64
 fn encode_png(job: &Job) -> Result<Vec<u8>, String> {
     use image::ImageEncoder;
     let mut out = Vec::with_capacity(job.rgb.len() / 2);
-    image::codecs::png::PngEncoder::new_with_quality(&mut out, image::codecs::png::CompressionType::Fast, image::codecs::png::FilterType::Adaptive)
-        .write_image(&job.rgb, job.width, job.height, image::ExtendedColorType::Rgb8)
-        .map_err(|e| e.to_string())?;
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    )
+    .write_image(&job.rgb, job.width, job.height, image::ExtendedColorType::Rgb8)
+    .map_err(|e| e.to_string())?;
     Ok(out)
 }
 
@@ -256,7 +276,8 @@ impl<S: FrameSource> FrameSource for RecordingSource<S> {
             match job {
                 Some(mut job) => {
                     job.seq = seq;
-                    job.t_ns = u64::try_from(frame.t_capture.saturating_duration_since(first).as_nanos()).unwrap_or(u64::MAX);
+                    job.t_ns =
+                        u64::try_from(frame.t_capture.saturating_duration_since(first).as_nanos()).unwrap_or(u64::MAX);
                     job.width = frame.raw.width();
                     job.height = frame.raw.height();
                     job.rgb.clear();

@@ -8,7 +8,7 @@
 //! file is 8-bit RGB; other layouts are converted (the decoder allocates for those).
 
 use crate::frame::Frame;
-use crate::source::{FrameSource, Filled, Pacing, SourceError};
+use crate::source::{Filled, FrameSource, Pacing, SourceError};
 use image::{ImageDecoder, ImageReader};
 use std::path::{Path, PathBuf};
 
@@ -43,9 +43,10 @@ fn read_index(dir: &Path, index: &Path) -> Result<(Vec<PathBuf>, Vec<u64>), Sour
         let t: u64 = t
             .and_then(|t| t.trim().parse().ok())
             .ok_or_else(|| fatal(format!("line {}: expected `seq<TAB>t_capture_ns<TAB>file`", n + 1)))?;
-        let file = file.map(str::trim).filter(|f| !f.is_empty() && !f.contains("..") && !Path::new(f).is_absolute()).ok_or_else(|| {
-            fatal(format!("line {}: missing or unsafe file name", n + 1))
-        })?;
+        let file = file
+            .map(str::trim)
+            .filter(|f| !f.is_empty() && !f.contains("..") && !Path::new(f).is_absolute())
+            .ok_or_else(|| fatal(format!("line {}: missing or unsafe file name", n + 1)))?;
         if times.last().is_some_and(|&last| t < last) {
             return Err(fatal(format!("line {}: capture time goes backwards", n + 1)));
         }
@@ -78,10 +79,8 @@ impl ReplaySource {
             let (files, times) = read_index(dir, &index)?;
             (files, recorded_timing.then_some(times))
         } else {
-            let mut files: Vec<PathBuf> = entries
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.is_file() && is_frame_file(p))
-                .collect();
+            let mut files: Vec<PathBuf> =
+                entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_file() && is_frame_file(p)).collect();
             files.sort();
             (files, None)
         };

@@ -115,10 +115,7 @@ pub fn ring(name: &'static str, capacity: usize, policy: WhenFull, lockstep: boo
         wake_receiver: receiver_parker.unparker().clone(),
         wake_sender: sender_parker.unparker().clone(),
     });
-    (
-        RingSender { ring: Arc::clone(&ring), parker: sender_parker },
-        RingReceiver { ring, parker: receiver_parker },
-    )
+    (RingSender { ring: Arc::clone(&ring), parker: sender_parker }, RingReceiver { ring, parker: receiver_parker })
 }
 
 impl RingSender {

@@ -13,9 +13,7 @@ use crate::pool::FramePool;
 use crate::ring::{RingMonitor, RingReceiver, RingSender, WhenFull, ring};
 use crate::source::{Filled, FrameSource, Pacing, SourceError};
 use crate::stage::{Stage, StageError};
-use crate::stats::{
-    PipelineReport, RingReport, SourceCounters, SourceReport, StageStats, peak_rss_kib, since,
-};
+use crate::stats::{PipelineReport, RingReport, SourceCounters, SourceReport, StageStats, peak_rss_kib, since};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
@@ -80,7 +78,13 @@ impl PipelineBuilder {
     }
 
     /// Appends a stage fed by a ring named `ring_name`.
-    pub fn stage(mut self, ring_name: &'static str, capacity: usize, when_full: WhenFull, stage: Box<dyn Stage>) -> Self {
+    pub fn stage(
+        mut self,
+        ring_name: &'static str,
+        capacity: usize,
+        when_full: WhenFull,
+        stage: Box<dyn Stage>,
+    ) -> Self {
         self.stages.push(StageSpec { stage, ring_name, capacity, when_full });
         self
     }
@@ -122,7 +126,8 @@ impl PipelineBuilder {
 
     /// Allocates the pool, starts every stage and spawns the threads.
     pub fn start(self) -> Result<RunningPipeline, PipelineError> {
-        let Self { mut source, mut stages, pool_frames, lockstep, max_frames, max_scale, depth_pixels, sink, stop } = self;
+        let Self { mut source, mut stages, pool_frames, lockstep, max_frames, max_scale, depth_pixels, sink, stop } =
+            self;
         source.set_lockstep(lockstep);
         if stages.is_empty() {
             return Err(PipelineError::Setup("a pipeline needs at least one stage".into()));
@@ -386,7 +391,9 @@ impl Monitor {
         let rings: u64 = self
             .rings
             .iter()
-            .map(|r| r.counters().overwritten.load(Ordering::Relaxed) + r.counters().dropped_newest.load(Ordering::Relaxed))
+            .map(|r| {
+                r.counters().overwritten.load(Ordering::Relaxed) + r.counters().dropped_newest.load(Ordering::Relaxed)
+            })
             .sum();
         rings + self.source.pool_exhausted.load(Ordering::Relaxed)
     }

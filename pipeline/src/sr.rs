@@ -15,11 +15,7 @@ pub struct SrEnhancer {
 impl SrEnhancer {
     /// A stage running `sr` every `every_nth` frame.
     pub fn new(sr: models::SrFrames, every_nth: u32) -> Self {
-        Self {
-            sr,
-            every_nth: u64::from(every_nth.max(1)),
-            on_keyframes: false,
-        }
+        Self { sr, every_nth: u64::from(every_nth.max(1)), on_keyframes: false }
     }
 
     /// Enhances the frames the tracker marked as keyframes instead of every Nth frame.
@@ -35,32 +31,18 @@ impl Stage for SrEnhancer {
     }
 
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
-        let chosen = if self.on_keyframes {
-            frame.pose.keyframe
-        } else {
-            frame.seq.is_multiple_of(self.every_nth)
-        };
+        let chosen = if self.on_keyframes { frame.pose.keyframe } else { frame.seq.is_multiple_of(self.every_nth) };
         if !chosen {
             return Ok(());
         }
-        let Frame {
-            pre, enhanced, seq, ..
-        } = frame;
-        let fail = |reason: String| StageError::Frame {
-            stage: "enhance-omdf-sr",
-            seq: *seq,
-            reason,
-        };
+        let Frame { pre, enhanced, seq, .. } = frame;
+        let fail = |reason: String| StageError::Frame { stage: "enhance-omdf-sr", seq: *seq, reason };
         let s = self.sr.net().scale();
         let (w, h) = (pre.width(), pre.height());
-        enhanced
-            .set_size(w * s, h * s)
-            .map_err(|e| fail(e.to_string()))?;
+        enhanced.set_size(w * s, h * s).map_err(|e| fail(e.to_string()))?;
         if w == 0 || h == 0 {
             return Ok(());
         }
-        self.sr
-            .run(pre.as_bytes(), w, h, enhanced.as_bytes_mut())
-            .map_err(|e| fail(e.to_string()))
+        self.sr.run(pre.as_bytes(), w, h, enhanced.as_bytes_mut()).map_err(|e| fail(e.to_string()))
     }
 }

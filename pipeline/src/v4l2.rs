@@ -75,10 +75,20 @@ pub fn list_devices() -> Vec<DeviceInfo> {
                             _ => None,
                         })
                         .collect();
-                    sizes.push(format!("{}x{}@{}", d.width, d.height, if rates.is_empty() { "?".into() } else { rates.join("/") }));
+                    sizes.push(format!(
+                        "{}x{}@{}",
+                        d.width,
+                        d.height,
+                        if rates.is_empty() { "?".into() } else { rates.join("/") }
+                    ));
                 }
             }
-            formats.push(format!("{} ({}): {}", f.fourcc, f.description, if sizes.is_empty() { "any size".into() } else { sizes.join(" ") }));
+            formats.push(format!(
+                "{} ({}): {}",
+                f.fourcc,
+                f.description,
+                if sizes.is_empty() { "any size".into() } else { sizes.join(" ") }
+            ));
         }
         if formats.is_empty() {
             formats.push("(no capture formats: not a capture node)".into());
@@ -132,7 +142,8 @@ impl CaptureDevice for Open {
             data: &buf[..used],
             sequence: meta.sequence,
             damaged: meta.flags.contains(Flags::ERROR),
-            timestamp: monotonic.then(|| Duration::new(ts.sec.max(0) as u64, (ts.usec.clamp(0, 999_999) * 1000) as u32)),
+            timestamp: monotonic
+                .then(|| Duration::new(ts.sec.max(0) as u64, (ts.usec.clamp(0, 999_999) * 1000) as u32)),
         })
     }
 }
@@ -185,7 +196,8 @@ fn open_device(path: &Path, cfg: &V4l2Config, want: (u32, u32, f64)) -> Result<O
     fmt.fourcc = code;
     let fmt = dev.set_format(&fmt).map_err(|e| format!("cannot set the format: {e}"))?;
     if fmt.fourcc != code {
-        let offered: Vec<String> = dev.enum_formats().unwrap_or_default().iter().map(|f| f.fourcc.to_string()).collect();
+        let offered: Vec<String> =
+            dev.enum_formats().unwrap_or_default().iter().map(|f| f.fourcc.to_string()).collect();
         return Err(format!("does not deliver {code}; it offers {}", offered.join(", ")));
     }
     if (fmt.width, fmt.height) != (want.0, want.1) {
@@ -207,7 +219,8 @@ fn open_device(path: &Path, cfg: &V4l2Config, want: (u32, u32, f64)) -> Result<O
             }
         }
     }
-    let stream = Stream::with_buffers(&dev, Type::VideoCapture, cfg.buffers).map_err(|e| format!("cannot start streaming: {e}"))?;
+    let stream = Stream::with_buffers(&dev, Type::VideoCapture, cfg.buffers)
+        .map_err(|e| format!("cannot start streaming: {e}"))?;
     let stride = fmt.stride as usize;
     Ok(Open { stream, _dev: dev, width: fmt.width, height: fmt.height, stride })
 }
@@ -218,14 +231,14 @@ impl V4l2Source {
     pub fn open(cfg: &V4l2Config, width: u32, height: u32, fps: f64) -> Result<Self, SourceError> {
         let want = (width, height, fps);
         let (path, dev_cfg) = (cfg.device.clone(), cfg.clone());
-        let opener: Opener = Box::new(move || {
-            open_device(&path, &dev_cfg, want).map(|o| Box::new(o) as Box<dyn CaptureDevice>)
-        });
+        let opener: Opener =
+            Box::new(move || open_device(&path, &dev_cfg, want).map(|o| Box::new(o) as Box<dyn CaptureDevice>));
         Self::with_opener(cfg, want, opener)
     }
 
     fn with_opener(cfg: &V4l2Config, want: (u32, u32, f64), mut opener: Opener) -> Result<Self, SourceError> {
-        let device = opener().map_err(|reason| SourceError::Fatal { input: cfg.device.display().to_string(), reason })?;
+        let device =
+            opener().map_err(|reason| SourceError::Fatal { input: cfg.device.display().to_string(), reason })?;
         let (w, h, _) = device.geometry();
         let px = w as usize * h as usize;
         Ok(Self {
@@ -314,7 +327,10 @@ impl FrameSource for V4l2Source {
         };
         let (data, sequence, timestamp) = (buf.data, buf.sequence, buf.timestamp);
         if buf.damaged {
-            return Err(SourceError::Skipped { input, reason: format!("buffer {sequence} flagged as damaged by the driver") });
+            return Err(SourceError::Skipped {
+                input,
+                reason: format!("buffer {sequence} flagged as damaged by the driver"),
+            });
         }
         let converted = match self.cfg.pixel_format {
             PixelFormat::Yuyv => yuyv_to_rgb(data, w, h, stride, &mut frame.raw),
@@ -330,7 +346,8 @@ impl FrameSource for V4l2Source {
                 r
             }
         };
-        converted.map_err(|e| SourceError::Skipped { input: format!("{input} frame {sequence}"), reason: e.to_string() })?;
+        converted
+            .map_err(|e| SourceError::Skipped { input: format!("{input} frame {sequence}"), reason: e.to_string() })?;
         let t = match timestamp {
             Some(ts) => self.capture_instant(ts),
             None => {

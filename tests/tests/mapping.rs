@@ -28,22 +28,12 @@ fn run(cfg: &Config, frames: u64, keep_glb: bool) -> (MapState, Seen, Truth) {
     let sink_seen = Arc::clone(&seen);
     mapper.set_sink(Box::new(move |u| {
         let bytes = if keep_glb {
-            let meta = ChunkMeta {
-                id: u.id,
-                version: u.version,
-                keyframe_id: u.keyframe_id,
-                t_source_s: u.t_source_s,
-            };
+            let meta = ChunkMeta { id: u.id, version: u.version, keyframe_id: u.keyframe_id, t_source_s: u.t_source_s };
             glb(&[(meta, u.mesh)]).expect("encodes")
         } else {
             Vec::new()
         };
-        sink_seen.lock().expect("lock").updates.push((
-            u.id,
-            u.version,
-            u.mesh.positions.len(),
-            bytes,
-        ));
+        sink_seen.lock().expect("lock").updates.push((u.id, u.version, u.mesh.positions.len(), bytes));
     }));
     let truth: Arc<Mutex<Truth>> = Arc::default();
     let sink_truth = Arc::clone(&truth);
@@ -55,8 +45,7 @@ fn run(cfg: &Config, frames: u64, keep_glb: bool) -> (MapState, Seen, Truth) {
             if f.pose.keyframe && f.pose.has_pose() {
                 let mut t = sink_truth.lock().expect("lock");
                 truth_surface(f, lo, hi, 2, &mut t.surface);
-                t.poses
-                    .push((f.pose.world_from_camera, f.truth.world_from_camera));
+                t.poses.push((f.pose.world_from_camera, f.truth.world_from_camera));
             }
         }))
         .start()
@@ -85,21 +74,11 @@ fn a_simulated_run_is_meshed_in_chunks_that_parse_and_match_the_truth() {
         last.insert(*id, (*version, *vertices));
         let g = gltf::Gltf::from_slice(bytes).expect("valid glTF 2.0");
         if *vertices > 0 {
-            let node = g
-                .nodes()
-                .find(|n| n.mesh().is_some())
-                .expect("a chunk node");
+            let node = g.nodes().find(|n| n.mesh().is_some()).expect("a chunk node");
             assert_eq!(node.name(), Some(format!("chunk {id}").as_str()));
             let blob = g.blob.as_deref().expect("binary chunk");
-            let prim = node
-                .mesh()
-                .and_then(|m| m.primitives().next())
-                .expect("a primitive");
-            let n = prim
-                .reader(|_| Some(blob))
-                .read_positions()
-                .expect("positions")
-                .count();
+            let prim = node.mesh().and_then(|m| m.primitives().next()).expect("a primitive");
+            let n = prim.reader(|_| Some(blob)).read_positions().expect("positions").count();
             assert_eq!(n, *vertices);
         }
     }
@@ -129,20 +108,13 @@ fn eviction_keeps_the_map_bounded_over_a_long_run() {
     let r = &state.report;
     assert!(r.fused > 6, "a long pan makes many keyframes: {r:?}");
     assert!(state.keyframes.len() <= 3, "{r:?}");
-    assert_eq!(
-        r.evicted_redundant + r.evicted_oldest,
-        r.fused - state.keyframes.len() as u64,
-        "{r:?}"
-    );
+    assert_eq!(r.evicted_redundant + r.evicted_oldest, r.fused - state.keyframes.len() as u64, "{r:?}");
     assert!(state.volume.blocks_in_use() <= 256, "{r:?}");
     assert!(r.blocks_evicted > 0, "{r:?}");
     // Each live chunk holds at least one block, so chunks are bounded by the block budget,
     // and evicted regions were announced as removed (an empty update).
     assert!(state.chunks.len() <= 256);
-    assert!(
-        seen.updates.iter().any(|u| u.2 == 0),
-        "no chunk removal was announced"
-    );
+    assert!(seen.updates.iter().any(|u| u.2 == 0), "no chunk removal was announced");
 }
 
 #[test]

@@ -107,7 +107,10 @@ impl FrameSource for SlowDevice {
     }
     fn fill(&mut self, _seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
         std::thread::sleep(Duration::from_millis(25));
-        frame.raw.set_size(16, 16).map_err(|e| SourceError::Fatal { input: "slow-device".into(), reason: e.to_string() })?;
+        frame
+            .raw
+            .set_size(16, 16)
+            .map_err(|e| SourceError::Fatal { input: "slow-device".into(), reason: e.to_string() })?;
         frame.t_capture = std::time::Instant::now();
         Ok(Filled::Frame)
     }

@@ -34,21 +34,14 @@ fn run_pipeline(cfg: &Config, publisher: &Publisher, frames: u64) -> MapState {
     let std = pipeline::standard_pipeline(cfg, tests::sim_source(cfg)).expect("standard pipeline");
     let mapper = std.mapping.expect("the map runs by default");
     mapper.set_sink(publisher.chunk_sink());
-    let report = std
-        .builder
-        .max_frames(Some(frames))
-        .sink(publisher.frame_sink())
-        .start()
-        .expect("starts")
-        .join();
+    let report = std.builder.max_frames(Some(frames)).sink(publisher.frame_sink()).start().expect("starts").join();
     assert_eq!(report.completed, frames, "lockstep processes every frame");
     mapper.join().expect("the mapper stops cleanly")
 }
 
 fn subscribe_in_thread(port: u16, out: &Path) -> std::thread::JoinHandle<SubscribeReport> {
     let opts = SubscribeOptions {
-        zenoh: subscriber::connect_config(&[format!("tcp/127.0.0.1:{port}")])
-            .expect("subscriber config"),
+        zenoh: subscriber::connect_config(&[format!("tcp/127.0.0.1:{port}")]).expect("subscriber config"),
         device: "*".into(),
         out: out.to_path_buf(),
         seconds: Some(120.0),
@@ -56,9 +49,7 @@ fn subscribe_in_thread(port: u16, out: &Path) -> std::thread::JoinHandle<Subscri
         keyframes: true,
         progress_s: 0.0,
     };
-    std::thread::spawn(move || {
-        subscriber::run(opts, Arc::new(AtomicBool::new(false))).expect("subscriber runs")
-    })
+    std::thread::spawn(move || subscriber::run(opts, Arc::new(AtomicBool::new(false))).expect("subscriber runs"))
 }
 
 fn map_ids(state: &MapState) -> BTreeSet<ChunkId> {
@@ -67,16 +58,12 @@ fn map_ids(state: &MapState) -> BTreeSet<ChunkId> {
 
 fn map_size(state: &MapState) -> (usize, usize) {
     let list = state.chunk_list();
-    (
-        list.iter().map(|(_, m)| m.positions.len()).sum(),
-        list.iter().map(|(_, m)| m.indices.len() / 3).sum(),
-    )
+    (list.iter().map(|(_, m)| m.positions.len()).sum(), list.iter().map(|(_, m)| m.indices.len() / 3).sum())
 }
 
 fn chunk_files(dir: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).collect())
-        .unwrap_or_default();
+    let mut v: Vec<PathBuf> =
+        std::fs::read_dir(dir).map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).collect()).unwrap_or_default();
     v.retain(|p| p.extension().is_some_and(|e| e == "glb"));
     v.sort();
     v
@@ -85,8 +72,7 @@ fn chunk_files(dir: &Path) -> Vec<PathBuf> {
 /// Every sent chunk has gone out of the queue.
 fn drained(p: &Publisher) -> bool {
     let r: PublishReport = p.report();
-    r.mesh_waiting == 0
-        && r.mesh_sent + r.mesh_deleted + r.mesh_dropped + r.mesh_superseded >= r.mesh_updates
+    r.mesh_waiting == 0 && r.mesh_sent + r.mesh_deleted + r.mesh_dropped + r.mesh_superseded >= r.mesh_updates
 }
 
 #[test]
@@ -97,20 +83,13 @@ fn a_subscriber_receives_the_map_as_valid_glb_chunks_with_poses_and_stamps() {
     let publisher = Publisher::start(tests::zenoh_peer_on(port, &[])).expect("publisher starts");
     let out = tempfile::tempdir().expect("tempdir");
     let sub = subscribe_in_thread(port, out.path());
-    assert!(
-        tests::wait_for(Duration::from_secs(20), || publisher.peers() >= 1),
-        "the subscriber connects"
-    );
+    assert!(tests::wait_for(Duration::from_secs(20), || publisher.peers() >= 1), "the subscriber connects");
     // Its subscription reaches the publisher with the connection; leave it a moment.
     std::thread::sleep(Duration::from_millis(500));
 
     let frames = 150;
     let state = run_pipeline(&cfg, &publisher, frames);
-    assert!(
-        tests::wait_for(Duration::from_secs(20), || drained(&publisher)),
-        "{:?}",
-        publisher.report()
-    );
+    assert!(tests::wait_for(Duration::from_secs(20), || drained(&publisher)), "{:?}", publisher.report());
     let pr = publisher.finish(Duration::from_secs(5));
     let sr = sub.join().expect("subscriber thread");
 
@@ -128,10 +107,7 @@ fn a_subscriber_receives_the_map_as_valid_glb_chunks_with_poses_and_stamps() {
     let file_ids: BTreeSet<ChunkId> = files
         .iter()
         .map(|f| {
-            f.file_stem()
-                .and_then(|s| s.to_str())
-                .and_then(|s| s.parse().ok())
-                .expect("chunk file name is its id")
+            f.file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse().ok()).expect("chunk file name is its id")
         })
         .collect();
     assert_eq!(file_ids, ids, "one file per current chunk");
@@ -139,17 +115,9 @@ fn a_subscriber_receives_the_map_as_valid_glb_chunks_with_poses_and_stamps() {
         let bytes = std::fs::read(f).expect("read chunk");
         let doc = gltf::Gltf::from_slice(&bytes).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
         assert!(doc.blob.is_some(), "{}: binary chunk", f.display());
-        assert_eq!(
-            doc.meshes().count(),
-            1,
-            "{}: one mesh per chunk",
-            f.display()
-        );
+        assert_eq!(doc.meshes().count(), 1, "{}: one mesh per chunk", f.display());
     }
-    assert_eq!(
-        (sr.chunks, sr.vertices, sr.faces),
-        (ids.len(), map_size(&state).0, map_size(&state).1)
-    );
+    assert_eq!((sr.chunks, sr.vertices, sr.faces), (ids.len(), map_size(&state).0, map_size(&state).1));
     // The merged map as PLY has them all.
     let ply = pipeline::map::encode::read_ply(&dir.join("mesh.ply")).expect("merged PLY");
     assert_eq!(ply.positions.len(), sr.vertices);
@@ -159,30 +127,16 @@ fn a_subscriber_receives_the_map_as_valid_glb_chunks_with_poses_and_stamps() {
     // with a position.
     assert_eq!(pr.poses, frames);
     assert_eq!(pr.poses_sent + pr.poses_dropped, frames);
-    assert!(
-        sr.poses <= pr.poses_sent && sr.poses as f64 >= 0.3 * frames as f64,
-        "{sr:?} {pr:?}"
-    );
+    assert!(sr.poses <= pr.poses_sent && sr.poses as f64 >= 0.3 * frames as f64, "{sr:?} {pr:?}");
     let tum = std::fs::read_to_string(dir.join("trajectory.tum")).expect("trajectory");
     assert_eq!(tum.lines().count() as u64, sr.poses_with_position);
-    assert!(
-        tum.lines()
-            .all(|l| l.split(' ').count() == 8 && l.split(' ').all(|x| x.parse::<f64>().is_ok()))
-    );
+    assert!(tum.lines().all(|l| l.split(' ').count() == 8 && l.split(' ').all(|x| x.parse::<f64>().is_ok())));
     // Keyframe images arrived as JPEG, and every live sample carried its capture stamp.
     assert!(sr.keyframe_images >= 1, "{sr:?}");
-    assert!(
-        std::fs::read_dir(dir.join("keyframes"))
-            .expect("keyframes")
-            .count()
-            >= 1
-    );
+    assert!(std::fs::read_dir(dir.join("keyframes")).expect("keyframes").count() >= 1);
     assert_eq!(sr.mesh_latency.count, sr.mesh_samples);
     assert_eq!(sr.pose_latency.count, sr.poses);
-    assert!(
-        sr.mesh_latency.p50_ms > 0.0 && sr.mesh_latency.p99_ms < 60_000.0,
-        "{sr:?}"
-    );
+    assert!(sr.mesh_latency.p50_ms > 0.0 && sr.mesh_latency.p99_ms < 60_000.0, "{sr:?}");
 }
 
 #[test]
@@ -193,23 +147,14 @@ fn a_late_subscriber_gets_the_whole_map_from_the_queryable() {
     let publisher = Publisher::start(tests::zenoh_peer_on(port, &[])).expect("publisher starts");
     // The map is built with nobody listening.
     let state = run_pipeline(&cfg, &publisher, 120);
-    assert!(
-        tests::wait_for(Duration::from_secs(20), || drained(&publisher)),
-        "{:?}",
-        publisher.report()
-    );
+    assert!(tests::wait_for(Duration::from_secs(20), || drained(&publisher)), "{:?}", publisher.report());
     let held = publisher.report().chunks_held;
-    assert_eq!(
-        held,
-        map_ids(&state).len(),
-        "the queryable holds every current chunk"
-    );
+    assert_eq!(held, map_ids(&state).len(), "the queryable holds every current chunk");
 
     let out = tempfile::tempdir().expect("tempdir");
     let sub = subscribe_in_thread(port, out.path());
     assert!(
-        tests::wait_for(Duration::from_secs(30), || publisher.report().query_replies
-            >= held as u64),
+        tests::wait_for(Duration::from_secs(30), || publisher.report().query_replies >= held as u64),
         "the late subscriber's query is answered: {:?}",
         publisher.report()
     );
@@ -222,17 +167,12 @@ fn a_late_subscriber_gets_the_whole_map_from_the_queryable() {
     assert_eq!(sr.invalid, 0);
     let files = chunk_files(&out.path().join(DEVICE).join("chunks"));
     assert_eq!(files.len(), held);
-    assert_eq!(
-        (sr.chunks, sr.vertices, sr.faces),
-        (held, map_size(&state).0, map_size(&state).1)
-    );
+    assert_eq!((sr.chunks, sr.vertices, sr.faces), (held, map_size(&state).0, map_size(&state).1));
 }
 
 fn signal(child: &std::process::Child, sig: &str) {
-    let ok = std::process::Command::new("kill")
-        .args([sig, &child.id().to_string()])
-        .status()
-        .is_ok_and(|s| s.success());
+    let ok =
+        std::process::Command::new("kill").args([sig, &child.id().to_string()]).status().is_ok_and(|s| s.success());
     assert!(ok, "kill {sig} {}", child.id());
 }
 
@@ -249,39 +189,23 @@ fn a_frozen_then_killed_subscriber_never_stalls_the_pipeline() {
             ("transport/link/tcp/so_sndbuf", "8192"),
             ("transport/link/tx/queue/size/data", "1"),
             ("transport/link/tx/queue/size/data_low", "1"),
-            (
-                "transport/link/tx/queue/congestion_control/block/wait_before_close",
-                "3000000",
-            ),
+            ("transport/link/tx/queue/congestion_control/block/wait_before_close", "3000000"),
         ],
     );
     let publisher = Publisher::start(opts).expect("publisher starts");
     let out = tempfile::tempdir().expect("tempdir");
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_subscriber-process"))
-        .args([
-            &format!("tcp/127.0.0.1:{port}"),
-            &out.path().display().to_string(),
-            "4096",
-        ])
+        .args([&format!("tcp/127.0.0.1:{port}"), &out.path().display().to_string(), "4096"])
         .stdout(std::process::Stdio::null())
         .spawn()
         .expect("subscriber process starts");
-    assert!(
-        tests::wait_for(Duration::from_secs(20), || publisher.peers() >= 1),
-        "the subscriber connects"
-    );
+    assert!(tests::wait_for(Duration::from_secs(20), || publisher.peers() >= 1), "the subscriber connects");
 
-    let std =
-        pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("standard pipeline");
+    let std = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("standard pipeline");
     let mapper = std.mapping.expect("map");
     mapper.set_sink(publisher.chunk_sink());
     let stop = Arc::new(AtomicBool::new(false));
-    let running = std
-        .builder
-        .sink(publisher.frame_sink())
-        .stop_flag(Arc::clone(&stop))
-        .start()
-        .expect("starts");
+    let running = std.builder.sink(publisher.frame_sink()).stop_flag(Arc::clone(&stop)).start().expect("starts");
     let frames_at = |t: Duration| {
         std::thread::sleep(t);
         running.monitor().completed()
@@ -304,36 +228,16 @@ fn a_frozen_then_killed_subscriber_never_stalls_the_pipeline() {
 
     // The pipeline kept producing frames while the subscriber was frozen and after it died (at
     // least half the nominal 30 fps: a liveness check, not a speed limit).
-    assert!(
-        b - a >= 6 * 30 / 2,
-        "frames while frozen: {} ({a} -> {b}); {report:?}",
-        b - a
-    );
-    assert!(
-        c - b >= 2 * 30 / 2,
-        "frames after the kill: {} ({b} -> {c})",
-        c - b
-    );
+    assert!(b - a >= 6 * 30 / 2, "frames while frozen: {} ({a} -> {b}); {report:?}", b - a);
+    assert!(c - b >= 2 * 30 / 2, "frames after the kill: {} ({b} -> {c})", c - b);
     // The publisher absorbed the frozen reader: it waited on the network, newer versions of
     // chunks replaced waiting ones or pushed the oldest out, and it counted that.
-    assert!(
-        healthy.mesh_sent > 0,
-        "chunks went out before the freeze: {healthy:?}"
-    );
+    assert!(healthy.mesh_sent > 0, "chunks went out before the freeze: {healthy:?}");
     let absorbed = |r: &PublishReport| r.mesh_superseded + r.mesh_dropped + r.keyframes_replaced;
-    assert!(
-        absorbed(&frozen) > absorbed(&healthy),
-        "drop counters move while frozen: {healthy:?} -> {frozen:?}"
-    );
+    assert!(absorbed(&frozen) > absorbed(&healthy), "drop counters move while frozen: {healthy:?} -> {frozen:?}");
     // Once the frozen reader was gone, the sending task went on (it was not left blocked).
-    assert!(
-        pr.mesh_sent > frozen.mesh_sent,
-        "sending resumed after the kill: {frozen:?} -> {pr:?}"
-    );
-    assert!(
-        finish_s < 6.0,
-        "finish is bounded by its grace period: {finish_s} s"
-    );
+    assert!(pr.mesh_sent > frozen.mesh_sent, "sending resumed after the kill: {frozen:?} -> {pr:?}");
+    assert!(finish_s < 6.0, "finish is bounded by its grace period: {finish_s} s");
 }
 
 #[test]
@@ -341,65 +245,32 @@ fn a_malformed_zenoh_config_or_a_taken_port_is_a_clear_start_up_error() {
     let _serial = serial();
     let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("broken.json5");
-    std::fs::write(
-        &file,
-        "{ mode: \"peer\", listen: { endpoints: [\"tcp/127.0.0.1:7447\" }\n",
-    )
-    .expect("write");
+    std::fs::write(&file, "{ mode: \"peer\", listen: { endpoints: [\"tcp/127.0.0.1:7447\" }\n").expect("write");
     let mut cfg = Config::default();
     cfg.publish.zenoh_config = file.clone();
-    let e = PublishOptions::from_config(&cfg, 0)
-        .expect_err("malformed")
-        .to_string();
-    assert!(
-        e.starts_with(&format!("zenoh configuration {}: ", file.display())),
-        "{e}"
-    );
+    let e = PublishOptions::from_config(&cfg, 0).expect_err("malformed").to_string();
+    assert!(e.starts_with(&format!("zenoh configuration {}: ", file.display())), "{e}");
 
     cfg.publish.zenoh_config = dir.path().join("missing.json5");
-    let e = PublishOptions::from_config(&cfg, 0)
-        .expect_err("missing")
-        .to_string();
-    assert!(
-        e.contains("missing.json5") && e.contains("No such file"),
-        "{e}"
-    );
+    let e = PublishOptions::from_config(&cfg, 0).expect_err("missing").to_string();
+    assert!(e.contains("missing.json5") && e.contains("No such file"), "{e}");
 
-    std::fs::write(
-        &file,
-        "{ mode: \"peer\", listen: { endpionts: [\"tcp/127.0.0.1:7447\"] } }",
-    )
-    .expect("write");
+    std::fs::write(&file, "{ mode: \"peer\", listen: { endpionts: [\"tcp/127.0.0.1:7447\"] } }").expect("write");
     cfg.publish.zenoh_config = file.clone();
-    let e = PublishOptions::from_config(&cfg, 0)
-        .expect_err("unknown key")
-        .to_string();
+    let e = PublishOptions::from_config(&cfg, 0).expect_err("unknown key").to_string();
     assert!(e.contains("broken.json5") && e.contains("endpionts"), "{e}");
 
     // Well-formed but unusable: an endpoint of a protocol nobody speaks fails when the session
     // opens, naming the file.
-    std::fs::write(
-        &file,
-        "{ mode: \"peer\", listen: { endpoints: [\"carrier-pigeon/roof\"] } }",
-    )
-    .expect("write");
+    std::fs::write(&file, "{ mode: \"peer\", listen: { endpoints: [\"carrier-pigeon/roof\"] } }").expect("write");
     let opts = PublishOptions::from_config(&cfg, 0).expect("parses");
-    let e = Publisher::start(opts)
-        .err()
-        .expect("unknown protocol")
-        .to_string();
-    assert!(
-        e.starts_with("cannot open the zenoh session") && e.contains("broken.json5"),
-        "{e}"
-    );
+    let e = Publisher::start(opts).err().expect("unknown protocol").to_string();
+    assert!(e.starts_with("cannot open the zenoh session") && e.contains("broken.json5"), "{e}");
 
     // A port another process holds: the session does not open, and the error says so.
     let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
     let port = taken.local_addr().expect("addr").port();
-    let e = Publisher::start(tests::zenoh_peer_on(port, &[]))
-        .err()
-        .expect("port taken")
-        .to_string();
+    let e = Publisher::start(tests::zenoh_peer_on(port, &[])).err().expect("port taken").to_string();
     assert!(e.starts_with("cannot open the zenoh session"), "{e}");
 }
 
@@ -408,9 +279,7 @@ fn a_malformed_zenoh_config_or_a_taken_port_is_a_clear_start_up_error() {
 fn interop_python() -> PathBuf {
     std::env::var_os("ENDO_EDGE_INTEROP_PYTHON")
         .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/interop-venv/bin/python")
-        })
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/interop-venv/bin/python"))
 }
 
 #[test]
@@ -428,37 +297,19 @@ fn the_official_python_zenoh_client_loads_every_mesh() {
     let publisher = Publisher::start(tests::zenoh_peer_on(port, &[])).expect("publisher starts");
     let child = std::process::Command::new(&python)
         .arg(&script)
-        .args([
-            "--connect",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--quiet",
-            "3",
-            "--timeout",
-            "90",
-        ])
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--quiet", "3", "--timeout", "90"])
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("python client starts");
-    assert!(
-        tests::wait_for(Duration::from_secs(30), || publisher.peers() >= 1),
-        "the Python client connects"
-    );
+    assert!(tests::wait_for(Duration::from_secs(30), || publisher.peers() >= 1), "the Python client connects");
     std::thread::sleep(Duration::from_millis(500));
     let frames = 150;
     let state = run_pipeline(&cfg, &publisher, frames);
-    assert!(
-        tests::wait_for(Duration::from_secs(20), || drained(&publisher)),
-        "{:?}",
-        publisher.report()
-    );
+    assert!(tests::wait_for(Duration::from_secs(20), || drained(&publisher)), "{:?}", publisher.report());
     // The client queries after a quiet spell, so the publisher stays up until it is done.
     let output = child.wait_with_output().expect("python client ends");
     let pr = publisher.finish(Duration::from_secs(5));
-    assert!(
-        output.status.success(),
-        "python client failed: {:?}",
-        output.status
-    );
+    assert!(output.status.success(), "python client failed: {:?}", output.status);
     let stdout = String::from_utf8_lossy(&output.stdout);
     let line = stdout.lines().last().expect("one JSON line");
     let v: serde_json::Value = serde_json::from_str(line).expect("JSON");
@@ -468,39 +319,17 @@ fn the_official_python_zenoh_client_loads_every_mesh() {
     let ids = map_ids(&state);
     assert!(v["live_chunks"].as_u64().expect("live_chunks") >= 10, "{v}");
     assert!(v["live_stamped"].as_u64().expect("stamped") >= 10, "{v}");
-    assert_eq!(
-        v["live_failed"],
-        serde_json::json!([]),
-        "every live mesh loads in trimesh"
-    );
-    assert_eq!(
-        v["queried_failed"],
-        serde_json::json!([]),
-        "every queried mesh loads in trimesh"
-    );
+    assert_eq!(v["live_failed"], serde_json::json!([]), "every live mesh loads in trimesh");
+    assert_eq!(v["queried_failed"], serde_json::json!([]), "every queried mesh loads in trimesh");
     assert_eq!(v["queried_chunks"].as_u64(), Some(ids.len() as u64), "{v}");
     assert_eq!(v["queried_vertices"].as_u64(), Some(vertices as u64), "{v}");
     assert_eq!(v["queried_faces"].as_u64(), Some(faces as u64), "{v}");
-    assert_eq!(
-        v["live_faces"].as_u64(),
-        Some(faces as u64),
-        "the live stream ends as the map: {v}"
-    );
-    let keys: BTreeSet<String> = ids
-        .iter()
-        .map(|id| format!("endo/{DEVICE}/mesh/{id}"))
-        .collect();
-    let got: BTreeSet<String> = v["queried_keys"]
-        .as_array()
-        .expect("keys")
-        .iter()
-        .filter_map(|k| k.as_str().map(String::from))
-        .collect();
+    assert_eq!(v["live_faces"].as_u64(), Some(faces as u64), "the live stream ends as the map: {v}");
+    let keys: BTreeSet<String> = ids.iter().map(|id| format!("endo/{DEVICE}/mesh/{id}")).collect();
+    let got: BTreeSet<String> =
+        v["queried_keys"].as_array().expect("keys").iter().filter_map(|k| k.as_str().map(String::from)).collect();
     assert_eq!(got, keys);
     // Poses travel with CongestionControl::Drop (newest matters): under load some may be
     // dropped on the way, so this asks for a stream of valid poses, not every one.
-    assert!(
-        v["poses"].as_f64().expect("poses") >= 0.3 * frames as f64,
-        "{v}"
-    );
+    assert!(v["poses"].as_f64().expect("poses") >= 0.3 * frames as f64, "{v}");
 }

@@ -28,7 +28,14 @@ fn run(source: Box<dyn FrameSource>, lockstep: bool, frames: Option<u64>) -> (Pi
     cfg.odometry.enabled = false;
     cfg.pipeline.lockstep = lockstep;
     let (seen, sink) = digest_sink();
-    let report = pipeline::standard_pipeline(&cfg, source).expect("standard pipeline").builder.max_frames(frames).sink(sink).start().expect("starts").join();
+    let report = pipeline::standard_pipeline(&cfg, source)
+        .expect("standard pipeline")
+        .builder
+        .max_frames(frames)
+        .sink(sink)
+        .start()
+        .expect("starts")
+        .join();
     let seen = seen.lock().expect("lock").clone();
     (report, seen)
 }
@@ -69,13 +76,21 @@ fn the_disk_budget_is_kept() {
     let recording = RecordingSource::new(sim(160, 120, 30.0), &dir, budget, RecordFormat::Png, 30.0).expect("records");
     let (report, _) = run(Box::new(recording), true, Some(30));
     assert_eq!(report.completed, 30, "recording never holds the pipeline back");
-    let bytes: u64 = std::fs::read_dir(dir.join("frames")).expect("frames").filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
+    let bytes: u64 = std::fs::read_dir(dir.join("frames"))
+        .expect("frames")
+        .filter_map(|e| e.ok()?.metadata().ok())
+        .map(|m| m.len())
+        .sum();
     assert!(bytes <= budget, "{bytes} bytes written for a budget of {budget}");
     let written = std::fs::read_dir(dir.join("frames")).expect("frames").count();
     assert!(written > 0 && written < 30, "{written} frames fit");
     // The index lists exactly the frames on disk, and they are the first ones: no gaps.
     let index = std::fs::read_to_string(dir.join("index.tsv")).expect("index");
-    let seqs: Vec<u64> = index.lines().filter(|l| !l.starts_with('#')).map(|l| l.split('\t').next().and_then(|s| s.parse().ok()).expect("seq")).collect();
+    let seqs: Vec<u64> = index
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| l.split('\t').next().and_then(|s| s.parse().ok()).expect("seq"))
+        .collect();
     assert_eq!(seqs, (0..written as u64).collect::<Vec<_>>());
 }
 
@@ -84,7 +99,10 @@ fn an_existing_recording_is_not_overwritten() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("rec");
     drop(RecordingSource::new(sim(64, 64, 30.0), &dir, 1 << 20, RecordFormat::Png, 30.0).expect("first"));
-    let err = RecordingSource::new(sim(64, 64, 30.0), &dir, 1 << 20, RecordFormat::Png, 30.0).err().expect("refused").to_string();
+    let err = RecordingSource::new(sim(64, 64, 30.0), &dir, 1 << 20, RecordFormat::Png, 30.0)
+        .err()
+        .expect("refused")
+        .to_string();
     assert!(err.contains("already holds a recording"), "{err}");
 }
 
@@ -147,7 +165,8 @@ impl MjpegSource {
     fn new(n: u32) -> Self {
         let frames = (0..n)
             .map(|k| {
-                let img = image::RgbImage::from_fn(48, 32, |x, y| image::Rgb([(x * 5 + k * 9) as u8, (y * 7) as u8, 128]));
+                let img =
+                    image::RgbImage::from_fn(48, 32, |x, y| image::Rgb([(x * 5 + k * 9) as u8, (y * 7) as u8, 128]));
                 let mut jpeg = Vec::new();
                 image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90).encode_image(&img).expect("encode");
                 jpeg

@@ -4,7 +4,11 @@
 use pipeline::prelude::*;
 use std::sync::{Arc, Mutex};
 
-fn replay_pipeline(dir: &std::path::Path, looping: bool, frames: Option<u64>) -> (PipelineReport, Vec<(u64, u32, u32)>) {
+fn replay_pipeline(
+    dir: &std::path::Path,
+    looping: bool,
+    frames: Option<u64>,
+) -> (PipelineReport, Vec<(u64, u32, u32)>) {
     let mut cfg = config::Config::default();
     cfg.pipeline.lockstep = true;
     cfg.odometry.enabled = false;

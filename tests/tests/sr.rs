@@ -39,10 +39,7 @@ fn bicubic_up(lr: &[u8], w: u32, h: u32) -> Vec<u8> {
 #[test]
 fn the_shipped_int8_network_beats_bicubic_on_a_freshly_rendered_frame() {
     let net = SrNet::load(&repo().join(PAPER_INT8)).expect("the shipped int8 network loads");
-    assert!(
-        matches!(net.verified(), models::manifest::Verified::Listed(_)),
-        "it is in the manifest"
-    );
+    assert!(matches!(net.verified(), models::manifest::Verified::Listed(_)), "it is in the manifest");
     assert_eq!(net.scale(), 2);
     let mut sr = SrFrames::new(net, 8);
     // Seed 9: neither the training seed (101) nor the validation one (7).
@@ -51,17 +48,8 @@ fn the_shipped_int8_network_beats_bicubic_on_a_freshly_rendered_frame() {
     let mut out = vec![0u8; hr.len()];
     sr.run(&lr, w, h, &mut out).expect("runs");
     let model = psnr_y(&out, &hr, 2 * w as usize, 2 * h as usize, 2);
-    let bicubic = psnr_y(
-        &bicubic_up(&lr, w, h),
-        &hr,
-        2 * w as usize,
-        2 * h as usize,
-        2,
-    );
-    assert!(
-        model >= bicubic + MARGIN_DB,
-        "model {model:.2} dB, bicubic {bicubic:.2} dB"
-    );
+    let bicubic = psnr_y(&bicubic_up(&lr, w, h), &hr, 2 * w as usize, 2 * h as usize, 2);
+    assert!(model >= bicubic + MARGIN_DB, "model {model:.2} dB, bicubic {bicubic:.2} dB");
     // The state the next frame reads is finite and moved away from zero.
     let st = sr.net().carried_state();
     assert!(st.iter().all(|v| v.is_finite()) && st.iter().any(|v| *v != 0.0));
@@ -94,10 +82,7 @@ fn one_tile_covering_the_frame_equals_the_untiled_run() {
         .flat_map(|(i, px)| (0..3).map(move |c| (px[c], i, c)))
         .map(|(v, i, c)| (f32::from(v) - (direct[c * oplane + i].clamp(0.0, 1.0) * 255.0)).abs())
         .fold(0f32, f32::max);
-    assert!(
-        worst <= 1.0,
-        "tiled and untiled differ by {worst} grey levels"
-    );
+    assert!(worst <= 1.0, "tiled and untiled differ by {worst} grey levels");
 }
 
 #[test]
@@ -110,28 +95,16 @@ fn error_near_tile_borders_is_not_higher_than_inside() {
     sr.run(&lr, w, h, &mut out).expect("runs");
     let (xs, ys) = sr.tile_origins().expect("tiled");
     let (tw, th) = (sr.net().tile().1, sr.net().tile().0);
-    assert!(
-        xs.len() > 1 && ys.len() > 1,
-        "the frame needs several tiles: {xs:?} {ys:?}"
-    );
+    assert!(xs.len() > 1 && ys.len() > 1, "the frame needs several tiles: {xs:?} {ys:?}");
     // Seams: where a tile's edge lies inside the frame, in HR pixels.
-    let mut seams_x: Vec<u32> = xs
-        .iter()
-        .skip(1)
-        .map(|x| x * 2)
-        .chain(xs.iter().map(|x| (x + tw) * 2).filter(|&e| e < 2 * w))
-        .collect();
-    let mut seams_y: Vec<u32> = ys
-        .iter()
-        .skip(1)
-        .map(|y| y * 2)
-        .chain(ys.iter().map(|y| (y + th) * 2).filter(|&e| e < 2 * h))
-        .collect();
+    let mut seams_x: Vec<u32> =
+        xs.iter().skip(1).map(|x| x * 2).chain(xs.iter().map(|x| (x + tw) * 2).filter(|&e| e < 2 * w)).collect();
+    let mut seams_y: Vec<u32> =
+        ys.iter().skip(1).map(|y| y * 2).chain(ys.iter().map(|y| (y + th) * 2).filter(|&e| e < 2 * h)).collect();
     seams_x.sort_unstable();
     seams_y.sort_unstable();
     let near = |v: u32, seams: &[u32]| seams.iter().any(|&s| v.abs_diff(s) <= 8);
-    let luma =
-        |p: &[u8]| 0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2]);
+    let luma = |p: &[u8]| 0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2]);
     let (mut band, mut nb, mut inside, mut ni) = (0.0, 0usize, 0.0, 0usize);
     for y in 4..2 * h - 4 {
         for x in 4..2 * w - 4 {
@@ -151,10 +124,7 @@ fn error_near_tile_borders_is_not_higher_than_inside() {
     }
     let (band, inside) = (band / nb.max(1) as f64, inside / ni.max(1) as f64);
     assert!(nb > 1000 && ni > 1000);
-    assert!(
-        band <= inside * 1.15 + 0.05,
-        "mean |error| near seams {band:.3} vs inside {inside:.3}"
-    );
+    assert!(band <= inside * 1.15 + 0.05, "mean |error| near seams {band:.3} vs inside {inside:.3}");
 }
 
 #[test]
@@ -192,11 +162,9 @@ fn the_pipeline_super_resolves_keyframes_with_the_omdf_sr_enhancer() {
     cfg.pipeline.lockstep = true;
     cfg.enhancer.kind = EnhancerKind::OmdfSr;
     cfg.enhancer.model = repo().join(LITE_INT8);
-    let std = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg))
-        .expect("starts with the network");
+    let std = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("starts with the network");
     let mapper = std.mapping.expect("map");
-    let enhanced: std::sync::Arc<std::sync::Mutex<Vec<(u32, u32, u32, u32)>>> =
-        std::sync::Arc::default();
+    let enhanced: std::sync::Arc<std::sync::Mutex<Vec<(u32, u32, u32, u32)>>> = std::sync::Arc::default();
     let seen = std::sync::Arc::clone(&enhanced);
     let report = std
         .builder
@@ -221,10 +189,7 @@ fn the_pipeline_super_resolves_keyframes_with_the_omdf_sr_enhancer() {
     let sizes = enhanced.lock().expect("lock").clone();
     assert!(
         // The preprocessed image (cropped to the optics' circle), twice as large.
-        !sizes.is_empty()
-            && sizes
-                .iter()
-                .all(|&(pw, ph, ew, eh)| pw > 0 && (ew, eh) == (2 * pw, 2 * ph)),
+        !sizes.is_empty() && sizes.iter().all(|&(pw, ph, ew, eh)| pw > 0 && (ew, eh) == (2 * pw, 2 * ph)),
         "{sizes:?}"
     );
     assert!(state.report.fused >= 1);
@@ -235,36 +200,21 @@ fn missing_corrupt_wrong_shape_and_wrong_scale_sr_models_fail_at_start_up_naming
     let dir = tempfile::tempdir().expect("temp dir");
     let mut cfg = tests::small_sim_config(160, 128);
     cfg.enhancer.kind = EnhancerKind::OmdfSr;
-    let start = |cfg: &Config| {
-        pipeline::standard_pipeline(cfg, tests::sim_source(cfg))
-            .err()
-            .map(|e| e.to_string())
-    };
+    let start = |cfg: &Config| pipeline::standard_pipeline(cfg, tests::sim_source(cfg)).err().map(|e| e.to_string());
 
     cfg.enhancer.model = dir.path().join("absent.onnx");
     let err = start(&cfg).expect("missing file refused");
-    assert!(
-        err.contains("enhancer.model")
-            && err.contains("absent.onnx")
-            && err.contains("cannot read"),
-        "{err}"
-    );
+    assert!(err.contains("enhancer.model") && err.contains("absent.onnx") && err.contains("cannot read"), "{err}");
 
     let corrupt = dir.path().join("corrupt.onnx");
     std::fs::write(&corrupt, b"\x08\x07this is not a protobuf model").expect("write");
     cfg.enhancer.model = corrupt;
     let err = start(&cfg).expect("corrupt file refused");
-    assert!(
-        err.contains("corrupt.onnx") && err.contains("not a usable ONNX model"),
-        "{err}"
-    );
+    assert!(err.contains("corrupt.onnx") && err.contains("not a usable ONNX model"), "{err}");
 
     cfg.enhancer.model = repo().join("models/testdata/wrong-shape.onnx");
     let err = start(&cfg).expect("wrong shape refused");
-    assert!(
-        err.contains("wrong-shape.onnx") && err.contains("state_in"),
-        "{err}"
-    );
+    assert!(err.contains("wrong-shape.onnx") && err.contains("state_in"), "{err}");
 
     // The shipped network, truncated: its manifest checksum no longer matches.
     let bytes = std::fs::read(repo().join(LITE_INT8)).expect("the shipped network");
@@ -276,16 +226,10 @@ fn missing_corrupt_wrong_shape_and_wrong_scale_sr_models_fail_at_start_up_naming
     std::fs::write(dir.path().join("MANIFEST.toml"), manifest).expect("write");
     cfg.enhancer.model = copy;
     let err = start(&cfg).expect("truncated file refused");
-    assert!(
-        err.contains("omdf-sr-lite-x2-248x328.int8.onnx") && err.contains("SHA-256"),
-        "{err}"
-    );
+    assert!(err.contains("omdf-sr-lite-x2-248x328.int8.onnx") && err.contains("SHA-256"), "{err}");
 
     cfg.enhancer.model = repo().join(LITE_INT8);
     cfg.enhancer.scale = 4;
     let err = start(&cfg).expect("scale mismatch refused");
-    assert!(
-        err.contains("upscales x2") && err.contains("enhancer.scale = 4"),
-        "{err}"
-    );
+    assert!(err.contains("upscales x2") && err.contains("enhancer.scale = 4"), "{err}");
 }

@@ -13,7 +13,13 @@ fn captures_from_a_real_device_when_one_exists() {
     };
     let mut cfg = config::V4l2Config { device: dev.path.clone(), ..config::V4l2Config::default() };
     let offers = |code: &str| dev.formats.iter().any(|f| f.starts_with(code));
-    cfg.pixel_format = if offers("YUYV") { config::PixelFormat::Yuyv } else if offers("MJPG") { config::PixelFormat::Mjpeg } else { config::PixelFormat::Rgb24 };
+    cfg.pixel_format = if offers("YUYV") {
+        config::PixelFormat::Yuyv
+    } else if offers("MJPG") {
+        config::PixelFormat::Mjpeg
+    } else {
+        config::PixelFormat::Rgb24
+    };
     let mut source = match V4l2Source::open(&cfg, 640, 480, 30.0) {
         Ok(s) => s,
         Err(e) => {

@@ -64,16 +64,11 @@ pub enum NetError {
 /// unknown key, an invalid endpoint).
 pub fn load_zenoh_config(path: &Path) -> Result<zenoh::Config, NetError> {
     if path.as_os_str().is_empty() {
-        return zenoh_config_from_str(
-            "built-in (config/zenoh/peer-loopback.json5)",
-            DEFAULT_ZENOH_CONFIG,
-        );
+        return zenoh_config_from_str("built-in (config/zenoh/peer-loopback.json5)", DEFAULT_ZENOH_CONFIG);
     }
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| NetError::Config {
-        file: file.clone(),
-        reason: e.to_string(),
-    })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| NetError::Config { file: file.clone(), reason: e.to_string() })?;
     zenoh_config_from_str(&file, &text)
 }
 
@@ -81,29 +76,16 @@ pub fn load_zenoh_config(path: &Path) -> Result<zenoh::Config, NetError> {
 pub fn zenoh_config_from_str(file: &str, text: &str) -> Result<zenoh::Config, NetError> {
     let reason = |e: &dyn std::fmt::Display| {
         // zenoh's messages can span lines; one line reads better in a log.
-        e.to_string()
-            .split_whitespace()
-            .collect::<Vec<_>>()
-            .join(" ")
+        e.to_string().split_whitespace().collect::<Vec<_>>().join(" ")
     };
-    zenoh::Config::from_json5(text).map_err(|e| NetError::Config {
-        file: file.into(),
-        reason: reason(&e),
-    })
+    zenoh::Config::from_json5(text).map_err(|e| NetError::Config { file: file.into(), reason: reason(&e) })
 }
 
 /// Sets one key of a zenoh configuration from JSON5 text, for overrides such as a listening
 /// endpoint; `what` names the override in errors.
-pub fn set_zenoh_key(
-    cfg: &mut zenoh::Config,
-    key: &str,
-    json5: &str,
-    what: &str,
-) -> Result<(), NetError> {
-    cfg.insert_json5(key, json5).map_err(|e| NetError::Config {
-        file: what.into(),
-        reason: format!("`{key}` = {json5}: {e}"),
-    })
+pub fn set_zenoh_key(cfg: &mut zenoh::Config, key: &str, json5: &str, what: &str) -> Result<(), NetError> {
+    cfg.insert_json5(key, json5)
+        .map_err(|e| NetError::Config { file: what.into(), reason: format!("`{key}` = {json5}: {e}") })
 }
 
 /// The key expressions of one device.
@@ -116,9 +98,7 @@ pub struct Keys {
 impl Keys {
     /// Keys of `device` (letters, digits, `-` and `_`, as `device.name` is validated).
     pub fn new(device: &str) -> Self {
-        Self {
-            root: format!("endo/{device}"),
-        }
+        Self { root: format!("endo/{device}") }
     }
     /// `endo/<device>/mesh/<chunk>`.
     pub fn mesh(&self, chunk: impl std::fmt::Display) -> String {
@@ -163,11 +143,7 @@ pub struct Stamp {
 impl Stamp {
     /// The stamp of a frame captured at `t_capture` (a monotonic instant of this process).
     pub fn of(seq: u64, t_capture: Instant, t_source_s: f64) -> Self {
-        Self {
-            seq,
-            t_capture_unix_ns: unix_ns_at(t_capture),
-            t_source_s,
-        }
+        Self { seq, t_capture_unix_ns: unix_ns_at(t_capture), t_source_s }
     }
 
     /// JSON bytes for a zenoh attachment.
@@ -184,15 +160,12 @@ impl Stamp {
 
 /// Nanoseconds since the Unix epoch now.
 pub fn unix_ns_now() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
 }
 
 /// The wall-clock time of a monotonic instant in the past (or now), in Unix nanoseconds.
 pub fn unix_ns_at(t: Instant) -> u64 {
-    let age =
-        u64::try_from(Instant::now().saturating_duration_since(t).as_nanos()).unwrap_or(u64::MAX);
+    let age = u64::try_from(Instant::now().saturating_duration_since(t).as_nanos()).unwrap_or(u64::MAX);
     unix_ns_now().saturating_sub(age)
 }
 
@@ -206,23 +179,15 @@ mod tests {
         let text = format!("{cfg}");
         assert!(text.contains("127.0.0.1:7447"), "{text}");
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/zenoh");
-        for name in [
-            "peer-loopback.json5",
-            "client-router.json5",
-            "tls-client.json5",
-        ] {
+        for name in ["peer-loopback.json5", "client-router.json5", "tls-client.json5"] {
             load_zenoh_config(&file.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
         }
     }
 
     #[test]
     fn malformed_config_names_the_file() {
-        let e = zenoh_config_from_str("bad.json5", "{ mode: \"peer\", listen: { endpoints: [ }")
-            .expect_err("syntax");
-        assert!(
-            e.to_string().starts_with("zenoh configuration bad.json5: "),
-            "{e}"
-        );
+        let e = zenoh_config_from_str("bad.json5", "{ mode: \"peer\", listen: { endpoints: [ }").expect_err("syntax");
+        assert!(e.to_string().starts_with("zenoh configuration bad.json5: "), "{e}");
         let e = zenoh_config_from_str("bad.json5", "{ mode: \"sideways\" }").expect_err("mode");
         assert!(e.to_string().contains("bad.json5"), "{e}");
         let e = load_zenoh_config(Path::new("/nonexistent/z.json5")).expect_err("missing");

@@ -228,12 +228,7 @@ impl Shared {
         let payload = if u.mesh.indices.is_empty() {
             None
         } else {
-            let meta = ChunkMeta {
-                id: u.id,
-                version: u.version,
-                keyframe_id: u.keyframe_id,
-                t_source_s: u.t_source_s,
-            };
+            let meta = ChunkMeta { id: u.id, version: u.version, keyframe_id: u.keyframe_id, t_source_s: u.t_source_s };
             match glb(&[(meta, u.mesh)]) {
                 Ok(bytes) => Some(bytes),
                 Err(e) => {
@@ -245,11 +240,7 @@ impl Shared {
         };
         let payload = payload.map(|b| (b.len(), ZBytes::from(b)));
         lock(&self.store).update(u.id, payload.clone().map(|(len, z)| (z, len)), stamp);
-        let pushed = lock(&self.mesh).push(Pending {
-            id: u.id,
-            payload: payload.map(|(_, z)| z),
-            stamp,
-        });
+        let pushed = lock(&self.mesh).push(Pending { id: u.id, payload: payload.map(|(_, z)| z), stamp });
         match pushed {
             Pushed::Queued => {}
             Pushed::Superseded => {
@@ -265,22 +256,13 @@ impl Shared {
     fn on_frame(&self, f: &Frame) {
         self.state.store(state_code(f.pose.state), Relaxed);
         self.counters.poses.fetch_add(1, Relaxed);
-        let sample = PoseSample {
-            seq: f.seq,
-            t_capture: f.t_capture,
-            t_source_s: f.t_source_s,
-            pose: f.pose,
-        };
+        let sample = PoseSample { seq: f.seq, t_capture: f.t_capture, t_source_s: f.t_source_s, pose: f.pose };
         if self.poses.force_push(sample).is_some() {
             self.counters.poses_dropped.fetch_add(1, Relaxed);
         }
         self.pose_ready.notify_one();
         if self.images && f.pose.keyframe && f.pose.has_pose() {
-            let img = if f.enhanced.is_empty() {
-                &f.pre
-            } else {
-                &f.enhanced
-            };
+            let img = if f.enhanced.is_empty() { &f.pre } else { &f.enhanced };
             let Ok(mut slot) = self.image.try_lock() else {
                 self.counters.keyframes_busy.fetch_add(1, Relaxed);
                 return;
@@ -343,10 +325,7 @@ pub fn pose_json(seq: u64, t_source_s: f64, p: &PoseEstimate) -> serde_json::Val
     let (position, orientation) = if p.has_pose() {
         let t = p.world_from_camera.translation.vector;
         let q = p.world_from_camera.rotation.coords; // x, y, z, w
-        (
-            serde_json::json!([t.x, t.y, t.z]),
-            serde_json::json!([q.x, q.y, q.z, q.w]),
-        )
+        (serde_json::json!([t.x, t.y, t.z]), serde_json::json!([q.x, q.y, q.z, q.w]))
     } else {
         (serde_json::Value::Null, serde_json::Value::Null)
     };
@@ -404,11 +383,7 @@ impl Publisher {
                 stamp: (0, Instant::now(), 0.0),
                 width: 0,
                 height: 0,
-                rgb: Vec::with_capacity(if opts.keyframe_images {
-                    opts.image_capacity
-                } else {
-                    0
-                }),
+                rgb: Vec::with_capacity(if opts.keyframe_images { opts.image_capacity } else { 0 }),
             }),
             image_ready: tokio::sync::Notify::new(),
             jpeg_quality: opts.jpeg_quality.clamp(1, 100),
@@ -416,25 +391,18 @@ impl Publisher {
         });
         let source = opts.zenoh_source.clone();
         let (session, token, queryable) = runtime.block_on(async {
-            let session = zenoh::open(opts.zenoh).await.map_err(|e| NetError::Open {
-                context: source.clone(),
-                reason: e.to_string(),
-            })?;
+            let session = zenoh::open(opts.zenoh)
+                .await
+                .map_err(|e| NetError::Open { context: source.clone(), reason: e.to_string() })?;
             let token = session
                 .liveliness()
                 .declare_token(keys.alive())
                 .await
-                .map_err(|e| NetError::Declare {
-                    what: keys.alive(),
-                    reason: e.to_string(),
-                })?;
-            let queryable = session
-                .declare_queryable(keys.mesh_all())
-                .await
-                .map_err(|e| NetError::Declare {
-                    what: format!("queryable {}", keys.mesh_all()),
-                    reason: e.to_string(),
-                })?;
+                .map_err(|e| NetError::Declare { what: keys.alive(), reason: e.to_string() })?;
+            let queryable = session.declare_queryable(keys.mesh_all()).await.map_err(|e| NetError::Declare {
+                what: format!("queryable {}", keys.mesh_all()),
+                reason: e.to_string(),
+            })?;
             Ok::<_, NetError>((session, token, queryable))
         })?;
         let mut senders = Vec::new();
@@ -445,15 +413,7 @@ impl Publisher {
         }
         let query_task = runtime.spawn(query_task(Arc::clone(&shared), queryable));
         tracing::info!(device = %opts.device, zenoh = %opts.zenoh_source, zid = %session.zid(), "publishing on {}/**", keys.root);
-        Ok(Self {
-            runtime,
-            shared,
-            session,
-            token: Some(token),
-            senders,
-            query_task,
-            status_seq: AtomicU64::new(0),
-        })
+        Ok(Self { runtime, shared, session, token: Some(token), senders, query_task, status_seq: AtomicU64::new(0) })
     }
 
     /// The chunk sink to install on the mapper (`MapperHandle::set_sink`).
@@ -482,11 +442,7 @@ impl Publisher {
     /// Sends a status message (JSON) on `endo/<device>/status`, without waiting.
     pub fn publish_status(&self, status: &serde_json::Value) {
         let seq = self.status_seq.fetch_add(1, Relaxed);
-        let stamp = Stamp {
-            seq,
-            t_capture_unix_ns: super::unix_ns_now(),
-            t_source_s: 0.0,
-        };
+        let stamp = Stamp { seq, t_capture_unix_ns: super::unix_ns_now(), t_source_s: 0.0 };
         let payload = serde_json::to_vec(status).unwrap_or_default();
         let session = self.session.clone();
         let shared = Arc::clone(&self.shared);
@@ -503,14 +459,12 @@ impl Publisher {
     /// zenoh peers connected to this session now (subscribers, or the router in client mode
     /// counts as none: see [`Publisher::routers`]).
     pub fn peers(&self) -> usize {
-        self.runtime
-            .block_on(async { self.session.info().peers_zid().await.count() })
+        self.runtime.block_on(async { self.session.info().peers_zid().await.count() })
     }
 
     /// zenoh routers this session is connected to now.
     pub fn routers(&self) -> usize {
-        self.runtime
-            .block_on(async { self.session.info().routers_zid().await.count() })
+        self.runtime.block_on(async { self.session.info().routers_zid().await.count() })
     }
 
     /// The counters as of now.
@@ -623,8 +577,7 @@ async fn pose_task(shared: Arc<Shared>, session: zenoh::Session) {
             continue;
         };
         let stamp = Stamp::of(s.seq, s.t_capture, s.t_source_s);
-        let payload =
-            serde_json::to_vec(&pose_json(s.seq, s.t_source_s, &s.pose)).unwrap_or_default();
+        let payload = serde_json::to_vec(&pose_json(s.seq, s.t_source_s, &s.pose)).unwrap_or_default();
         let r = publisher.put(payload).attachment(stamp.to_bytes()).await;
         count(&shared, r, &shared.counters.poses_sent);
     }
@@ -653,14 +606,17 @@ async fn image_task(shared: Arc<Shared>, session: zenoh::Session) {
         };
         let quality = shared.jpeg_quality;
         let rgb = std::mem::take(&mut buf);
-        let encoded =
-            tokio::task::spawn_blocking(move || {
-                let mut jpeg = Vec::new();
-                let r = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality)
-                    .encode(&rgb, w, h, image::ExtendedColorType::Rgb8);
-                (r.map(|_| jpeg), rgb)
-            })
-            .await;
+        let encoded = tokio::task::spawn_blocking(move || {
+            let mut jpeg = Vec::new();
+            let r = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality).encode(
+                &rgb,
+                w,
+                h,
+                image::ExtendedColorType::Rgb8,
+            );
+            (r.map(|_| jpeg), rgb)
+        })
+        .await;
         let Ok((jpeg, rgb)) = encoded else { break };
         buf = rgb;
         match jpeg {
@@ -725,19 +681,12 @@ mod tests {
         assert_eq!(v["seq"], 7);
         assert_eq!(v["state"], "tracking");
         assert_eq!(v["position_mm"], serde_json::json!([1.0, -2.0, 3.0]));
-        assert_eq!(
-            v["orientation_xyzw"],
-            serde_json::json!([0.0, 0.0, 0.0, 1.0])
-        );
+        assert_eq!(v["orientation_xyzw"], serde_json::json!([0.0, 0.0, 0.0, 1.0]));
         assert_eq!(v["keyframe_id"], 3);
         p.state = TrackState::Lost;
         p.residual_mm = f32::NAN;
         let v = pose_json(8, 0.6, &p);
         assert_eq!(v["state"], "lost");
-        assert!(
-            v["position_mm"].is_null()
-                && v["orientation_xyzw"].is_null()
-                && v["residual_mm"].is_null()
-        );
+        assert!(v["position_mm"].is_null() && v["orientation_xyzw"].is_null() && v["residual_mm"].is_null());
     }
 }

@@ -47,11 +47,7 @@ impl<P> MeshQueue<P> {
     /// An empty queue with room for `capacity` chunks (at least 1), allocated now.
     pub fn new(capacity: usize) -> Self {
         let capacity = capacity.max(1);
-        Self {
-            order: VecDeque::with_capacity(capacity),
-            waiting: HashMap::with_capacity(capacity),
-            capacity,
-        }
+        Self { order: VecDeque::with_capacity(capacity), waiting: HashMap::with_capacity(capacity), capacity }
     }
 
     /// Queues `p`, replacing a waiting version of the same chunk.
@@ -103,10 +99,7 @@ pub struct ChunkStore<P> {
 impl<P: Clone> ChunkStore<P> {
     /// An empty store.
     pub fn new() -> Self {
-        Self {
-            chunks: HashMap::new(),
-            bytes: 0,
-        }
+        Self { chunks: HashMap::new(), bytes: 0 }
     }
 
     /// Records the newest version of a chunk (`len` bytes), or removes it (`None`).
@@ -125,10 +118,7 @@ impl<P: Clone> ChunkStore<P> {
 
     /// Every chunk, in no particular order, with its stamp.
     pub fn snapshot(&self) -> Vec<(ChunkId, P, super::Stamp)> {
-        self.chunks
-            .iter()
-            .map(|(id, (p, s, _))| (*id, p.clone(), *s))
-            .collect()
+        self.chunks.iter().map(|(id, (p, s, _))| (*id, p.clone(), *s)).collect()
     }
 
     /// Chunks held.
@@ -163,11 +153,7 @@ mod tests {
         Pending {
             id: ChunkId([id, 0, 0]),
             payload: Some(version),
-            stamp: Stamp {
-                seq: version,
-                t_capture_unix_ns: 0,
-                t_source_s: 0.0,
-            },
+            stamp: Stamp { seq: version, t_capture_unix_ns: 0, t_source_s: 0.0 },
         }
     }
 
@@ -216,11 +202,7 @@ mod tests {
     #[test]
     fn store_tracks_bytes_and_removals() {
         let mut s = ChunkStore::new();
-        let st = Stamp {
-            seq: 1,
-            t_capture_unix_ns: 0,
-            t_source_s: 0.0,
-        };
+        let st = Stamp { seq: 1, t_capture_unix_ns: 0, t_source_s: 0.0 };
         s.update(ChunkId([0, 0, 0]), Some((1u8, 100)), st);
         s.update(ChunkId([1, 0, 0]), Some((2u8, 50)), st);
         s.update(ChunkId([0, 0, 0]), Some((3u8, 70)), st);

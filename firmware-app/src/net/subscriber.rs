@@ -55,12 +55,7 @@ pub fn connect_config(endpoints: &[String]) -> Result<zenoh::Config, NetError> {
     let list = serde_json::to_string(endpoints).unwrap_or_else(|_| "[]".into());
     super::set_zenoh_key(&mut cfg, "connect/endpoints", &list, "--connect")?;
     // Start at once, even while the tower is not there yet; the connection follows.
-    super::set_zenoh_key(
-        &mut cfg,
-        "open/return_conditions/connect_scouted",
-        "false",
-        "--connect",
-    )?;
+    super::set_zenoh_key(&mut cfg, "open/return_conditions/connect_scouted", "false", "--connect")?;
     Ok(cfg)
 }
 
@@ -119,10 +114,7 @@ struct Hist(Histogram<u64>);
 impl Hist {
     fn new() -> Self {
         // 1 µs to 1 h, 3 significant digits; the bounds are constants, so this cannot fail.
-        Self(
-            Histogram::new_with_bounds(1, 3_600_000_000, 3)
-                .unwrap_or_else(|_| Histogram::new(3).expect("histogram")),
-        )
+        Self(Histogram::new_with_bounds(1, 3_600_000_000, 3).unwrap_or_else(|_| Histogram::new(3).expect("histogram")))
     }
     fn record_ns(&mut self, ns: u64) {
         let _ = self.0.record((ns / 1000).clamp(1, 3_600_000_000));
@@ -163,10 +155,7 @@ enum Origin {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), NetError> {
-    let err = |source| NetError::Write {
-        file: path.display().to_string(),
-        source,
-    };
+    let err = |source| NetError::Write { file: path.display().to_string(), source };
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(err)?;
     }
@@ -193,9 +182,7 @@ impl State {
                 return Ok(());
             }
         };
-        let stamp = s
-            .attachment()
-            .and_then(|a| Stamp::from_bytes(&a.to_bytes()));
+        let stamp = s.attachment().and_then(|a| Stamp::from_bytes(&a.to_bytes()));
         let age_ns = stamp.map(|st| super::unix_ns_now().saturating_sub(st.t_capture_unix_ns));
         let dir = self.out.join(&device);
         if !self.devices.contains_key(&device) {
@@ -226,12 +213,7 @@ impl State {
                     }
                 };
                 let mut mesh = Mesh::default();
-                let mut meta = ChunkMeta {
-                    id,
-                    version: 0,
-                    keyframe_id: 0,
-                    t_source_s: 0.0,
-                };
+                let mut meta = ChunkMeta { id, version: 0, keyframe_id: 0, t_source_s: 0.0 };
                 for (m, part) in &decoded {
                     meta.version = meta.version.max(m.version);
                     meta.keyframe_id = m.keyframe_id;
@@ -251,10 +233,7 @@ impl State {
                     return Ok(());
                 };
                 // A reply to the late-join query may be older than a live sample already here.
-                if d.chunks
-                    .get(&id)
-                    .is_some_and(|(m, _)| m.version > meta.version)
-                {
+                if d.chunks.get(&id).is_some_and(|(m, _)| m.version > meta.version) {
                     return Ok(());
                 }
                 d.chunks.insert(id, (meta, mesh));
@@ -277,11 +256,9 @@ impl State {
                     let x: Vec<f64> = a.iter().filter_map(|x| x.as_f64()).collect();
                     (x.len() == n && a.len() == n).then_some(x)
                 };
-                let (Some(t), Some(q), Some(ts)) = (
-                    nums("position_mm", 3),
-                    nums("orientation_xyzw", 4),
-                    v.get("t_source_s").and_then(|x| x.as_f64()),
-                ) else {
+                let (Some(t), Some(q), Some(ts)) =
+                    (nums("position_mm", 3), nums("orientation_xyzw", 4), v.get("t_source_s").and_then(|x| x.as_f64()))
+                else {
                     return Ok(());
                 };
                 self.report.poses_with_position += 1;
@@ -293,21 +270,11 @@ impl State {
                     std::fs::create_dir_all(&dir)
                         .and_then(|_| std::fs::File::create(&file))
                         .map(|f| d.tum = Some(std::io::BufWriter::new(f)))
-                        .map_err(|source| NetError::Write {
-                            file: file.display().to_string(),
-                            source,
-                        })?;
+                        .map_err(|source| NetError::Write { file: file.display().to_string(), source })?;
                 }
                 if let Some(w) = d.tum.as_mut() {
-                    writeln!(
-                        w,
-                        "{ts:.6} {} {} {} {} {} {} {}",
-                        t[0], t[1], t[2], q[0], q[1], q[2], q[3]
-                    )
-                    .map_err(|source| NetError::Write {
-                        file: file.display().to_string(),
-                        source,
-                    })?;
+                    writeln!(w, "{ts:.6} {} {} {} {} {} {} {}", t[0], t[1], t[2], q[0], q[1], q[2], q[3])
+                        .map_err(|source| NetError::Write { file: file.display().to_string(), source })?;
                 }
             }
             ["status"] => {
@@ -369,23 +336,18 @@ impl State {
                     source,
                 })?;
             }
-            let list: Vec<(ChunkMeta, &Mesh)> =
-                d.chunks.values().map(|(m, mesh)| (*m, mesh)).collect();
+            let list: Vec<(ChunkMeta, &Mesh)> = d.chunks.values().map(|(m, mesh)| (*m, mesh)).collect();
             r.chunks += list.len();
             r.vertices += list.iter().map(|(_, m)| m.positions.len()).sum::<usize>();
             r.faces += list.iter().map(|(_, m)| m.indices.len() / 3).sum::<usize>();
             if !list.is_empty() {
-                std::fs::create_dir_all(&dir).map_err(|source| NetError::Write {
-                    file: dir.display().to_string(),
-                    source,
-                })?;
+                std::fs::create_dir_all(&dir)
+                    .map_err(|source| NetError::Write { file: dir.display().to_string(), source })?;
                 for ext in ["glb", "ply"] {
                     let path = dir.join(format!("mesh.{ext}"));
-                    pipeline::map::encode::write_file(&path, &list).map_err(|e| {
-                        NetError::Write {
-                            file: path.display().to_string(),
-                            source: std::io::Error::other(e.to_string()),
-                        }
+                    pipeline::map::encode::write_file(&path, &list).map_err(|e| NetError::Write {
+                        file: path.display().to_string(),
+                        source: std::io::Error::other(e.to_string()),
                     })?;
                 }
             }
@@ -414,37 +376,19 @@ pub fn run(opts: SubscribeOptions, stop: Arc<AtomicBool>) -> Result<SubscribeRep
     runtime.block_on(run_async(opts, stop))
 }
 
-async fn run_async(
-    opts: SubscribeOptions,
-    stop: Arc<AtomicBool>,
-) -> Result<SubscribeReport, NetError> {
+async fn run_async(opts: SubscribeOptions, stop: Arc<AtomicBool>) -> Result<SubscribeReport, NetError> {
     let started = Instant::now();
-    std::fs::create_dir_all(&opts.out).map_err(|source| NetError::Write {
-        file: opts.out.display().to_string(),
-        source,
-    })?;
+    std::fs::create_dir_all(&opts.out)
+        .map_err(|source| NetError::Write { file: opts.out.display().to_string(), source })?;
     let session = zenoh::open(opts.zenoh.clone())
         .await
-        .map_err(|e| NetError::Open {
-            context: "subscriber".into(),
-            reason: e.to_string(),
-        })?;
+        .map_err(|e| NetError::Open { context: "subscriber".into(), reason: e.to_string() })?;
     let pattern = format!("endo/{}/**", opts.device);
-    let declare = |what: &str, e: zenoh::Error| NetError::Declare {
-        what: what.into(),
-        reason: e.to_string(),
-    };
-    let sub = session
-        .declare_subscriber(&pattern)
-        .await
-        .map_err(|e| declare(&pattern, e))?;
+    let declare = |what: &str, e: zenoh::Error| NetError::Declare { what: what.into(), reason: e.to_string() };
+    let sub = session.declare_subscriber(&pattern).await.map_err(|e| declare(&pattern, e))?;
     let alive_key = format!("endo/{}/alive", opts.device);
-    let alive = session
-        .liveliness()
-        .declare_subscriber(&alive_key)
-        .history(true)
-        .await
-        .map_err(|e| declare(&alive_key, e))?;
+    let alive =
+        session.liveliness().declare_subscriber(&alive_key).history(true).await.map_err(|e| declare(&alive_key, e))?;
     let (qtx, mut qrx) = tokio::sync::mpsc::channel::<Sample>(4096);
     let mut state = State {
         out: opts.out.clone(),
@@ -455,9 +399,7 @@ async fn run_async(
         pose_h: Hist::new(),
         key_h: Hist::new(),
     };
-    let deadline = opts
-        .seconds
-        .map(|s| started + Duration::from_secs_f64(s.max(0.0)));
+    let deadline = opts.seconds.map(|s| started + Duration::from_secs_f64(s.max(0.0)));
     let mut seen: HashSet<String> = HashSet::new();
     let mut alive_now: HashSet<String> = HashSet::new();
     let mut gone_since: Option<Instant> = None;

@@ -156,42 +156,10 @@ pub fn glb(chunks: &[(ChunkMeta, &Mesh)]) -> Result<Vec<u8>, EncodeError> {
         }
         let idx_view = view(&mut root, off, bin.len() - off, Target::ElementArrayBuffer);
         pad4(&mut bin);
-        let pos = accessor(
-            &mut root,
-            pos_view,
-            n,
-            ComponentType::F32,
-            Type::Vec3,
-            false,
-            Some((lo, hi)),
-        );
-        let nrm = accessor(
-            &mut root,
-            nrm_view,
-            mesh.normals.len(),
-            ComponentType::F32,
-            Type::Vec3,
-            false,
-            None,
-        );
-        let col = accessor(
-            &mut root,
-            col_view,
-            mesh.colours.len(),
-            ComponentType::U8,
-            Type::Vec4,
-            true,
-            None,
-        );
-        let idx = accessor(
-            &mut root,
-            idx_view,
-            mesh.indices.len(),
-            ComponentType::U32,
-            Type::Scalar,
-            false,
-            None,
-        );
+        let pos = accessor(&mut root, pos_view, n, ComponentType::F32, Type::Vec3, false, Some((lo, hi)));
+        let nrm = accessor(&mut root, nrm_view, mesh.normals.len(), ComponentType::F32, Type::Vec3, false, None);
+        let col = accessor(&mut root, col_view, mesh.colours.len(), ComponentType::U8, Type::Vec4, true, None);
+        let idx = accessor(&mut root, idx_view, mesh.indices.len(), ComponentType::U32, Type::Scalar, false, None);
         let mut attributes = std::collections::BTreeMap::new();
         attributes.insert(Checked::Valid(json::mesh::Semantic::Positions), pos);
         if mesh.normals.len() == n {
@@ -263,11 +231,7 @@ pub fn glb(chunks: &[(ChunkMeta, &Mesh)]) -> Result<Vec<u8>, EncodeError> {
         json_bytes.push(b' ');
     }
     let glb = gltf::binary::Glb {
-        header: gltf::binary::Header {
-            magic: *b"glTF",
-            version: 2,
-            length: 0,
-        },
+        header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
         json: std::borrow::Cow::Owned(json_bytes),
         bin: (!bin.is_empty()).then_some(std::borrow::Cow::Owned(bin)),
     };
@@ -311,17 +275,14 @@ pub fn read_glb(bytes: &[u8]) -> Result<Vec<(ChunkMeta, Mesh)>, GlbError> {
             }
             let reader = prim.reader(|b| if b.index() == 0 { blob } else { None });
             let base = m.positions.len();
-            let positions: Vec<[f32; 3]> = reader
-                .read_positions()
-                .ok_or_else(|| fail(format!("node `{name}`: no POSITION data")))?
-                .collect();
+            let positions: Vec<[f32; 3]> =
+                reader.read_positions().ok_or_else(|| fail(format!("node `{name}`: no POSITION data")))?.collect();
             let n = positions.len();
             if positions.iter().flatten().any(|v| !v.is_finite()) {
                 return Err(fail(format!("node `{name}`: non-finite vertex position")));
             }
             let normals: Vec<[f32; 3]> = reader.read_normals().map(|r| r.collect()).unwrap_or_default();
-            let colours: Vec<[u8; 3]> =
-                reader.read_colors(0).map(|r| r.into_rgb_u8().collect()).unwrap_or_default();
+            let colours: Vec<[u8; 3]> = reader.read_colors(0).map(|r| r.into_rgb_u8().collect()).unwrap_or_default();
             let indices: Vec<u32> = match reader.read_indices() {
                 Some(r) => r.into_u32().collect(),
                 None => (0..u32::try_from(n).map_err(|_| fail("too many vertices".into()))?).collect(),
@@ -385,17 +346,9 @@ pub fn write_ply(mesh: &Mesh, mut w: impl Write) -> std::io::Result<()> {
 }
 
 /// Writes `mesh` to `path`: GLB for `.glb`, PLY otherwise.
-pub fn write_file(
-    path: &std::path::Path,
-    chunks: &[(ChunkMeta, &Mesh)],
-) -> Result<(), EncodeError> {
-    let io = |source| EncodeError::Io {
-        file: path.display().to_string(),
-        source,
-    };
-    let is_glb = path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("glb"));
+pub fn write_file(path: &std::path::Path, chunks: &[(ChunkMeta, &Mesh)]) -> Result<(), EncodeError> {
+    let io = |source| EncodeError::Io { file: path.display().to_string(), source };
+    let is_glb = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb"));
     if is_glb {
         let bytes = glb(chunks)?;
         std::fs::write(path, bytes).map_err(io)
@@ -477,17 +430,10 @@ impl Scalar {
 /// Used to compare meshes made by other tools.
 pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
     let file = path.display().to_string();
-    let fail = |reason: String| PlyError {
-        file: file.clone(),
-        reason,
-    };
+    let fail = |reason: String| PlyError { file: file.clone(), reason };
     let data = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
-    let end = data
-        .windows(11)
-        .position(|w| w == b"end_header\n")
-        .ok_or_else(|| fail("no `end_header` line".into()))?;
-    let header =
-        std::str::from_utf8(&data[..end]).map_err(|_| fail("header is not text".into()))?;
+    let end = data.windows(11).position(|w| w == b"end_header\n").ok_or_else(|| fail("no `end_header` line".into()))?;
+    let header = std::str::from_utf8(&data[..end]).map_err(|_| fail("header is not text".into()))?;
     let mut body = &data[end + 11..];
     let mut lines = header.lines();
     if lines.next().map(str::trim) != Some("ply") {
@@ -503,14 +449,10 @@ pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
             ["format", "ascii", _] => ascii = true,
             ["format", "binary_little_endian", _] => ascii = false,
             ["format", other, _] => {
-                return Err(fail(format!(
-                    "format `{other}` is not supported (ascii or binary_little_endian)"
-                )));
+                return Err(fail(format!("format `{other}` is not supported (ascii or binary_little_endian)")));
             }
             ["element", name, n] => {
-                let n = n
-                    .parse()
-                    .map_err(|_| fail(format!("element `{name}`: bad count `{n}`")))?;
+                let n = n.parse().map_err(|_| fail(format!("element `{name}`: bad count `{n}`")))?;
                 elements.push((name.to_string(), n, Vec::new()));
             }
             ["property", "list", c, v, name] => {
@@ -529,18 +471,11 @@ pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
             _ => {}
         }
     }
-    let text = if ascii {
-        std::str::from_utf8(body).map_err(|_| fail("ASCII body is not text".into()))?
-    } else {
-        ""
-    };
+    let text = if ascii { std::str::from_utf8(body).map_err(|_| fail("ASCII body is not text".into()))? } else { "" };
     let mut words = text.split_ascii_whitespace();
     let mut next = |ty: Scalar, body: &mut &[u8]| -> Result<f64, String> {
         if ascii {
-            words
-                .next()
-                .and_then(|w| w.parse::<f64>().ok())
-                .ok_or_else(|| "truncated or bad number".to_string())
+            words.next().and_then(|w| w.parse::<f64>().ok()).ok_or_else(|| "truncated or bad number".to_string())
         } else {
             let n = ty.size();
             if body.len() < n {
@@ -570,9 +505,7 @@ pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
                     continue;
                 }
                 let v = next(*ty, &mut body).map_err(&fail)?;
-                let slot = ["x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"]
-                    .iter()
-                    .position(|n| n == pname);
+                let slot = ["x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"].iter().position(|n| n == pname);
                 if let Some(i) = slot {
                     vals[i] = v;
                 }
@@ -582,8 +515,7 @@ pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
                     if vals[..3].iter().any(|v| !v.is_finite()) {
                         return Err(fail("a vertex lacks finite x, y, z".into()));
                     }
-                    mesh.positions
-                        .push([vals[0] as f32, vals[1] as f32, vals[2] as f32]);
+                    mesh.positions.push([vals[0] as f32, vals[1] as f32, vals[2] as f32]);
                     mesh.normals.push(if vals[3].is_finite() {
                         [vals[3] as f32, vals[4] as f32, vals[5] as f32]
                     } else {
@@ -597,8 +529,7 @@ pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
                 }
                 "face" => {
                     for k in 1..poly.len().saturating_sub(1) {
-                        mesh.indices
-                            .extend_from_slice(&[poly[0], poly[k], poly[k + 1]]);
+                        mesh.indices.extend_from_slice(&[poly[0], poly[k], poly[k + 1]]);
                     }
                 }
                 _ => {}
@@ -607,9 +538,7 @@ pub fn read_ply(path: &std::path::Path) -> Result<Mesh, PlyError> {
     }
     let n = mesh.positions.len() as u32;
     if mesh.indices.iter().any(|&i| i >= n) {
-        return Err(fail(format!(
-            "a face refers to a vertex beyond the {n} vertices"
-        )));
+        return Err(fail(format!("a face refers to a vertex beyond the {n} vertices")));
     }
     Ok(mesh)
 }
@@ -620,12 +549,7 @@ mod tests {
 
     fn quad() -> Mesh {
         Mesh {
-            positions: vec![
-                [0.0, 0.0, 10.0],
-                [1.0, 0.0, 10.0],
-                [1.0, 1.0, 10.0],
-                [0.0, 1.0, 10.0],
-            ],
+            positions: vec![[0.0, 0.0, 10.0], [1.0, 0.0, 10.0], [1.0, 1.0, 10.0], [0.0, 1.0, 10.0]],
             normals: vec![[0.0, 0.0, -1.0]; 4],
             colours: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9]],
             indices: vec![0, 1, 2, 0, 2, 3],
@@ -658,19 +582,8 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("q.ply");
         let m = quad();
-        write_file(
-            &path,
-            &[(
-                ChunkMeta {
-                    id: ChunkId([0, 0, 0]),
-                    version: 1,
-                    keyframe_id: 0,
-                    t_source_s: 0.0,
-                },
-                &m,
-            )],
-        )
-        .expect("write");
+        write_file(&path, &[(ChunkMeta { id: ChunkId([0, 0, 0]), version: 1, keyframe_id: 0, t_source_s: 0.0 }, &m)])
+            .expect("write");
         assert_eq!(read_ply(&path).expect("read"), m);
     }
 
@@ -679,9 +592,7 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("bad.ply");
         std::fs::write(&path, b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 1 1\n3 0 1 7\n").expect("write");
-        let e = read_ply(&path)
-            .expect_err("index 7 is out of range")
-            .to_string();
+        let e = read_ply(&path).expect_err("index 7 is out of range").to_string();
         assert!(e.contains("bad.ply") && e.contains("beyond"), "{e}");
         std::fs::write(&path, b"not a mesh").expect("write");
         assert!(read_ply(&path).is_err());
@@ -690,12 +601,7 @@ mod tests {
     #[test]
     fn glb_parses_back_as_valid_gltf() {
         let m = quad();
-        let meta = ChunkMeta {
-            id: ChunkId([1, -2, 3]),
-            version: 4,
-            keyframe_id: 9,
-            t_source_s: 1.5,
-        };
+        let meta = ChunkMeta { id: ChunkId([1, -2, 3]), version: 4, keyframe_id: 9, t_source_s: 1.5 };
         let bytes = glb(&[(meta, &m)]).expect("encode");
         let g = gltf::Gltf::from_slice(&bytes).expect("valid glTF 2.0");
         let blob = g.blob.as_deref().expect("BIN chunk");
@@ -706,11 +612,7 @@ mod tests {
         assert_eq!(pos, m.positions);
         let idx: Vec<u32> = reader.read_indices().expect("indices").into_u32().collect();
         assert_eq!(idx, m.indices);
-        let col: Vec<[u8; 4]> = reader
-            .read_colors(0)
-            .expect("colours")
-            .into_rgba_u8()
-            .collect();
+        let col: Vec<[u8; 4]> = reader.read_colors(0).expect("colours").into_rgba_u8().collect();
         assert_eq!(col[1], [0, 255, 0, 255]);
         let node = g.nodes().find(|n| n.mesh().is_some()).expect("chunk node");
         assert_eq!(node.name(), Some("chunk 1_-2_3"));

@@ -98,11 +98,7 @@ pub fn sample_surface(mesh: &Mesh, spacing: f32) -> Vec<Point3<f32>> {
                 if i == n || j == n || k == n {
                     continue;
                 }
-                let (u, v, w) = (
-                    i as f32 / n as f32,
-                    j as f32 / n as f32,
-                    k as f32 / n as f32,
-                );
+                let (u, v, w) = (i as f32 / n as f32, j as f32 / n as f32, k as f32 / n as f32);
                 out.push(Point3::from(a * u + b * v + c * w));
             }
         }
@@ -165,11 +161,7 @@ pub fn surface_errors(mesh_samples: &[Point3<f32>], reference: &[Point3<f32>]) -
     let (acc, p1, p2) = dist(&ref_grid, mesh_samples);
     let (comp, r1, r2) = dist(&mesh_grid, reference);
     let f = |p: f64, r: f64| {
-        if p + r > 0.0 {
-            2.0 * p * r / (p + r)
-        } else {
-            0.0
-        }
+        if p + r > 0.0 { 2.0 * p * r / (p + r) } else { 0.0 }
     };
     SurfaceErrors {
         mesh_samples: mesh_samples.len(),
@@ -189,13 +181,7 @@ pub fn surface_errors(mesh_samples: &[Point3<f32>], reference: &[Point3<f32>]) -
 /// Appends the true surface a simulated frame saw: its ground-truth depth within
 /// `min_mm..=max_mm` inside the optics' circle, every `step`-th pixel, lifted with the true
 /// pose into the simulator's world. Nothing is added for a frame without ground truth.
-pub fn truth_surface(
-    frame: &crate::frame::Frame,
-    min_mm: f32,
-    max_mm: f32,
-    step: usize,
-    out: &mut Vec<Point3<f32>>,
-) {
+pub fn truth_surface(frame: &crate::frame::Frame, min_mm: f32, max_mm: f32, step: usize, out: &mut Vec<Point3<f32>>) {
     let t = &frame.truth;
     if !t.valid {
         return;
@@ -225,7 +211,10 @@ pub fn truth_surface(
 /// (`T_true_world ← T_estimated_world`), from each pose's centre and the tips of its axes
 /// `reach_mm` long (so orientations count, and a straight camera path still fixes the
 /// rotation about itself). Falls back to the first pair's relative pose.
-pub fn align_poses(pairs: &[(nalgebra::Isometry3<f64>, nalgebra::Isometry3<f64>)], reach_mm: f64) -> nalgebra::Isometry3<f64> {
+pub fn align_poses(
+    pairs: &[(nalgebra::Isometry3<f64>, nalgebra::Isometry3<f64>)],
+    reach_mm: f64,
+) -> nalgebra::Isometry3<f64> {
     use nalgebra::Vector3 as V;
     let tips = [V::zeros(), V::x() * reach_mm, V::y() * reach_mm, V::z() * reach_mm];
     let mut est = Vec::with_capacity(pairs.len() * 4);
@@ -247,11 +236,7 @@ pub fn thin(points: &[Point3<f32>], cell: f32) -> Vec<Point3<f32>> {
     points
         .iter()
         .filter(|p| {
-            seen.insert([
-                (p.x / cell).floor() as i32,
-                (p.y / cell).floor() as i32,
-                (p.z / cell).floor() as i32,
-            ])
+            seen.insert([(p.x / cell).floor() as i32, (p.y / cell).floor() as i32, (p.z / cell).floor() as i32])
         })
         .copied()
         .collect()
@@ -275,26 +260,19 @@ mod tests {
         let grid = PointIndex::new(pts.clone());
         for _ in 0..200 {
             let q = Point3::new(rnd(), rnd(), rnd());
-            let brute = pts
-                .iter()
-                .map(|p| (p - q).norm())
-                .fold(f32::INFINITY, f32::min);
+            let brute = pts.iter().map(|p| (p - q).norm()).fold(f32::INFINITY, f32::min);
             assert!((grid.nearest(&q, 100.0) - brute).abs() < 1e-5);
         }
     }
 
     #[test]
     fn identical_sets_score_perfectly_and_a_shift_is_measured() {
-        let pts: Vec<Point3<f32>> = (0..40)
-            .flat_map(|i| (0..40).map(move |j| Point3::new(i as f32 * 0.2, j as f32 * 0.2, 0.0)))
-            .collect();
+        let pts: Vec<Point3<f32>> =
+            (0..40).flat_map(|i| (0..40).map(move |j| Point3::new(i as f32 * 0.2, j as f32 * 0.2, 0.0))).collect();
         let e = surface_errors(&pts, &pts);
         assert_eq!(e.fscore_1mm, 1.0);
         assert!(e.chamfer_mm < 1e-9);
-        let shifted: Vec<Point3<f32>> = pts
-            .iter()
-            .map(|p| p + Vector3::new(0.0, 0.0, 1.5))
-            .collect();
+        let shifted: Vec<Point3<f32>> = pts.iter().map(|p| p + Vector3::new(0.0, 0.0, 1.5)).collect();
         let e = surface_errors(&shifted, &pts);
         assert!((e.accuracy_mm - 1.5).abs() < 1e-4, "{e:?}");
         assert_eq!(e.fscore_1mm, 0.0);

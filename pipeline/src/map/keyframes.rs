@@ -71,22 +71,12 @@ impl Keyframe {
             t_source_s: 0.0,
             handed_over: Instant::now(),
             world_from_camera: Isometry3::identity(),
-            camera: CameraModel {
-                fx: 1.0,
-                fy: 1.0,
-                cx: 0.0,
-                cy: 0.0,
-                distortion: [0.0; 5],
-            },
+            camera: CameraModel { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, distortion: [0.0; 5] },
             raw_width: 0,
             raw_height: 0,
             fov: None,
             texture: RgbImage::with_capacity(texture_px),
-            mapping: TextureMapping {
-                x0: 0.0,
-                y0: 0.0,
-                scale: 1.0,
-            },
+            mapping: TextureMapping { x0: 0.0, y0: 0.0, scale: 1.0 },
             depth,
             depth_width: 0,
             depth_height: 0,
@@ -127,8 +117,7 @@ impl Keyframe {
             let sy = (y * f + f / 2).min(sh.saturating_sub(1));
             for x in 0..w {
                 let sx = (x * f + f / 2).min(sw.saturating_sub(1));
-                self.depth
-                    .push(src.depth.get(sy * sw + sx).copied().unwrap_or(0.0));
+                self.depth.push(src.depth.get(sy * sw + sx).copied().unwrap_or(0.0));
             }
         }
         self.depth_width = w as u32;
@@ -168,10 +157,7 @@ impl Keyframe {
                 if !view.in_fov(u, v) {
                     continue;
                 }
-                let p = view
-                    .camera
-                    .lift(f64::from(u), f64::from(v), f64::from(d))
-                    .cast::<f32>();
+                let p = view.camera.lift(f64::from(u), f64::from(v), f64::from(d)).cast::<f32>();
                 pts[n] = pose * p;
                 n += 1;
             }
@@ -241,17 +227,10 @@ pub struct KeyframeMap {
 impl KeyframeMap {
     /// A map of `capacity` keyframes with textures up to `texture_px` and depth maps reduced to
     /// at most `depth_px` values; everything is allocated here.
-    pub fn new(
-        capacity: usize,
-        redundant_coverage: f64,
-        texture_px: usize,
-        depth_px: usize,
-    ) -> Self {
+    pub fn new(capacity: usize, redundant_coverage: f64, texture_px: usize, depth_px: usize) -> Self {
         let capacity = capacity.clamp(1, config::MAX_KEYFRAMES);
         Self {
-            slots: (0..=capacity)
-                .map(|_| Keyframe::with_capacity(texture_px, depth_px))
-                .collect(),
+            slots: (0..=capacity).map(|_| Keyframe::with_capacity(texture_px, depth_px)).collect(),
             used: vec![false; capacity + 1],
             spare: capacity,
             redundant_coverage,
@@ -277,16 +256,11 @@ impl KeyframeMap {
     }
     /// Bytes of keyframe buffers, allocated at start: the map's memory bound.
     pub fn memory_bound_bytes(&self) -> usize {
-        self.slots.len()
-            * (3 * self.texture_px + 4 * self.depth_px + std::mem::size_of::<Keyframe>())
+        self.slots.len() * (3 * self.texture_px + 4 * self.depth_px + std::mem::size_of::<Keyframe>())
     }
     /// The keyframe in `slot`, if that slot is in use.
     pub fn get(&self, slot: usize) -> Option<&Keyframe> {
-        self.used
-            .get(slot)
-            .copied()
-            .unwrap_or(false)
-            .then(|| &self.slots[slot])
+        self.used.get(slot).copied().unwrap_or(false).then(|| &self.slots[slot])
     }
     /// `(slot, keyframe)` of every keyframe held, in slot order (allocation-free).
     pub fn held(&self) -> impl Iterator<Item = (usize, &Keyframe)> {
@@ -295,12 +269,7 @@ impl KeyframeMap {
 
     /// `(slot, keyframe)` of every keyframe held, oldest id first.
     pub fn iter(&self) -> impl Iterator<Item = (usize, &Keyframe)> {
-        let mut v: Vec<(usize, &Keyframe)> = self
-            .slots
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| self.used[*i])
-            .collect();
+        let mut v: Vec<(usize, &Keyframe)> = self.slots.iter().enumerate().filter(|(i, _)| self.used[*i]).collect();
         v.sort_by_key(|(_, k)| k.id);
         v.into_iter()
     }
@@ -322,10 +291,7 @@ impl KeyframeMap {
 
     /// Redundancy of every held keyframe: `(slot, covered fraction)`.
     pub fn redundancy(&self) -> Vec<(usize, f64)> {
-        (0..self.slots.len())
-            .filter(|&i| self.used[i])
-            .map(|i| (i, self.coverage(i, None)))
-            .collect()
+        (0..self.slots.len()).filter(|&i| self.used[i]).map(|i| (i, self.coverage(i, None))).collect()
     }
 
     /// Inserts a copy of `kf` (depth reduced to fit), evicting one keyframe when full.
@@ -342,16 +308,12 @@ impl KeyframeMap {
                     best = Some((i, c));
                 }
             }
-            let redundant = best
-                .filter(|&(_, c)| c >= self.redundant_coverage)
-                .map(|(i, _)| i);
+            let redundant = best.filter(|&(_, c)| c >= self.redundant_coverage).map(|(i, _)| i);
             let (victim, why) = match redundant {
                 Some(i) => (i, Eviction::Redundant),
                 None => {
-                    let oldest = (0..self.slots.len())
-                        .filter(|&i| self.used[i])
-                        .min_by_key(|&i| self.slots[i].id)
-                        .unwrap_or(0);
+                    let oldest =
+                        (0..self.slots.len()).filter(|&i| self.used[i]).min_by_key(|&i| self.slots[i].id).unwrap_or(0);
                     (oldest, Eviction::Oldest)
                 }
             };
@@ -365,13 +327,8 @@ impl KeyframeMap {
         self.used[spare] = true;
         self.inserted += 1;
         // The next spare: a free slot (the evicted one when the map was full).
-        self.spare = (0..self.slots.len())
-            .find(|&i| !self.used[i])
-            .unwrap_or(spare);
-        Ok(Insertion {
-            slot: spare,
-            evicted,
-        })
+        self.spare = (0..self.slots.len()).find(|&i| !self.used[i]).unwrap_or(spare);
+        Ok(Insertion { slot: spare, evicted })
     }
 }
 
@@ -388,13 +345,7 @@ mod tests {
         let mut k = Keyframe::with_capacity((W * H) as usize, (W * H) as usize);
         k.id = id;
         k.world_from_camera = pose;
-        k.camera = CameraModel {
-            fx: 60.0,
-            fy: 60.0,
-            cx: 39.5,
-            cy: 29.5,
-            distortion: [0.0; 5],
-        };
+        k.camera = CameraModel { fx: 60.0, fy: 60.0, cx: 39.5, cy: 29.5, distortion: [0.0; 5] };
         k.raw_width = W;
         k.raw_height = H;
         k.texture.set_size(W, H).expect("fits");
@@ -405,10 +356,7 @@ mod tests {
     }
 
     fn turned(deg: f64) -> Isometry3<f64> {
-        Isometry3::from_parts(
-            Translation3::identity(),
-            UnitQuaternion::from_euler_angles(0.0, deg.to_radians(), 0.0),
-        )
+        Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_euler_angles(0.0, deg.to_radians(), 0.0))
     }
 
     #[test]
@@ -417,13 +365,8 @@ mod tests {
         map.insert(&keyframe(1, turned(0.0))).expect("fits");
         map.insert(&keyframe(2, turned(90.0))).expect("fits");
         // Nearly the first view again: keyframe 1 is now redundant, 2 is not.
-        let ins = map
-            .insert(&keyframe(3, Isometry3::translation(0.5, 0.0, 0.0)))
-            .expect("fits");
-        assert_eq!(
-            ins.evicted.map(|e| (e.1, e.2)),
-            Some((1, Eviction::Redundant))
-        );
+        let ins = map.insert(&keyframe(3, Isometry3::translation(0.5, 0.0, 0.0))).expect("fits");
+        assert_eq!(ins.evicted.map(|e| (e.1, e.2)), Some((1, Eviction::Redundant)));
         assert_eq!(map.len(), 2);
         let ids: Vec<u32> = map.iter().map(|(_, k)| k.id).collect();
         assert_eq!(ids, vec![2, 3]);

@@ -99,16 +99,8 @@ pub struct MapLatency {
 
 impl Default for MapLatency {
     fn default() -> Self {
-        let h = || {
-            Histogram::new_with_bounds(1, 600_000_000, 3)
-                .unwrap_or_else(|_| unreachable!("valid bounds"))
-        };
-        Self {
-            integrate_us: h(),
-            fuse_to_chunks_us: h(),
-            handover_to_chunks_us: h(),
-            capture_to_chunks_us: h(),
-        }
+        let h = || Histogram::new_with_bounds(1, 600_000_000, 3).unwrap_or_else(|_| unreachable!("valid bounds"));
+        Self { integrate_us: h(), fuse_to_chunks_us: h(), handover_to_chunks_us: h(), capture_to_chunks_us: h() }
     }
 }
 
@@ -128,12 +120,7 @@ pub struct LatencyMs {
 impl LatencyMs {
     fn of(h: &Histogram<u64>) -> Self {
         let ms = |v: u64| v as f64 / 1000.0;
-        Self {
-            count: h.len(),
-            p50: ms(h.value_at_quantile(0.5)),
-            p99: ms(h.value_at_quantile(0.99)),
-            max: ms(h.max()),
-        }
+        Self { count: h.len(), p50: ms(h.value_at_quantile(0.5)), p99: ms(h.value_at_quantile(0.99)), max: ms(h.max()) }
     }
 }
 
@@ -274,14 +261,9 @@ impl MapperHandle {
     }
     /// Keyframe→chunk latency so far.
     pub fn latency(&self) -> (LatencyMs, LatencyMs) {
-        self.latency
-            .lock()
-            .map_or((LatencyMs::default(), LatencyMs::default()), |l| {
-                (
-                    LatencyMs::of(&l.fuse_to_chunks_us),
-                    LatencyMs::of(&l.handover_to_chunks_us),
-                )
-            })
+        self.latency.lock().map_or((LatencyMs::default(), LatencyMs::default()), |l| {
+            (LatencyMs::of(&l.fuse_to_chunks_us), LatencyMs::of(&l.handover_to_chunks_us))
+        })
     }
     /// Waits for the mapper to fuse what it was handed and stop (after the pipeline ended and
     /// dropped its map stage), and returns what it built. `None` if the mapper thread died.
@@ -358,12 +340,7 @@ pub fn mapper(
     let sink: Arc<Mutex<Option<ChunkSink>>> = Arc::new(Mutex::new(None));
     let volume = Volume::new(VolumeParams::from_config(&cfg.mesh));
     // The map keeps depth at about half the raw resolution on each axis.
-    let keyframes = KeyframeMap::new(
-        cfg.map.capacity,
-        cfg.map.redundant_coverage,
-        texture_px,
-        raw_px.div_ceil(4),
-    );
+    let keyframes = KeyframeMap::new(cfg.map.capacity, cfg.map.redundant_coverage, texture_px, raw_px.div_ceil(4));
     let worker = Worker {
         inbox: Arc::clone(&inbox),
         counters: Arc::clone(&counters),
@@ -377,9 +354,7 @@ pub fn mapper(
         mesh: Mesh::default(),
         dirty: Vec::with_capacity(1024),
     };
-    let thread = std::thread::Builder::new()
-        .name("mapper".into())
-        .spawn(move || worker.run(parker))?;
+    let thread = std::thread::Builder::new().name("mapper".into()).spawn(move || worker.run(parker))?;
     let camera = CameraModel::from_config(&cfg.camera);
     let stage = MapStage {
         inbox: Arc::clone(&inbox),
@@ -395,38 +370,20 @@ pub fn mapper(
         first_truth: None,
         lockstep: cfg.pipeline.lockstep,
     };
-    Ok((
-        stage,
-        MapperHandle {
-            thread: Some(thread),
-            counters,
-            latency,
-            sink,
-            inbox,
-        },
-    ))
+    Ok((stage, MapperHandle { thread: Some(thread), counters, latency, sink, inbox }))
 }
 
 /// Fills `kf` from `frame`; false when the frame has no usable depth, lens or texture.
-fn fill(
-    kf: &mut Keyframe,
-    frame: &Frame,
-    s: &Sources,
-    first_truth: Option<&nalgebra::Isometry3<f64>>,
-) -> bool {
+fn fill(kf: &mut Keyframe, frame: &Frame, s: &Sources, first_truth: Option<&nalgebra::Isometry3<f64>>) -> bool {
     let (rw, rh) = (frame.raw.width(), frame.raw.height());
     let camera = match s.intrinsics {
-        IntrinsicsSource::Source if frame.truth.valid => {
-            CameraModel::pinhole(&frame.truth.intrinsics)
-        }
+        IntrinsicsSource::Source if frame.truth.valid => CameraModel::pinhole(&frame.truth.intrinsics),
         IntrinsicsSource::Source => return false,
         IntrinsicsSource::Config => s.camera,
     };
     let (src, dw, dh): (&[f32], u32, u32) = match s.depth {
         DepthKind::Truth if frame.truth.valid => (&frame.truth.depth_mm, rw, rh),
-        DepthKind::Model if frame.depth.valid => {
-            (&frame.depth.mm, frame.depth.width, frame.depth.height)
-        }
+        DepthKind::Model if frame.depth.valid => (&frame.depth.mm, frame.depth.width, frame.depth.height),
         _ => return false,
     };
     let n = dw as usize * dh as usize;
@@ -436,24 +393,14 @@ fn fill(
     let (texture, scale, enhanced) = if frame.enhanced.is_empty() {
         (&frame.pre, 1u32, false)
     } else {
-        (
-            &frame.enhanced,
-            frame.enhanced.width() / frame.pre.width().max(1),
-            true,
-        )
+        (&frame.enhanced, frame.enhanced.width() / frame.pre.width().max(1), true)
     };
     if texture.is_empty() || kf.texture.copy_from(texture).is_err() {
         return false;
     }
     kf.depth.clear();
     // Invalid values (NaN, negative, out of range) become 0 here, once.
-    kf.depth.extend(src[..n].iter().map(|&d| {
-        if d.is_finite() && d >= s.min_mm && d <= s.max_mm {
-            d
-        } else {
-            0.0
-        }
-    }));
+    kf.depth.extend(src[..n].iter().map(|&d| if d.is_finite() && d >= s.min_mm && d <= s.max_mm { d } else { 0.0 }));
     kf.depth_width = dw;
     kf.depth_height = dh;
     kf.id = frame.pose.keyframe_id;
@@ -462,9 +409,7 @@ fn fill(
     kf.t_source_s = frame.t_source_s;
     kf.world_from_camera = match (s.poses, first_truth) {
         (MapPoses::Tracker, _) => frame.pose.world_from_camera,
-        (MapPoses::Truth, Some(first)) if frame.truth.valid => {
-            first.inverse() * frame.truth.world_from_camera
-        }
+        (MapPoses::Truth, Some(first)) if frame.truth.valid => first.inverse() * frame.truth.world_from_camera,
         (MapPoses::Truth, _) => return false,
     };
     kf.camera = camera;
@@ -472,11 +417,7 @@ fn fill(
     kf.raw_height = rh;
     let c = frame.crop;
     kf.fov = (c.radius > 0.0).then_some([c.cx + c.x0 as f32, c.cy + c.y0 as f32, c.radius]);
-    kf.mapping = TextureMapping {
-        x0: c.x0 as f32,
-        y0: c.y0 as f32,
-        scale: scale.max(1) as f32,
-    };
+    kf.mapping = TextureMapping { x0: c.x0 as f32, y0: c.y0 as f32, scale: scale.max(1) as f32 };
     kf.enhanced = enhanced;
     true
 }
@@ -493,11 +434,7 @@ impl Stage for MapStage {
         if !(frame.pose.keyframe && frame.pose.has_pose()) {
             return Ok(());
         }
-        let err = |reason: &str| StageError::Frame {
-            stage: "map",
-            seq: frame.seq,
-            reason: reason.into(),
-        };
+        let err = |reason: &str| StageError::Frame { stage: "map", seq: frame.seq, reason: reason.into() };
         let inbox = &self.inbox;
         // A free buffer; in real time, else the oldest waiting keyframe (skipped).
         let mut buf = loop {
@@ -589,12 +526,7 @@ impl Worker {
             }
         }
         let report = self.report();
-        MapState {
-            volume: self.volume,
-            keyframes: self.keyframes,
-            chunks: self.chunks,
-            report,
-        }
+        MapState { volume: self.volume, keyframes: self.keyframes, chunks: self.chunks, report }
     }
 
     fn report(&self) -> MapReport {
@@ -664,15 +596,9 @@ impl Worker {
         self.volume.take_dirty(&mut dirty);
         let mut sink = self.sink.lock().ok();
         for &id in &dirty {
-            self.volume
-                .mesh_chunk(id, &mut self.scratch, &mut self.mesh);
+            self.volume.mesh_chunk(id, &mut self.scratch, &mut self.mesh);
             let slots = if self.colour == MeshColour::Keyframes && !self.mesh.positions.is_empty() {
-                colour_from_keyframes(
-                    &mut self.mesh,
-                    &self.keyframes,
-                    id,
-                    self.volume.params().voxel_mm,
-                )
+                colour_from_keyframes(&mut self.mesh, &self.keyframes, id, self.volume.params().voxel_mm)
             } else {
                 0
             };
@@ -711,31 +637,19 @@ impl Worker {
             let _ = l.integrate_us.record(us(t_integrated - t0));
             let _ = l.fuse_to_chunks_us.record(us(now - t0));
             if let Some(h) = handed {
-                let _ = l
-                    .handover_to_chunks_us
-                    .record(us(now.saturating_duration_since(h)));
+                let _ = l.handover_to_chunks_us.record(us(now.saturating_duration_since(h)));
             }
-            let _ = l
-                .capture_to_chunks_us
-                .record(us(now.saturating_duration_since(kf.t_capture)));
+            let _ = l.capture_to_chunks_us.record(us(now.saturating_duration_since(kf.t_capture)));
         }
         let c = &self.counters;
-        c.keyframes
-            .store(self.keyframes.len() as u64, Ordering::Relaxed);
-        c.evicted_redundant
-            .store(self.keyframes.evicted_redundant, Ordering::Relaxed);
-        c.evicted_oldest
-            .store(self.keyframes.evicted_oldest, Ordering::Relaxed);
-        c.blocks
-            .store(self.volume.blocks_in_use() as u64, Ordering::Relaxed);
-        c.blocks_evicted
-            .store(self.volume.evicted_total(), Ordering::Relaxed);
-        c.blocks_refused
-            .store(self.volume.refused_total(), Ordering::Relaxed);
+        c.keyframes.store(self.keyframes.len() as u64, Ordering::Relaxed);
+        c.evicted_redundant.store(self.keyframes.evicted_redundant, Ordering::Relaxed);
+        c.evicted_oldest.store(self.keyframes.evicted_oldest, Ordering::Relaxed);
+        c.blocks.store(self.volume.blocks_in_use() as u64, Ordering::Relaxed);
+        c.blocks_evicted.store(self.volume.evicted_total(), Ordering::Relaxed);
+        c.blocks_refused.store(self.volume.refused_total(), Ordering::Relaxed);
         c.chunks.store(self.chunks.len() as u64, Ordering::Relaxed);
-        let (v, f) = self.chunks.values().fold((0, 0), |(v, f), e| {
-            (v + e.mesh.positions.len(), f + e.mesh.faces())
-        });
+        let (v, f) = self.chunks.values().fold((0, 0), |(v, f), e| (v + e.mesh.positions.len(), f + e.mesh.faces()));
         c.vertices.store(v as u64, Ordering::Relaxed);
         c.faces.store(f as u64, Ordering::Relaxed);
     }
@@ -744,18 +658,9 @@ impl Worker {
 /// Colours each vertex from the held keyframe that sees it best (most frontal, nearest),
 /// sampling its texture at the vertex's exact projection; vertices no keyframe sees keep the
 /// voxel colour. Returns the set of keyframe slots used, as bits.
-pub fn colour_from_keyframes(
-    mesh: &mut Mesh,
-    map: &KeyframeMap,
-    id: ChunkId,
-    voxel_mm: f32,
-) -> u128 {
+pub fn colour_from_keyframes(mesh: &mut Mesh, map: &KeyframeMap, id: ChunkId, voxel_mm: f32) -> u128 {
     let (lo, hi) = chunk_bounds(id, voxel_mm);
-    let centre = Point3::new(
-        (lo[0] + hi[0]) / 2.0,
-        (lo[1] + hi[1]) / 2.0,
-        (lo[2] + hi[2]) / 2.0,
-    );
+    let centre = Point3::new((lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0);
     let radius = 0.5 * ((hi[0] - lo[0]).powi(2) * 3.0).sqrt();
     // Keyframes whose view can reach the chunk at all.
     let mut cand = [(0usize, None::<&Keyframe>); config::MAX_KEYFRAMES + 1];
@@ -809,14 +714,7 @@ mod tests {
         f.raw.set_size(w, h).expect("fits");
         f.pre.set_size(w, h).expect("fits");
         f.truth.valid = true;
-        f.truth.intrinsics = Intrinsics {
-            fx: 50.0,
-            fy: 50.0,
-            cx: 31.5,
-            cy: 23.5,
-            width: w,
-            height: h,
-        };
+        f.truth.intrinsics = Intrinsics { fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5, width: w, height: h };
         f.truth.depth_mm.resize((w * h) as usize, depth);
         f.pose.state = TrackState::Tracking;
         f.pose.keyframe = true;
@@ -833,15 +731,10 @@ mod tests {
         handle.set_sink(Box::new(move |_| {
             seen.fetch_add(1, Ordering::Relaxed);
         }));
-        for (i, d) in [0.0, f32::NAN, f32::INFINITY, -3.0, 1e9]
-            .into_iter()
-            .enumerate()
-        {
+        for (i, d) in [0.0, f32::NAN, f32::INFINITY, -3.0, 1e9].into_iter().enumerate() {
             let mut f = keyframe_frame(d);
             f.pose.keyframe_id = i as u32;
-            stage
-                .process(&mut f)
-                .expect("a bad depth map is not a stage failure");
+            stage.process(&mut f).expect("a bad depth map is not a stage failure");
         }
         // A keyframe whose pose is not finite is refused whole, too.
         let mut f = keyframe_frame(50.0);
@@ -869,9 +762,6 @@ mod tests {
         assert!(state.report.vertices > 100, "{:?}", state.report);
         // A plane at z = 40 mm, seen head-on.
         let m = state.merged_mesh();
-        assert!(
-            m.positions.iter().all(|p| (p[2] - 40.0).abs() < 0.3),
-            "vertices off the plane"
-        );
+        assert!(m.positions.iter().all(|p| (p[2] - 40.0).abs() < 0.3), "vertices off the plane");
     }
 }

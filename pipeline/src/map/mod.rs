@@ -68,26 +68,9 @@ impl DepthView<'_> {
             && self.depth.len() >= n
             && self.raw_width > 0
             && self.raw_height > 0
-            && self
-                .world_from_camera
-                .translation
-                .vector
-                .iter()
-                .all(|v| v.is_finite())
-            && self
-                .world_from_camera
-                .rotation
-                .coords
-                .iter()
-                .all(|v| v.is_finite())
-            && [
-                self.camera.fx,
-                self.camera.fy,
-                self.camera.cx,
-                self.camera.cy,
-            ]
-            .iter()
-            .all(|v| v.is_finite())
+            && self.world_from_camera.translation.vector.iter().all(|v| v.is_finite())
+            && self.world_from_camera.rotation.coords.iter().all(|v| v.is_finite())
+            && [self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy].iter().all(|v| v.is_finite())
             && self.camera.fx > 0.0
             && self.camera.fy > 0.0
     }
@@ -123,11 +106,7 @@ impl DepthView<'_> {
     /// True inside the raw frame and the optics' circle.
     #[inline]
     pub fn in_fov(&self, u: f32, v: f32) -> bool {
-        if !(u >= 0.0
-            && v >= 0.0
-            && u <= (self.raw_width - 1) as f32
-            && v <= (self.raw_height - 1) as f32)
-        {
+        if !(u >= 0.0 && v >= 0.0 && u <= (self.raw_width - 1) as f32 && v <= (self.raw_height - 1) as f32) {
             return false;
         }
         match self.fov {
@@ -175,17 +154,9 @@ pub fn sample_texture(img: &RgbImage, m: &TextureMapping, u: f32, v: f32) -> Opt
         return None;
     }
     let (x0, y0) = (tx.floor() as u32, ty.floor() as u32);
-    let (x1, y1) = (
-        (x0 + 1).min(img.width() - 1),
-        (y0 + 1).min(img.height() - 1),
-    );
+    let (x1, y1) = ((x0 + 1).min(img.width() - 1), (y0 + 1).min(img.height() - 1));
     let (fx, fy) = (tx - x0 as f32, ty - y0 as f32);
-    let (a, b, c, d) = (
-        img.pixel(x0, y0),
-        img.pixel(x1, y0),
-        img.pixel(x0, y1),
-        img.pixel(x1, y1),
-    );
+    let (a, b, c, d) = (img.pixel(x0, y0), img.pixel(x1, y0), img.pixel(x0, y1), img.pixel(x1, y1));
     let mut out = [0u8; 3];
     for i in 0..3 {
         let top = f32::from(a[i]) * (1.0 - fx) + f32::from(b[i]) * fx;

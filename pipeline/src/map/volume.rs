@@ -91,10 +91,7 @@ impl std::str::FromStr for ChunkId {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
         let parts: Vec<&str> = s.split('_').collect();
-        let parse = |p: &str| {
-            p.parse::<i32>()
-                .map_err(|_| format!("chunk id `{s}`: `{p}` is not an integer"))
-        };
+        let parse = |p: &str| p.parse::<i32>().map_err(|_| format!("chunk id `{s}`: `{p}` is not an integer"));
         match parts.as_slice() {
             [x, y, z] => Ok(Self([parse(x)?, parse(y)?, parse(z)?])),
             _ => Err(format!("chunk id `{s}`: expected x_y_z")),
@@ -269,10 +266,7 @@ pub struct ChunkScratch {
 
 impl Default for ChunkScratch {
     fn default() -> Self {
-        Self {
-            grid: vec![Voxel::default(); GRID * GRID * GRID],
-            cube_vertex: vec![u32::MAX; CUBES * CUBES * CUBES],
-        }
+        Self { grid: vec![Voxel::default(); GRID * GRID * GRID], cube_vertex: vec![u32::MAX; CUBES * CUBES * CUBES] }
     }
 }
 
@@ -361,8 +355,7 @@ impl Volume {
         for dz in range(off[2]) {
             for dy in range(off[1]) {
                 for dx in range(off[0]) {
-                    self.dirty
-                        .insert(ChunkId([c.0[0] + dx, c.0[1] + dy, c.0[2] + dz]));
+                    self.dirty.insert(ChunkId([c.0[0] + dx, c.0[1] + dy, c.0[2] + dz]));
                 }
             }
         }
@@ -407,11 +400,7 @@ impl Volume {
                     return;
                 };
                 self.blocks[s as usize].fill(Voxel::default());
-                self.meta[s as usize] = BlockMeta {
-                    key: b,
-                    used: true,
-                    last_seen: 0,
-                };
+                self.meta[s as usize] = BlockMeta { key: b, used: true, last_seen: 0 };
                 self.index.insert(b, s);
                 stats.allocated += 1;
                 s
@@ -443,8 +432,7 @@ impl Volume {
         let steps = ((2.0 * trunc / (0.5 * block_mm)).ceil() as usize).max(1);
         for y in (0..dh).step_by(stride) {
             for x in (0..dw).step_by(stride) {
-                let Some(d) = view.depth_at_map(x, y, self.p.min_depth_mm, self.p.max_depth_mm)
-                else {
+                let Some(d) = view.depth_at_map(x, y, self.p.min_depth_mm, self.p.max_depth_mm) else {
                     continue;
                 };
                 let (u, v) = view.map_to_raw(x as f32, y as f32);
@@ -484,17 +472,13 @@ impl Volume {
         let cam_from_world = pose.inverse();
         let r: Matrix3<f32> = cam_from_world.rotation.to_rotation_matrix().into_inner();
         let t = cam_from_world.translation.vector;
-        let (rx, ry, rz) = (
-            r.column(0) * voxel,
-            r.column(1) * voxel,
-            r.column(2) * voxel,
-        );
+        let (rx, ry, rz) = (r.column(0) * voxel, r.column(1) * voxel, r.column(2) * voxel);
         let max_w = f32::from(self.p.max_weight);
         let touched = std::mem::take(&mut self.touched);
         for &slot in &touched {
             let key = self.meta[slot as usize].key;
-            let origin = Vector3::new(key[0] as f32, key[1] as f32, key[2] as f32) * block_mm
-                + Vector3::repeat(0.5 * voxel);
+            let origin =
+                Vector3::new(key[0] as f32, key[1] as f32, key[2] as f32) * block_mm + Vector3::repeat(0.5 * voxel);
             let base = r * origin + t;
             let block = &mut self.blocks[slot as usize];
             for z in 0..BLOCK as usize {
@@ -511,9 +495,7 @@ impl Volume {
                         if !view.in_fov(u, v) {
                             continue;
                         }
-                        let Some(d) =
-                            view.depth_at_raw(u, v, self.p.min_depth_mm, self.p.max_depth_mm)
-                        else {
+                        let Some(d) = view.depth_at_raw(u, v, self.p.min_depth_mm, self.p.max_depth_mm) else {
                             continue;
                         };
                         let sdf = d - pc.z;
@@ -530,9 +512,7 @@ impl Volume {
                             && let Some(c) = view.colour_at_raw(u, v)
                         {
                             for (o, n) in vx.rgb.iter_mut().zip(c) {
-                                *o = ((f32::from(*o) * w + f32::from(n)) / (w + 1.0))
-                                    .round()
-                                    .clamp(0.0, 255.0) as u8;
+                                *o = ((f32::from(*o) * w + f32::from(n)) / (w + 1.0)).round().clamp(0.0, 255.0) as u8;
                             }
                         }
                         vx.weight = (w + 1.0).min(max_w) as u16;
@@ -581,8 +561,7 @@ impl Volume {
                                 if !(0..GRID as i32).contains(&gx) {
                                     continue;
                                 }
-                                scratch.grid
-                                    [(gz as usize * GRID + gy as usize) * GRID + gx as usize] =
+                                scratch.grid[(gz as usize * GRID + gy as usize) * GRID + gx as usize] =
                                     block[((lz * BLOCK + ly) * BLOCK + lx) as usize];
                             }
                         }
@@ -601,12 +580,7 @@ impl Volume {
         const MAX_JUMP: f32 = 1.0;
         let cube_index = |x: usize, y: usize, z: usize| (z * CUBES + y) * CUBES + x;
         // The vertex of cube (x, y, z), computed on first use.
-        let vertex_of = |s: &mut ChunkScratch,
-                         out: &mut Mesh,
-                         x: usize,
-                         y: usize,
-                         z: usize|
-         -> u32 {
+        let vertex_of = |s: &mut ChunkScratch, out: &mut Mesh, x: usize, y: usize, z: usize| -> u32 {
             let ci = cube_index(x, y, z);
             let cached = s.cube_vertex[ci];
             if cached != NOT_MESHED {
@@ -635,14 +609,10 @@ impl Volume {
                         continue;
                     }
                     let t = d[a] / (d[a] - d[b]);
-                    let pa =
-                        Vector3::new((a & 1) as f32, ((a >> 1) & 1) as f32, ((a >> 2) & 1) as f32);
-                    let pb =
-                        Vector3::new((b & 1) as f32, ((b >> 1) & 1) as f32, ((b >> 2) & 1) as f32);
+                    let pa = Vector3::new((a & 1) as f32, ((a >> 1) & 1) as f32, ((a >> 2) & 1) as f32);
+                    let pb = Vector3::new((b & 1) as f32, ((b >> 1) & 1) as f32, ((b >> 2) & 1) as f32);
                     sum += pa + (pb - pa) * t;
-                    for (acc, (ca, cb)) in
-                        rgb.iter_mut().zip(corner[a].rgb.iter().zip(&corner[b].rgb))
-                    {
+                    for (acc, (ca, cb)) in rgb.iter_mut().zip(corner[a].rgb.iter().zip(&corner[b].rgb)) {
                         *acc += f32::from(*ca) * (1.0 - t) + f32::from(*cb) * t;
                     }
                     n += 1;
@@ -656,27 +626,11 @@ impl Volume {
             // Gradient of the trilinear interpolant at the vertex.
             let (fx, fy, fz) = (local.x, local.y, local.z);
             let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-            let gx = lerp(
-                lerp(d[1] - d[0], d[3] - d[2], fy),
-                lerp(d[5] - d[4], d[7] - d[6], fy),
-                fz,
-            );
-            let gy = lerp(
-                lerp(d[2] - d[0], d[3] - d[1], fx),
-                lerp(d[6] - d[4], d[7] - d[5], fx),
-                fz,
-            );
-            let gz = lerp(
-                lerp(d[4] - d[0], d[5] - d[1], fx),
-                lerp(d[6] - d[2], d[7] - d[3], fx),
-                fy,
-            );
+            let gx = lerp(lerp(d[1] - d[0], d[3] - d[2], fy), lerp(d[5] - d[4], d[7] - d[6], fy), fz);
+            let gy = lerp(lerp(d[2] - d[0], d[3] - d[1], fx), lerp(d[6] - d[4], d[7] - d[5], fx), fz);
+            let gz = lerp(lerp(d[4] - d[0], d[5] - d[1], fx), lerp(d[6] - d[2], d[7] - d[3], fx), fy);
             let grad = Vector3::new(gx, gy, gz);
-            let normal = if grad.norm() > 1e-12 {
-                grad.normalize()
-            } else {
-                Vector3::z()
-            };
+            let normal = if grad.norm() > 1e-12 { grad.normalize() } else { Vector3::z() };
             let p = (Vector3::new(x as f32, y as f32, z as f32)
                 + local
                 + Vector3::new(origin[0] as f32, origin[1] as f32, origin[2] as f32)
@@ -685,8 +639,7 @@ impl Volume {
             let idx = out.positions.len() as u32;
             out.positions.push([p.x, p.y, p.z]);
             out.normals.push([normal.x, normal.y, normal.z]);
-            out.colours
-                .push(rgb.map(|c| (c / n as f32).round().clamp(0.0, 255.0) as u8));
+            out.colours.push(rgb.map(|c| (c / n as f32).round().clamp(0.0, 255.0) as u8));
             s.cube_vertex[ci] = idx;
             idx
         };
@@ -717,9 +670,7 @@ impl Volume {
                         let (b, c) = ((axis + 1) % 3, (axis + 2) % 3);
                         let mut q = [0u32; 4];
                         let mut ok = true;
-                        for (k, (ib, ic)) in
-                            [(0, 0), (1, 0), (1, 1), (0, 1)].into_iter().enumerate()
-                        {
+                        for (k, (ib, ic)) in [(0, 0), (1, 0), (1, 1), (0, 1)].into_iter().enumerate() {
                             let mut p = [x, y, z];
                             p[b] -= ib;
                             p[c] -= ic;
@@ -736,11 +687,9 @@ impl Volume {
                         // Outside (positive distance) on the +axis side: the winding above
                         // already faces outwards.
                         if db > 0.0 {
-                            out.indices
-                                .extend_from_slice(&[q[0], q[1], q[2], q[0], q[2], q[3]]);
+                            out.indices.extend_from_slice(&[q[0], q[1], q[2], q[0], q[2], q[3]]);
                         } else {
-                            out.indices
-                                .extend_from_slice(&[q[0], q[2], q[1], q[0], q[3], q[2]]);
+                            out.indices.extend_from_slice(&[q[0], q[2], q[1], q[0], q[3], q[2]]);
                         }
                     }
                 }
@@ -776,13 +725,7 @@ mod tests {
     const H: u32 = 120;
 
     fn camera() -> CameraModel {
-        CameraModel {
-            fx: 110.0,
-            fy: 110.0,
-            cx: 79.5,
-            cy: 59.5,
-            distortion: [0.0; 5],
-        }
+        CameraModel { fx: 110.0, fy: 110.0, cx: 79.5, cy: 59.5, distortion: [0.0; 5] }
     }
 
     fn params() -> VolumeParams {
@@ -805,11 +748,7 @@ mod tests {
         let mut out = vec![0f32; (W * H) as usize];
         for y in 0..H {
             for x in 0..W {
-                let d = Vector3::new(
-                    (f64::from(x) - k.cx) / k.fx,
-                    (f64::from(y) - k.cy) / k.fy,
-                    1.0,
-                );
+                let d = Vector3::new((f64::from(x) - k.cx) / k.fx, (f64::from(y) - k.cy) / k.fy, 1.0);
                 // |t d - c|² = r², nearest root.
                 let a = d.norm_squared();
                 let b = -2.0 * d.dot(&cam_c.coords);
@@ -857,10 +796,7 @@ mod tests {
             .map(|i| {
                 let yaw = (f64::from(i) - 2.0) * 0.12;
                 let rot = UnitQuaternion::from_euler_angles(0.03 * f64::from(i), yaw, 0.0);
-                Isometry3::from_parts(
-                    Translation3::new(8.0 * (f64::from(i) - 2.0), 1.5 * f64::from(i), 0.0),
-                    rot,
-                )
+                Isometry3::from_parts(Translation3::new(8.0 * (f64::from(i) - 2.0), 1.5 * f64::from(i), 0.0), rot)
             })
             .collect()
     }
@@ -876,44 +812,22 @@ mod tests {
             assert!(s.pixels > 1000 && s.refused == 0, "{s:?}");
         }
         let mesh = mesh_all(&mut v);
-        assert!(
-            mesh.positions.len() > 1500,
-            "{} vertices",
-            mesh.positions.len()
-        );
+        assert!(mesh.positions.len() > 1500, "{} vertices", mesh.positions.len());
         let cf = c.cast::<f32>();
-        let errs: Vec<f32> = mesh
-            .positions
-            .iter()
-            .map(|p| ((Vector3::from(*p) - cf).norm() - r as f32).abs())
-            .collect();
+        let errs: Vec<f32> =
+            mesh.positions.iter().map(|p| ((Vector3::from(*p) - cf).norm() - r as f32).abs()).collect();
         let rms = (errs.iter().map(|e| e * e).sum::<f32>() / errs.len() as f32).sqrt();
         let max = errs.iter().copied().fold(0.0, f32::max);
-        eprintln!(
-            "sphere: {} vertices rms {rms} max {max}",
-            mesh.positions.len()
-        );
-        assert!(
-            rms < 0.1 && max < 0.4,
-            "distance to the sphere: rms {rms} mm, max {max} mm"
-        );
+        eprintln!("sphere: {} vertices rms {rms} max {max}", mesh.positions.len());
+        assert!(rms < 0.1 && max < 0.4, "distance to the sphere: rms {rms} mm, max {max} mm");
         // Normals point out of the sphere, towards the cameras.
         let outward = mesh
             .positions
             .iter()
             .zip(&mesh.normals)
-            .filter(|(p, n)| {
-                (Vector3::from(**p) - cf)
-                    .normalize()
-                    .dot(&Vector3::from(**n))
-                    > 0.7
-            })
+            .filter(|(p, n)| (Vector3::from(**p) - cf).normalize().dot(&Vector3::from(**n)) > 0.7)
             .count();
-        assert!(
-            outward as f64 > 0.95 * mesh.positions.len() as f64,
-            "{outward} of {}",
-            mesh.positions.len()
-        );
+        assert!(outward as f64 > 0.95 * mesh.positions.len() as f64, "{outward} of {}", mesh.positions.len());
         // Triangles wind counter-clockwise seen from outside.
         let ccw = mesh
             .indices
@@ -924,11 +838,7 @@ mod tests {
                 n.dot(&(p(t[0]) - cf)) > 0.0
             })
             .count();
-        assert!(
-            ccw as f64 > 0.99 * mesh.faces() as f64,
-            "{ccw} of {} faces wind outwards",
-            mesh.faces()
-        );
+        assert!(ccw as f64 > 0.99 * mesh.faces() as f64, "{ccw} of {} faces wind outwards", mesh.faces());
     }
 
     #[test]
@@ -942,11 +852,7 @@ mod tests {
         v.integrate(&view(&d, pose));
         let mut dirty = Vec::new();
         v.take_dirty(&mut dirty);
-        assert!(
-            dirty.len() >= 4,
-            "the patch should span several chunks: {}",
-            dirty.len()
-        );
+        assert!(dirty.len() >= 4, "the patch should span several chunks: {}", dirty.len());
         let mut scratch = ChunkScratch::default();
         let mut m = Mesh::default();
         // Weld vertices by position across chunks and count edge uses.
@@ -973,11 +879,7 @@ mod tests {
         let single = edges.values().filter(|&&n| n == 1).count();
         let over = edges.values().filter(|&&n| n > 2).count();
         assert_eq!(over, 0, "no edge is shared by more than two triangles");
-        assert!(
-            (single as f64) < 0.05 * edges.len() as f64,
-            "{single} border edges of {}",
-            edges.len()
-        );
+        assert!((single as f64) < 0.05 * edges.len() as f64, "{single} border edges of {}", edges.len());
     }
 
     #[test]
@@ -1021,10 +923,7 @@ mod tests {
         assert!(v.evicted_total() > 0);
         // What remains is near the last camera.
         let far = v.voxel([0, 0, 60]);
-        assert!(
-            far.is_none(),
-            "the first camera's blocks were evicted first"
-        );
+        assert!(far.is_none(), "the first camera's blocks were evicted first");
         assert!(v.voxel([39 * 12, 0, 60]).is_some());
     }
 

@@ -75,7 +75,15 @@ pub fn sample_smooth(map: &[f32], w: usize, h: usize, x: f32, y: f32, min: f32, 
 /// Depth at raw-frame pixel `(u, v)` of a `fw × fh` frame from a `w × h` map covering the whole
 /// frame (a network's output), with the edge check of [`sample_smooth`] at 5 %.
 #[allow(clippy::too_many_arguments)]
-fn sample_scaled(map: &[f32], (w, h): (u32, u32), (fw, fh): (u32, u32), u: f32, v: f32, min: f32, max: f32) -> Option<f32> {
+fn sample_scaled(
+    map: &[f32],
+    (w, h): (u32, u32),
+    (fw, fh): (u32, u32),
+    u: f32,
+    v: f32,
+    min: f32,
+    max: f32,
+) -> Option<f32> {
     if fw == 0 || fh == 0 {
         return None;
     }

@@ -97,8 +97,22 @@ pub struct Detector {
 
 /// The 16 pixels of the radius-3 Bresenham circle, in order.
 const CIRCLE: [(i32, i32); 16] = [
-    (0, -3), (1, -3), (2, -2), (3, -1), (3, 0), (3, 1), (2, 2), (1, 3),
-    (0, 3), (-1, 3), (-2, 2), (-3, 1), (-3, 0), (-3, -1), (-2, -2), (-1, -3),
+    (0, -3),
+    (1, -3),
+    (2, -2),
+    (3, -1),
+    (3, 0),
+    (3, 1),
+    (2, 2),
+    (1, 3),
+    (0, 3),
+    (-1, 3),
+    (-2, 2),
+    (-3, 1),
+    (-3, 0),
+    (-3, -1),
+    (-2, -2),
+    (-1, -3),
 ];
 
 /// True when the 16-bit circular mask has 9 contiguous set bits.
@@ -233,7 +247,11 @@ impl Detector {
             let out = &mut self.smooth[y * w..(y + 1) * w];
             let t = &self.tmp;
             for (x, o) in out.iter_mut().enumerate() {
-                let s = u32::from(t[r0 + x]) + u32::from(t[r1 + x]) + u32::from(t[r2 + x]) + u32::from(t[r3 + x]) + u32::from(t[r4 + x]);
+                let s = u32::from(t[r0 + x])
+                    + u32::from(t[r1 + x])
+                    + u32::from(t[r2 + x])
+                    + u32::from(t[r3 + x])
+                    + u32::from(t[r4 + x]);
                 *o = ((s * 2622) >> 16) as u8; // s / 25
             }
         }
@@ -466,7 +484,9 @@ mod tests {
         for y in 0..h as i32 {
             for x in 0..w as i32 {
                 let (u, v) = ((x - shift.0) as f64, (y - shift.1) as f64);
-                let f = (u * 0.21).sin() * (v * 0.17).cos() + (u * 0.05 + v * 0.11).sin() * 0.7 + ((u * 0.37).cos() * (v * 0.29).sin()) * 0.5;
+                let f = (u * 0.21).sin() * (v * 0.17).cos()
+                    + (u * 0.05 + v * 0.11).sin() * 0.7
+                    + ((u * 0.37).cos() * (v * 0.29).sin()) * 0.5;
                 let g = (110.0 + 60.0 * f).clamp(0.0, 255.0) as u8;
                 let i = (y as usize * w as usize + x as usize) * 3;
                 b[i..i + 3].copy_from_slice(&[g, g, g]);
@@ -491,7 +511,11 @@ mod tests {
         assert!(kp.len() > 100, "only {} keypoints", kp.len());
         assert_eq!(kp.len(), ds.len());
         let left = kp.iter().filter(|k| k.x < 160.0).count();
-        assert!(left > kp.len() / 4 && left < kp.len() * 3 / 4, "the grid should spread keypoints: {left}/{}", kp.len());
+        assert!(
+            left > kp.len() / 4 && left < kp.len() * 3 / 4,
+            "the grid should spread keypoints: {left}/{}",
+            kp.len()
+        );
         let mut flat = RgbImage::new(320, 240);
         flat.as_bytes_mut().fill(90);
         for _ in 0..100 {

@@ -136,7 +136,13 @@ impl Ransac {
     }
 
     /// Finds `T` with `q ≈ T p` despite outliers. `None` with fewer than `min_inliers` inliers.
-    pub fn fit(&mut self, p: &[Point3<f64>], q: &[Point3<f64>], prm: &RansacParams, min_inliers: usize) -> Option<RansacFit> {
+    pub fn fit(
+        &mut self,
+        p: &[Point3<f64>],
+        q: &[Point3<f64>],
+        prm: &RansacParams,
+        min_inliers: usize,
+    ) -> Option<RansacFit> {
         let n = p.len().min(q.len()).min(self.inliers.capacity());
         let (p, q) = (&p[..n], &q[..n]);
         self.best.clear();
@@ -319,7 +325,8 @@ mod tests {
     #[test]
     fn ransac_without_support_gives_none() {
         let p = cloud(50);
-        let q: Vec<_> = (0..50).map(|i| Point3::new(f64::from(i) * 7.3 % 40.0, f64::from(i) * 3.1 % 20.0, 60.0)).collect();
+        let q: Vec<_> =
+            (0..50).map(|i| Point3::new(f64::from(i) * 7.3 % 40.0, f64::from(i) * 3.1 % 20.0, 60.0)).collect();
         let prm = RansacParams { inlier_mm: 0.1, inlier_rel: 0.0, max_iterations: 200, confidence: 0.999 };
         let mut r = Ransac::with_capacity(64);
         assert!(r.fit(&p, &q, &prm, 12).is_none());

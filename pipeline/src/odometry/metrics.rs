@@ -92,7 +92,10 @@ mod tests {
         let truth: Vec<_> = (0..50)
             .map(|i| {
                 let t = f64::from(i) * 0.1;
-                Isometry3::new(Vector3::new(t.sin() * 10.0, t * 3.0, (t * 0.7).cos() * 5.0), Vector3::new(0.0, t * 0.1, 0.0))
+                Isometry3::new(
+                    Vector3::new(t.sin() * 10.0, t * 3.0, (t * 0.7).cos() * 5.0),
+                    Vector3::new(0.0, t * 0.1, 0.0),
+                )
             })
             .collect();
         let world = Isometry3::new(Vector3::new(5.0, -2.0, 1.0), Vector3::new(0.3, 0.1, -0.2));

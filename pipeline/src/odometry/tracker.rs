@@ -222,7 +222,11 @@ impl Tracker {
             // the moving background behind the tool's edge.
             [(0i64, 0i64), (-4, 0), (4, 0), (0, -4), (0, 4)].iter().all(|&(dx, dy)| {
                 let (x, y) = (u.round() as i64 + dx, v.round() as i64 + dy);
-                x >= 0 && y >= 0 && x < tw && y < th && truth.tool_mask.get((y * tw + x) as usize).is_some_and(|&m| m > 127)
+                x >= 0
+                    && y >= 0
+                    && x < tw
+                    && y < th
+                    && truth.tool_mask.get((y * tw + x) as usize).is_some_and(|&m| m > 127)
             })
         };
         let allowed = |x: f32, y: f32| {
@@ -258,9 +262,18 @@ impl Tracker {
     }
 
     /// Registers the current features against `reference` (its keyframe or the previous frame).
-    fn register(&mut self, use_keyframe: bool, seed: u64, guide: Option<(Isometry3<f64>, f32, f32)>) -> Option<Registration> {
+    fn register(
+        &mut self,
+        use_keyframe: bool,
+        seed: u64,
+        guide: Option<(Isometry3<f64>, f32, f32)>,
+    ) -> Option<Registration> {
         let r = if use_keyframe { &self.kf } else { &self.prev };
-        let mut mp = MatchParams { ratio: self.cfg.ratio as f32, max_hamming: self.cfg.max_hamming, max_disparity_px: f32::INFINITY };
+        let mut mp = MatchParams {
+            ratio: self.cfg.ratio as f32,
+            max_hamming: self.cfg.max_hamming,
+            max_disparity_px: f32::INFINITY,
+        };
         let train = if let Some((predicted, x0, y0)) = guide {
             // Guided matching: where each reference keypoint should appear if the camera keeps
             // its velocity; candidates farther than the search radius are not compared. This
@@ -305,7 +318,12 @@ impl Tracker {
         if (fit.inliers as f64) < self.cfg.min_inlier_ratio * n as f64 || !finite(&fit.transform) {
             return None;
         }
-        Some(Registration { ref_from_cur: fit.transform.inverse(), matches: n, inliers: fit.inliers, rms_mm: fit.rms_mm })
+        Some(Registration {
+            ref_from_cur: fit.transform.inverse(),
+            matches: n,
+            inliers: fit.inliers,
+            rms_mm: fit.rms_mm,
+        })
     }
 
     /// True when the step from the previous pose to `pose` is physically plausible.
@@ -317,7 +335,8 @@ impl Tracker {
             return true;
         }
         let step = self.prev.pose.inverse() * pose;
-        step.translation.vector.norm() <= self.cfg.max_step_mm && step.rotation.angle().to_degrees() <= self.cfg.max_step_deg
+        step.translation.vector.norm() <= self.cfg.max_step_mm
+            && step.rotation.angle().to_degrees() <= self.cfg.max_step_deg
     }
 
     fn make_keyframe(&mut self, frame: &Frame, pose: Isometry3<f64>) -> u32 {
@@ -362,7 +381,8 @@ impl Tracker {
             }
             _ => None,
         };
-        let mut reg = guide.and_then(|g| self.register(true, seed, Some(g))).map(|r| (r, self.kf.pose * r.ref_from_cur));
+        let mut reg =
+            guide.and_then(|g| self.register(true, seed, Some(g))).map(|r| (r, self.kf.pose * r.ref_from_cur));
         if let Some((_, pose)) = reg
             && !self.plausible(&pose)
         {

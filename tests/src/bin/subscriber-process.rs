@@ -17,12 +17,7 @@ fn main() -> std::process::ExitCode {
     let run = || -> Result<(), endo_edge::net::NetError> {
         let mut zenoh = subscriber::connect_config(std::slice::from_ref(endpoint))?;
         if let Some(rcvbuf) = args.get(3) {
-            set_zenoh_key(
-                &mut zenoh,
-                "transport/link/tcp/so_rcvbuf",
-                rcvbuf,
-                "so_rcvbuf",
-            )?;
+            set_zenoh_key(&mut zenoh, "transport/link/tcp/so_rcvbuf", rcvbuf, "so_rcvbuf")?;
         }
         let opts = subscriber::SubscribeOptions {
             zenoh,
