@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Publishing benchmarks, both on loopback:
 #  1. zenoh publish-to-receive latency for ~100 KB, 1 MB and 5 MB GLB payloads, against plain TCP
-#     in the same run (firmware-app/benches/zenoh_latency.rs);
+#     in the same run (firmware-app/net/benches/zenoh_latency.rs);
 #  2. capture-to-subscriber latency in the full simulated pipeline: `endo-edge run` on the default
 #     configuration in real time for S seconds (default 30) while `endo-edge subscribe` receives;
 #     the pipeline's own capture-to-end latency from the same run is the baseline.
@@ -9,7 +9,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-30}
-cargo bench -q -p firmware-app --bench zenoh_latency 2>/dev/null
+cargo bench -q -p endo-net --bench zenoh_latency 2>/dev/null
 cargo build -q --release -p firmware-app
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT

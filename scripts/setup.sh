@@ -18,6 +18,18 @@ if ! command -v cargo >/dev/null 2>&1; then
     exit 1
 fi
 
+# rustfmt and clippy: CI checks formatting and lints before the tests.
+for tool in fmt clippy; do
+    if ! cargo "$tool" --version >/dev/null 2>&1; then
+        if command -v rustup >/dev/null 2>&1; then
+            rustup component add "$([ "$tool" = fmt ] && echo rustfmt || echo clippy)"
+        else
+            echo "setup: cargo $tool not found; install the rustfmt and clippy components" >&2
+            exit 1
+        fi
+    fi
+done
+
 if [ ${#need[@]} -gt 0 ]; then
     echo "setup: installing ${need[*]}"
     sudo_cmd=()

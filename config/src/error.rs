@@ -63,13 +63,13 @@ pub(crate) fn parse_error(file: &str, text: &str, err: serde_path_to_error::Erro
     let inner = err.into_inner();
     let mut message = inner.message().trim().to_string();
     // serde reports an unknown field by the table that holds it; name the key itself.
-    if let Some(rest) = message.strip_prefix("unknown field `") {
-        if let Some((field, expected)) = rest.split_once('`') {
-            if !key.ends_with(field) {
-                key = if key == "." || key.is_empty() { field.to_string() } else { format!("{key}.{field}") };
-            }
-            message = format!("unknown key{}", expected.replacen(", expected", "; allowed:", 1));
+    if let Some(rest) = message.strip_prefix("unknown field `")
+        && let Some((field, expected)) = rest.split_once('`')
+    {
+        if !key.ends_with(field) {
+            key = if key == "." || key.is_empty() { field.to_string() } else { format!("{key}.{field}") };
         }
+        message = format!("unknown key{}", expected.replacen(", expected", "; allowed:", 1));
     }
     for (rust, human) in [
         ("expected usize", "expected a whole number"),

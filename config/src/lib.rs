@@ -153,7 +153,7 @@ mod tests {
 
     #[test]
     fn missing_file_is_named() {
-        let e = Config::load("/nonexistent/endo.toml").unwrap_err().to_string();
+        let e = Config::load("/nonexistent/endo.toml").expect_err("a missing file").to_string();
         assert!(e.starts_with("/nonexistent/endo.toml: cannot read"), "{e}");
     }
 

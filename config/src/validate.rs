@@ -28,8 +28,21 @@ impl Problems {
     }
 }
 
+/// Every range and consistency check, in the order of the file's tables; `Err` holds every
+/// problem found.
 pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     let mut p = Problems::default();
+    device_and_source(cfg, &mut p);
+    pipeline(cfg, &mut p);
+    preprocess(cfg, &mut p);
+    enhancer_and_lens(cfg, &mut p);
+    odometry(cfg, &mut p);
+    map_and_publish(cfg, &mut p);
+    if p.0.is_empty() { Ok(()) } else { Err(p) }
+}
+
+/// The device name, the source and the simulator, replay, V4L2 and recording.
+fn device_and_source(cfg: &Config, p: &mut Problems) {
     let name = &cfg.device.name;
     let name_ok =
         !name.is_empty() && name.len() <= 64 && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
@@ -53,7 +66,10 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     }
     p.range("v4l2.buffers", cfg.v4l2.buffers, 4, 32);
     p.range("record.budget_mib", cfg.record.budget_mib, 1, 10_000_000);
+}
 
+/// Ring capacities, and a pool large enough for the rings and stages in use.
+fn pipeline(cfg: &Config, p: &mut Problems) {
     let pl = &cfg.pipeline;
     p.range("pipeline.rings.capture.capacity", pl.rings.capture.capacity, 1, MAX_RING_CAPACITY);
     p.range("pipeline.rings.track.capacity", pl.rings.track.capacity, 1, MAX_RING_CAPACITY);
@@ -79,7 +95,10 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
             format!("{need} to {MAX_POOL_FRAMES} (the capacities of the rings in use plus one frame per stage and one at the source)"),
         );
     }
+}
 
+/// The field of view and the brightness normalisation.
+fn preprocess(cfg: &Config, p: &mut Problems) {
     let fov = &cfg.preprocess.fov;
     p.range("preprocess.fov.margin", fov.margin, 0.0, 64.0);
     if fov.mode == FovMode::Fixed {
@@ -93,7 +112,10 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("preprocess.brightness.max_gain", b.max_gain, 1.0, 16.0);
     p.range("preprocess.brightness.highlight_level", b.highlight_level, 128, 255);
     p.range("preprocess.brightness.smoothing", b.smoothing, 0.0, 0.99);
+}
 
+/// The enhancer, and the lens when it comes from the configuration.
+fn enhancer_and_lens(cfg: &Config, p: &mut Problems) {
     let e = &cfg.enhancer;
     if e.scale != 2 && e.scale != 4 {
         p.push("enhancer.scale", &e.scale, "2 or 4");
@@ -120,6 +142,10 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     ] {
         p.range(key, v, -lim, lim);
     }
+}
+
+/// Depth and the tracker.
+fn odometry(cfg: &Config, p: &mut Problems) {
     let d = &cfg.depth;
     p.range("depth.scale_mm", d.scale_mm, 0.001, 100_000.0);
     p.range("depth.min_mm", d.min_mm, 0.0, 100_000.0);
@@ -157,6 +183,10 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("odometry.keyframe.max_translation_mm", k.max_translation_mm, 0.1, 1000.0);
     p.range("odometry.keyframe.max_rotation_deg", k.max_rotation_deg, 0.5, 180.0);
     p.range("odometry.keyframe.max_interval_s", k.max_interval_s, 0.0, 3600.0);
+}
+
+/// The keyframe map, the mesh volume, statistics and publishing.
+fn map_and_publish(cfg: &Config, p: &mut Problems) {
     let m = &cfg.map;
     p.range("map.capacity", m.capacity, 2, MAX_KEYFRAMES);
     p.range("map.redundant_coverage", m.redundant_coverage, 0.3, 1.0);
@@ -176,6 +206,4 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
     p.range("publish.pose_queue", pb.pose_queue, 1, MAX_PUBLISH_QUEUE);
     p.range("publish.jpeg_quality", pb.jpeg_quality, 1, 100);
     p.range("publish.status_interval_s", pb.status_interval_s, 0.1, 60.0);
-
-    if p.0.is_empty() { Ok(()) } else { Err(p) }
 }

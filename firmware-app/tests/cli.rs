@@ -211,7 +211,11 @@ fn unavailable_or_missing_inputs_fail_clearly() {
         let out = bin().args(["run", "--config", "config/v4l2.toml", "--frames", "1"]).output().expect("runs");
         assert_eq!(out.status.code(), Some(2));
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains("/dev/video0: cannot open"), "{err}");
+        if cfg!(feature = "v4l2") {
+            assert!(err.contains("/dev/video0: cannot open"), "{err}");
+        } else {
+            assert!(err.contains("/dev/video0") && err.contains("without the `v4l2` feature"), "{err}");
+        }
     }
     let tmp = tempfile::tempdir().expect("tempdir");
     let cfg = small_config(tmp.path(), "[replay]\ndir = \"/nonexistent/frames\"\n");
@@ -270,6 +274,10 @@ fn sim_export_writes_a_sequence_outside_tools_can_read() {
 #[test]
 fn devices_lists_or_says_there_are_none() {
     let out = bin().arg("devices").output().expect("runs");
+    if !cfg!(feature = "v4l2") {
+        assert!(String::from_utf8_lossy(&out.stderr).contains("without the `v4l2` feature"));
+        return;
+    }
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("no video capture devices found") || text.contains("/dev/video"), "{text}");

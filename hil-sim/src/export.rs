@@ -14,8 +14,8 @@
 //! ```
 
 use crate::{RayTable, Renderer, Simulator, render_parallel};
+use endo_core::frame::Intrinsics;
 use image::{GrayImage, ImageBuffer, Luma, RgbImage};
-use pipeline::frame::Intrinsics;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 

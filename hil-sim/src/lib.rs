@@ -33,8 +33,8 @@ pub use scene::Scene;
 pub use source::SimSource;
 
 use config::SimConfig;
+use endo_core::frame::Intrinsics;
 use nalgebra::Isometry3;
-use pipeline::frame::Intrinsics;
 
 /// The simulated endoscope: a scene, a lens and a camera path.
 pub struct Simulator {

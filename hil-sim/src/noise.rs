@@ -206,7 +206,7 @@ mod tests {
     fn atan2_is_accurate() {
         let mut worst = 0f32;
         for i in 0..2000 {
-            let a = i as f32 * 0.00314 - 3.14;
+            let a = (i as f32 - 1000.0) * 0.00314;
             let (y, x) = (a.sin() * 3.0, a.cos() * 3.0);
             worst = worst.max((fast_atan2(y, x) - y.atan2(x)).abs());
         }

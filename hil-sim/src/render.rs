@@ -6,9 +6,9 @@
 //! at 2× or 4× shows real finer detail rather than an interpolated copy.
 
 use crate::noise::{RowRng4, fast_atan2, hash, value2};
-use crate::scene::{DETAIL_FREQ, JAW_LEN, Scene, ToolPart};
+use crate::scene::{DETAIL_FREQ, JAW_LEN, Scene, Tool, ToolPart};
+use endo_core::frame::Intrinsics;
 use nalgebra::{Isometry3, Point3, Vector3};
-use pipeline::frame::Intrinsics;
 use std::f32::consts::PI;
 
 /// Light power: a face-on wall at 60 mm with albedo 0.8 renders at about 60% of white.
@@ -138,6 +138,31 @@ fn mix3(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
 
 type F4 = wide::f32x4;
 
+/// What every row of one view shares: the camera, the breathing phase, the tool's frame.
+struct ViewSetup<'a> {
+    w: usize,
+    rot: nalgebra::Rotation3<f32>,
+    eye: Point3<f32>,
+    breath: f32,
+    fp_per_mm: f32,
+    geometry_ok: bool,
+    tool_view: Option<(&'a Tool, Point3<f32>, nalgebra::Rotation3<f32>)>,
+    min_wall_sq: f32,
+}
+
+/// Per-row scratch: what each pixel shows, the wall hits waiting for shading, and the distances
+/// found in the two rows above. Each pixel's cast starts from those, which keeps the pixels of
+/// a row independent of each other (the CPU overlaps their casts).
+struct RowScratch {
+    above: [f32; MAX_WIDTH],
+    above2: [f32; MAX_WIDTH],
+    radiance: [[f32; 3]; MAX_WIDTH],
+    vigs: [f32; MAX_WIDTH],
+    wall_x: [u16; MAX_WIDTH],
+    wall_guess: [f32; MAX_WIDTH],
+    wall_dir: [Vector3<f32>; MAX_WIDTH],
+}
+
 /// `[f(0), f(1), f(2), f(3)]`, inlined (array `map` is not, in these loops).
 #[inline(always)]
 fn map4<T>(f: impl Fn(usize) -> T) -> [T; 4] {
@@ -229,141 +254,180 @@ impl<'s> Renderer<'s> {
             target.rgb.fill(0);
             return;
         }
-        let w = k.width as usize;
         let rot = view.world_from_camera.rotation.cast::<f32>().to_rotation_matrix();
         let eye: Point3<f32> = view.world_from_camera.translation.vector.cast::<f32>().into();
         let breath = self.scene.breath_phase(view.time_s as f32);
-        let fp_per_mm = 1.0 / k.fx as f32;
-        let geometry_ok = rays.width == k.width && rays.height == k.height;
-        // The tool's frame: eye and ray rotation precomputed once per view.
-        let tool_view = self.scene.tool.as_ref().map(|tl| {
-            let eye_local = tl.tool_from_world * eye;
-            let tool_from_camera = tl.tool_from_world.rotation.to_rotation_matrix() * rot;
-            (tl, eye_local, tool_from_camera)
-        });
-        // Each pixel's cast starts from the distances found in the two rows above, which keeps
-        // the pixels of a row independent of each other (the CPU overlaps their casts).
-        let mut above = [0f32; MAX_WIDTH];
-        let mut above2 = [0f32; MAX_WIDTH];
-        // Points nearer the centre than this are inside the cavity whatever the direction.
-        let min_wall_sq = (self.scene.min_wall_radius * (1.0 - breath.abs())).powi(2);
-        // Per-row scratch: what each pixel shows, and the wall hits waiting for shading.
-        let mut radiance = [[0f32; 3]; MAX_WIDTH];
-        let mut vigs = [0f32; MAX_WIDTH];
-        let mut wall_x = [0u16; MAX_WIDTH];
-        let mut wall_guess = [0f32; MAX_WIDTH];
-        let mut wall_dir = [Vector3::<f32>::zeros(); MAX_WIDTH];
+        let v = ViewSetup {
+            w: k.width as usize,
+            rot,
+            eye,
+            breath,
+            fp_per_mm: 1.0 / k.fx as f32,
+            geometry_ok: rays.width == k.width && rays.height == k.height,
+            // The tool's frame: eye and ray rotation precomputed once per view.
+            tool_view: self.scene.tool.as_ref().map(|tl| {
+                let eye_local = tl.tool_from_world * eye;
+                let tool_from_camera = tl.tool_from_world.rotation.to_rotation_matrix() * rot;
+                (tl, eye_local, tool_from_camera)
+            }),
+            // Points nearer the centre than this are inside the cavity whatever the direction.
+            min_wall_sq: (self.scene.min_wall_radius * (1.0 - breath.abs())).powi(2),
+        };
+        let mut sc = RowScratch {
+            above: [0f32; MAX_WIDTH],
+            above2: [0f32; MAX_WIDTH],
+            radiance: [[0f32; 3]; MAX_WIDTH],
+            vigs: [0f32; MAX_WIDTH],
+            wall_x: [0u16; MAX_WIDTH],
+            wall_guess: [0f32; MAX_WIDTH],
+            wall_dir: [Vector3::<f32>::zeros(); MAX_WIDTH],
+        };
         for row in 0..rows {
             let y = y0 + row;
-            if y % GUESS_BLOCK == 0 {
+            if y.is_multiple_of(GUESS_BLOCK) {
                 // Restart the row-to-row guesses at fixed rows, so that any split of the image
                 // into bands of whole blocks renders the same bytes.
-                above.fill(0.0);
-                above2.fill(0.0);
+                sc.above.fill(0.0);
+                sc.above2.fill(0.0);
             }
             let mut rng = RowRng4::new(view.noise_key ^ hash(y));
-            let mut walls = 0usize;
-            // Pass 1: geometry (ray casts) and the tool, pixel by pixel.
-            for x in 0..w {
-                let i = row as usize * w + x;
-                let ray = if geometry_ok { rays.rays[y as usize * w + x] } else { [0.0; 4] };
-                let vig = ray[3];
-                vigs[x] = vig;
-                let mut depth = 0.0;
-                let mut tool = false;
-                if vig > 0.0 {
-                    let inv = ray[2];
-                    let dc = Vector3::new(ray[0], ray[1], ray[2]);
-                    let d = rot * dc;
-                    let tool_hit = tool_view.as_ref().and_then(|(tl, lo, m)| tl.intersect_local(lo, &(m * dc)));
-                    // The tool is seen where it is hit inside the cavity; the shaft leaves the
-                    // cavity through the wall, and beyond it the wall is in front.
-                    let tool_seen = tool_hit.filter(|h| {
-                        let p = eye.coords + d * h.0;
-                        p.norm_squared() < min_wall_sq || self.scene.wall_residual_at(p, breath) < 0.0
-                    });
-                    match tool_seen {
-                        Some((th, lp, ln, part)) => {
-                            tool = true;
-                            above2[x] = 0.0;
-                            above[x] = 0.0;
-                            radiance[x] =
-                                self.shade_tool(&lp, &ln, part, &d, th, th * inv * fp_per_mm).map(|c| c * vig);
-                            depth = th * inv;
-                        }
-                        None => {
-                            // Cast later, four at a time, from a guess extrapolated from the two
-                            // rows above (0: none, start from a sphere).
-                            let (a1, a2) = (above[x], above2[x]);
-                            wall_guess[walls] = match (a1 > 0.0, a2 > 0.0) {
-                                (true, true) => 2.0 * a1 - a2,
-                                (true, false) => a1,
-                                _ => 0.0,
-                            };
-                            wall_x[walls] = x as u16;
-                            wall_dir[walls] = d;
-                            walls += 1;
-                        }
-                    }
-                }
-                if let Some(dep) = target.depth.as_deref_mut() {
-                    dep[i] = depth;
-                }
-                if let Some(m) = target.mask.as_deref_mut() {
-                    m[i] = if tool { 255 } else { 0 };
-                }
-            }
-            // Pass 2: cast and shade the wall four pixels at a time (the last group padded).
-            let depth_row = target.depth.as_deref_mut().map(|d| &mut d[row as usize * w..(row as usize + 1) * w]);
-            let mut depth_row = depth_row;
-            let mut j = 0;
-            while j < walls {
-                let lanes: [usize; 4] = map4(|l| (j + l).min(walls - 1));
-                let dirs = map4(|l| wall_dir[lanes[l]]);
-                let hits = self.cast_wall4(&eye, &dirs, &map4(|l| wall_guess[lanes[l]]), breath);
-                let fps = map4(|l| {
-                    let x = wall_x[lanes[l]] as usize;
-                    hits[l].s * rays.rays[y as usize * w + x][2] * fp_per_mm
+            let walls = self.geometry_pass(&v, rays, y, row, target, &mut sc);
+            self.wall_pass(&v, rays, y, row, walls, target, &mut sc);
+            self.tone_pass(view, row, v.w, &mut rng, target, &sc);
+        }
+    }
+
+    /// Pass 1 of a row: the tool where it is seen (shaded now), and the wall pixels queued for
+    /// casting with their guesses; depth and mask written for the tool. Returns the queue's
+    /// length.
+    fn geometry_pass(
+        &self,
+        v: &ViewSetup<'_>,
+        rays: &RayTable,
+        y: u32,
+        row: u32,
+        target: &mut Target<'_>,
+        sc: &mut RowScratch,
+    ) -> usize {
+        let (w, rot, eye, breath) = (v.w, &v.rot, &v.eye, v.breath);
+        let mut walls = 0usize;
+        for x in 0..w {
+            let i = row as usize * w + x;
+            let ray = if v.geometry_ok { rays.rays[y as usize * w + x] } else { [0.0; 4] };
+            let vig = ray[3];
+            sc.vigs[x] = vig;
+            let mut depth = 0.0;
+            let mut tool = false;
+            if vig > 0.0 {
+                let inv = ray[2];
+                let dc = Vector3::new(ray[0], ray[1], ray[2]);
+                let d = rot * dc;
+                let tool_hit = v.tool_view.as_ref().and_then(|(tl, lo, m)| tl.intersect_local(lo, &(m * dc)));
+                // The tool is seen where it is hit inside the cavity; the shaft leaves the
+                // cavity through the wall, and beyond it the wall is in front.
+                let tool_seen = tool_hit.filter(|h| {
+                    let p = eye.coords + d * h.0;
+                    p.norm_squared() < v.min_wall_sq || self.scene.wall_residual_at(p, breath) < 0.0
                 });
-                let out = self.shade_wall4(&dirs, &hits, breath, &fps);
-                for l in 0..(walls - j).min(4) {
-                    let x = wall_x[j + l] as usize;
-                    radiance[x] = out[l].map(|c| c * vigs[x]);
-                    above2[x] = above[x];
-                    above[x] = hits[l].s;
-                    if let Some(d) = depth_row.as_deref_mut() {
-                        d[x] = hits[l].s * rays.rays[y as usize * w + x][2];
+                match tool_seen {
+                    Some((th, lp, ln, part)) => {
+                        tool = true;
+                        sc.above2[x] = 0.0;
+                        sc.above[x] = 0.0;
+                        sc.radiance[x] =
+                            self.shade_tool(&lp, &ln, part, &d, th, th * inv * v.fp_per_mm).map(|c| c * vig);
+                        depth = th * inv;
+                    }
+                    None => {
+                        // Cast later, four at a time, from a guess extrapolated from the two
+                        // rows above (0: none, start from a sphere).
+                        let (a1, a2) = (sc.above[x], sc.above2[x]);
+                        sc.wall_guess[walls] = match (a1 > 0.0, a2 > 0.0) {
+                            (true, true) => 2.0 * a1 - a2,
+                            (true, false) => a1,
+                            _ => 0.0,
+                        };
+                        sc.wall_x[walls] = x as u16;
+                        sc.wall_dir[walls] = d;
+                        walls += 1;
                     }
                 }
-                j += 4;
             }
-            // Pass 3: tone, sensor noise, 8-bit output, four values at a time (the row's
-            // 3·w channel values are contiguous).
-            let sigma = F4::splat(view.noise_sigma);
-            let noisy = view.noise_sigma > 0.0;
-            let out_row = &mut target.rgb[row as usize * w * 3..(row as usize + 1) * w * 3];
-            let flat = radiance[..w].as_flattened();
-            let scale = F4::splat((TONE_STEPS - 1) as f32 / TONE_MAX);
-            let top = F4::splat((TONE_STEPS - 1) as f32);
-            for (k, (out, rad)) in out_row.chunks_mut(4).zip(flat.chunks(4)).enumerate() {
-                let n = rad.len();
-                let lanes = map4(|l| if l < n { rad[l] } else { 0.0 });
-                let inside = map4(|l| if l < n && vigs[(k * 4 + l) / 3] > 0.0 { 1.0f32 } else { 0.0 });
-                let idx = (F4::new(lanes) * scale).max(F4::ZERO).min(top).to_array();
-                let v = F4::new(map4(|l| f32::from(self.tone.lut[idx[l] as usize]))) * F4::new(inside);
-                let mut x = v + F4::splat(0.5);
-                if noisy {
-                    // Inside the optics the noise grows with the signal; outside, a dark floor.
-                    let amp = F4::new(inside)
-                        .simd_gt(F4::ZERO)
-                        .select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
-                    x += sigma * amp * rng.noise4();
+            if let Some(dep) = target.depth.as_deref_mut() {
+                dep[i] = depth;
+            }
+            if let Some(m) = target.mask.as_deref_mut() {
+                m[i] = if tool { 255 } else { 0 };
+            }
+        }
+        walls
+    }
+
+    /// Pass 2 of a row: cast and shade the queued wall pixels four at a time (the last group
+    /// padded), writing their radiance, depth and next row's guesses.
+    #[allow(clippy::too_many_arguments)] // One call per row from `render_rows`.
+    fn wall_pass(
+        &self,
+        v: &ViewSetup<'_>,
+        rays: &RayTable,
+        y: u32,
+        row: u32,
+        walls: usize,
+        target: &mut Target<'_>,
+        sc: &mut RowScratch,
+    ) {
+        let w = v.w;
+        let mut depth_row = target.depth.as_deref_mut().map(|d| &mut d[row as usize * w..(row as usize + 1) * w]);
+        let mut j = 0;
+        while j < walls {
+            let lanes: [usize; 4] = map4(|l| (j + l).min(walls - 1));
+            let dirs = map4(|l| sc.wall_dir[lanes[l]]);
+            let hits = self.cast_wall4(&v.eye, &dirs, &map4(|l| sc.wall_guess[lanes[l]]), v.breath);
+            let fps = map4(|l| {
+                let x = sc.wall_x[lanes[l]] as usize;
+                hits[l].s * rays.rays[y as usize * w + x][2] * v.fp_per_mm
+            });
+            let out = self.shade_wall4(&dirs, &hits, v.breath, &fps);
+            for l in 0..(walls - j).min(4) {
+                let x = sc.wall_x[j + l] as usize;
+                sc.radiance[x] = out[l].map(|c| c * sc.vigs[x]);
+                sc.above2[x] = sc.above[x];
+                sc.above[x] = hits[l].s;
+                if let Some(d) = depth_row.as_deref_mut() {
+                    d[x] = hits[l].s * rays.rays[y as usize * w + x][2];
                 }
-                // Clamped to [0.5, 255.5): truncation then gives the rounded byte.
-                let x = x.max(F4::splat(0.5)).min(F4::splat(255.5)).trunc_int().to_array();
-                for l in 0..n {
-                    out[l] = x[l] as u8;
-                }
+            }
+            j += 4;
+        }
+    }
+
+    /// Pass 3 of a row: tone, sensor noise, 8-bit output, four values at a time (the row's
+    /// 3·w channel values are contiguous).
+    fn tone_pass(&self, view: &View, row: u32, w: usize, rng: &mut RowRng4, target: &mut Target<'_>, sc: &RowScratch) {
+        let sigma = F4::splat(view.noise_sigma);
+        let noisy = view.noise_sigma > 0.0;
+        let out_row = &mut target.rgb[row as usize * w * 3..(row as usize + 1) * w * 3];
+        let flat = sc.radiance[..w].as_flattened();
+        let scale = F4::splat((TONE_STEPS - 1) as f32 / TONE_MAX);
+        let top = F4::splat((TONE_STEPS - 1) as f32);
+        for (k, (out, rad)) in out_row.chunks_mut(4).zip(flat.chunks(4)).enumerate() {
+            let n = rad.len();
+            let lanes = map4(|l| if l < n { rad[l] } else { 0.0 });
+            let inside = map4(|l| if l < n && sc.vigs[(k * 4 + l) / 3] > 0.0 { 1.0f32 } else { 0.0 });
+            let idx = (F4::new(lanes) * scale).max(F4::ZERO).min(top).to_array();
+            let v = F4::new(map4(|l| f32::from(self.tone.lut[idx[l] as usize]))) * F4::new(inside);
+            let mut x = v + F4::splat(0.5);
+            if noisy {
+                // Inside the optics the noise grows with the signal; outside, a dark floor.
+                let amp = F4::new(inside)
+                    .simd_gt(F4::ZERO)
+                    .select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
+                x += sigma * amp * rng.noise4();
+            }
+            // Clamped to [0.5, 255.5): truncation then gives the rounded byte.
+            let x = x.max(F4::splat(0.5)).min(F4::splat(255.5)).trunc_int().to_array();
+            for l in 0..n {
+                out[l] = x[l] as u8;
             }
         }
     }
@@ -416,7 +480,7 @@ impl<'s> Renderer<'s> {
             s0 = live.select(s1, s0);
             g0 = live.select(g1, g0);
             s1 = live.select(next, s1);
-            done = done | conv;
+            done |= conv;
         }
         let (s, phi, v) = (s1.to_array(), phi.to_array(), v.to_array());
         let p = p.map(|c| c.to_array());

@@ -446,10 +446,10 @@ impl Tool {
         }
         let mut best: Option<(f32, Vector3<f32>, ToolPart)> = None;
         let mut take = |hit: Option<(f32, Vector3<f32>)>, part: ToolPart| {
-            if let Some((t, n)) = hit {
-                if best.is_none_or(|b| t < b.0) {
-                    best = Some((t, n, part));
-                }
+            if let Some((t, n)) = hit
+                && best.is_none_or(|b| t < b.0)
+            {
+                best = Some((t, n, part));
             }
         };
         take(

@@ -6,8 +6,8 @@
 //! condition variable, so no frame allocates.
 
 use crate::{RayTable, Renderer, Simulator, Target, View};
-use pipeline::frame::Frame;
-use pipeline::source::{Filled, FrameSource, Pacing, SourceError};
+use endo_core::frame::Frame;
+use endo_core::source::{Filled, FrameSource, Pacing, SourceError};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
@@ -196,7 +196,7 @@ impl FrameSource for SimSource {
         truth.world_from_camera = view.world_from_camera;
         truth.intrinsics = k;
         truth.valid = true;
-        frame.t_source_s = view.time_s;
+        frame.stamp.t_source_s = view.time_s;
         Ok(Filled::Frame)
     }
 }

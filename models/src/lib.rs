@@ -188,7 +188,7 @@ impl Tiler {
         if width == 0 || height == 0 || tile_w == 0 || tile_h == 0 || scale == 0 {
             return Err(geometry("sizes and scale must be positive"));
         }
-        if overlap >= tile_w.min(tile_h) / 2 + 1 {
+        if overlap > tile_w.min(tile_h) / 2 {
             return Err(geometry("the overlap must be at most half a tile"));
         }
         let s = scale as usize;

@@ -1,7 +1,7 @@
 //! End-to-end tests of endo-edge across crates, and the helpers they share.
 #![forbid(unsafe_code)]
 
-use pipeline::prelude::*;
+use endo_graph::prelude::*;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -56,14 +56,14 @@ pub fn free_port() -> u16 {
 
 /// The default publisher zenoh configuration (loopback peer, no multicast), listening on `port`,
 /// with extra `(key, json5)` settings.
-pub fn zenoh_peer_on(port: u16, extra: &[(&str, &str)]) -> endo_edge::net::publisher::PublishOptions {
+pub fn zenoh_peer_on(port: u16, extra: &[(&str, &str)]) -> endo_net::publisher::PublishOptions {
     let cfg = config::Config::default();
-    let mut opts = endo_edge::net::publisher::PublishOptions::from_config(&cfg, 4 * 640 * 480 * 3)
+    let mut opts = endo_net::publisher::PublishOptions::from_config(&cfg, 4 * 640 * 480 * 3)
         .expect("the built-in zenoh configuration loads");
     let listen = format!("[\"tcp/127.0.0.1:{port}\"]");
-    endo_edge::net::set_zenoh_key(&mut opts.zenoh, "listen/endpoints", &listen, "test").expect("listen endpoint");
+    endo_net::set_zenoh_key(&mut opts.zenoh, "listen/endpoints", &listen, "test").expect("listen endpoint");
     for (k, v) in extra {
-        endo_edge::net::set_zenoh_key(&mut opts.zenoh, k, v, "test").expect("zenoh override");
+        endo_net::set_zenoh_key(&mut opts.zenoh, k, v, "test").expect("zenoh override");
     }
     opts
 }

@@ -1,11 +1,11 @@
 //! The keyframe map and live meshing end to end: simulator → pipeline → mapper → mesh chunks.
 
 use config::Config;
+use endo_eval::surface::{align_poses, sample_surface, surface_errors, thin, truth_surface};
+use endo_graph::prelude::*;
+use endo_map::encode::{ChunkMeta, glb};
+use endo_map::{ChunkId, MapState};
 use nalgebra::{Isometry3, Point3};
-use pipeline::map::encode::{ChunkMeta, glb};
-use pipeline::map::eval::{align_poses, sample_surface, surface_errors, thin, truth_surface};
-use pipeline::map::{ChunkId, MapState};
-use pipeline::prelude::*;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
@@ -22,13 +22,14 @@ struct Truth {
 }
 
 fn run(cfg: &Config, frames: u64, keep_glb: bool) -> (MapState, Seen, Truth) {
-    let std = pipeline::standard_pipeline(cfg, tests::sim_source(cfg)).expect("standard pipeline");
+    let std = endo_graph::standard_pipeline(cfg, tests::sim_source(cfg)).expect("standard pipeline");
     let mapper = std.mapping.expect("the map runs by default");
     let seen: Arc<Mutex<Seen>> = Arc::default();
     let sink_seen = Arc::clone(&seen);
     mapper.set_sink(Box::new(move |u| {
         let bytes = if keep_glb {
-            let meta = ChunkMeta { id: u.id, version: u.version, keyframe_id: u.keyframe_id, t_source_s: u.t_source_s };
+            let meta =
+                ChunkMeta { id: u.id, version: u.version, keyframe_id: u.keyframe_id, t_source_s: u.stamp.t_source_s };
             glb(&[(meta, u.mesh)]).expect("encodes")
         } else {
             Vec::new()
@@ -130,7 +131,7 @@ fn the_real_phantom_sequence_is_meshed_with_the_learned_depth() {
     cfg.pipeline.lockstep = true;
     cfg.depth.model = root.join("models/depth/depth-sim-w8-160x120.onnx");
     let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
-    let std = pipeline::standard_pipeline(&cfg, Box::new(source)).expect("standard pipeline");
+    let std = endo_graph::standard_pipeline(&cfg, Box::new(source)).expect("standard pipeline");
     let mapper = std.mapping.expect("the map runs");
     let report = std.builder.start().expect("starts").join();
     assert_eq!(report.completed, 50);

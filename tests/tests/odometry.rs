@@ -3,9 +3,11 @@
 //! depth network's start-up errors.
 
 use config::{AnchorMode, Config, DepthKind, EnhancerKind, IntrinsicsSource};
+use endo_core::camera::CameraModel;
+use endo_eval::trajectory::{PosePair, trajectory_errors};
+use endo_graph::prelude::*;
+use endo_odometry::TruthDepth;
 use nalgebra::Isometry3;
-use pipeline::odometry::{CameraModel, PosePair, TruthDepth, trajectory_errors};
-use pipeline::prelude::*;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
@@ -17,21 +19,20 @@ fn repo() -> PathBuf {
 fn run_sim(cfg: &Config, frames: u64) -> Vec<(u64, PoseEstimate, Isometry3<f64>)> {
     let rows = Arc::new(Mutex::new(Vec::new()));
     let sink_rows = Arc::clone(&rows);
-    let report = pipeline::standard_pipeline(cfg, tests::sim_source(cfg))
+    let report = endo_graph::standard_pipeline(cfg, tests::sim_source(cfg))
         .expect("standard pipeline")
         .builder
         .max_frames(Some(frames))
         .sink(Box::new(move |f: &Frame| {
             if let Ok(mut r) = sink_rows.lock() {
-                r.push((f.seq, f.pose, f.truth.world_from_camera));
+                r.push((f.stamp.seq, f.pose, f.truth.world_from_camera));
             }
         }))
         .start()
         .expect("starts")
         .join();
     assert_eq!(report.completed, frames);
-    let rows = rows.lock().expect("lock").clone();
-    rows
+    rows.lock().expect("lock").clone()
 }
 
 fn sim_cfg(w: u32, h: u32) -> Config {
@@ -41,7 +42,7 @@ fn sim_cfg(w: u32, h: u32) -> Config {
     cfg
 }
 
-fn errors(rows: &[(u64, PoseEstimate, Isometry3<f64>)]) -> pipeline::odometry::TrajectoryErrors {
+fn errors(rows: &[(u64, PoseEstimate, Isometry3<f64>)]) -> endo_eval::trajectory::TrajectoryErrors {
     let pairs: Vec<_> = rows
         .iter()
         .filter(|r| r.1.has_pose())
@@ -98,7 +99,7 @@ impl Feeder {
     /// Renders frame `seq`, then lets `spoil` change the raw image, then preprocesses.
     fn next(&mut self, seq: u64, spoil: impl Fn(&mut [u8])) -> &mut Frame {
         self.frame.reset();
-        self.frame.seq = seq;
+        self.frame.stamp.seq = seq;
         self.source.fill(seq, &mut self.frame).expect("renders");
         spoil(self.frame.raw.as_bytes_mut());
         self.pre.process(&mut self.frame).expect("preprocesses");
@@ -121,7 +122,8 @@ fn black_textureless_and_covered_frames_are_lost_never_nan_and_tracking_recovers
     );
     let counters = tracker.counters();
     let mut states = Vec::new();
-    let spoilers: [(&str, fn(&mut [u8])); 4] = [
+    type Spoiler = (&'static str, fn(&mut [u8]));
+    let spoilers: [Spoiler; 4] = [
         ("black", |b| b.fill(0)),
         ("grey", |b| b.fill(128)),
         // The lens pressed against tissue: a smooth, dim, reddish blur without texture.
@@ -195,7 +197,7 @@ fn the_real_phantom_sequence_runs_through_with_the_learned_depth() {
     let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
     let rows = Arc::new(Mutex::new(Vec::new()));
     let sink_rows = Arc::clone(&rows);
-    let report = pipeline::standard_pipeline(&cfg, Box::new(source))
+    let report = endo_graph::standard_pipeline(&cfg, Box::new(source))
         .expect("standard pipeline")
         .builder
         .sink(Box::new(move |f: &Frame| {
@@ -223,13 +225,13 @@ fn truth_depth_or_source_intrinsics_without_a_simulator_is_a_clear_start_up_erro
     let Some(dir) = tests::phantom_dir() else { return };
     let cfg = Config::default();
     let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
-    let err = pipeline::standard_pipeline(&cfg, Box::new(source)).err().expect("refused").to_string();
+    let err = endo_graph::standard_pipeline(&cfg, Box::new(source)).err().expect("refused").to_string();
     assert!(err.contains("camera.intrinsics"), "{err}");
     let mut cfg = Config::default();
     cfg.camera.intrinsics = IntrinsicsSource::Config;
     (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy) = (228.5, 228.5, 159.5, 119.5);
     let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
-    let err = pipeline::standard_pipeline(&cfg, Box::new(source)).err().expect("refused").to_string();
+    let err = endo_graph::standard_pipeline(&cfg, Box::new(source)).err().expect("refused").to_string();
     assert!(err.contains("depth.kind"), "{err}");
 }
 
@@ -238,7 +240,7 @@ fn missing_corrupt_and_wrong_shape_depth_models_fail_at_start_up_naming_the_file
     let dir = tempfile::tempdir().expect("temp dir");
     let mut cfg = sim_cfg(160, 120);
     cfg.depth.kind = DepthKind::Model;
-    let start = |cfg: &Config| pipeline::standard_pipeline(cfg, tests::sim_source(cfg)).err().map(|e| e.to_string());
+    let start = |cfg: &Config| endo_graph::standard_pipeline(cfg, tests::sim_source(cfg)).err().map(|e| e.to_string());
 
     cfg.depth.model = dir.path().join("absent.onnx");
     let err = start(&cfg).expect("missing file refused");

@@ -1,7 +1,7 @@
 //! Rings and pool under overload: drops are counted, memory does not grow, nothing deadlocks;
 //! lockstep mode processes every frame in order.
 
-use pipeline::prelude::*;
+use endo_graph::prelude::*;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tests::{SlowStage, sim_source, small_sim_config};
@@ -12,7 +12,7 @@ fn recording_sink() -> (Arc<Mutex<Vec<u64>>>, Sink) {
     let sink_seen = Arc::clone(&seen);
     let sink: Sink = Box::new(move |f: &Frame| {
         if let Ok(mut s) = sink_seen.lock() {
-            s.push(f.seq);
+            s.push(f.stamp.seq);
         }
     });
     (seen, sink)
@@ -53,7 +53,7 @@ fn lockstep_processes_every_frame_in_order() {
     let mut cfg = small_sim_config(96, 72);
     cfg.pipeline.lockstep = true;
     let (seen, sink) = recording_sink();
-    let report = pipeline::standard_pipeline(&cfg, sim_source(&cfg))
+    let report = endo_graph::standard_pipeline(&cfg, sim_source(&cfg))
         .expect("standard pipeline")
         .builder
         .stage("slow", 1, WhenFull::DropNewest, Box::new(SlowStage { per_frame: Duration::from_millis(2) }))
@@ -75,7 +75,7 @@ fn lockstep_processes_every_frame_in_order() {
 fn stopping_mid_run_drains_and_reports() {
     let cfg = small_sim_config(96, 72);
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let running = pipeline::standard_pipeline(&cfg, sim_source(&cfg))
+    let running = endo_graph::standard_pipeline(&cfg, sim_source(&cfg))
         .expect("standard pipeline")
         .builder
         .stop_flag(Arc::clone(&stop))
@@ -111,7 +111,7 @@ impl FrameSource for SlowDevice {
             .raw
             .set_size(16, 16)
             .map_err(|e| SourceError::Fatal { input: "slow-device".into(), reason: e.to_string() })?;
-        frame.t_capture = std::time::Instant::now();
+        frame.stamp.t_capture = std::time::Instant::now();
         Ok(Filled::Frame)
     }
 }

@@ -2,9 +2,9 @@
 //! subscriber (in this process, in another process, and the official Python client).
 
 use config::Config;
-use endo_edge::net::publisher::{PublishOptions, PublishReport, Publisher};
-use endo_edge::net::subscriber::{self, SubscribeOptions, SubscribeReport};
-use pipeline::map::{ChunkId, MapState};
+use endo_map::{ChunkId, MapState};
+use endo_net::publisher::{PublishOptions, PublishReport, Publisher};
+use endo_net::subscriber::{self, SubscribeOptions, SubscribeReport};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -31,7 +31,7 @@ fn lockstep_config() -> Config {
 /// Runs `frames` frames of the standard pipeline with the publisher's sinks installed; returns
 /// the map once the mapper has stopped and its last chunks are handed over.
 fn run_pipeline(cfg: &Config, publisher: &Publisher, frames: u64) -> MapState {
-    let std = pipeline::standard_pipeline(cfg, tests::sim_source(cfg)).expect("standard pipeline");
+    let std = endo_graph::standard_pipeline(cfg, tests::sim_source(cfg)).expect("standard pipeline");
     let mapper = std.mapping.expect("the map runs by default");
     mapper.set_sink(publisher.chunk_sink());
     let report = std.builder.max_frames(Some(frames)).sink(publisher.frame_sink()).start().expect("starts").join();
@@ -119,7 +119,7 @@ fn a_subscriber_receives_the_map_as_valid_glb_chunks_with_poses_and_stamps() {
     }
     assert_eq!((sr.chunks, sr.vertices, sr.faces), (ids.len(), map_size(&state).0, map_size(&state).1));
     // The merged map as PLY has them all.
-    let ply = pipeline::map::encode::read_ply(&dir.join("mesh.ply")).expect("merged PLY");
+    let ply = endo_map::encode::read_ply(&dir.join("mesh.ply")).expect("merged PLY");
     assert_eq!(ply.positions.len(), sr.vertices);
 
     // Every frame's pose was handed over and sent; they travel with CongestionControl::Drop,
@@ -201,7 +201,7 @@ fn a_frozen_then_killed_subscriber_never_stalls_the_pipeline() {
         .expect("subscriber process starts");
     assert!(tests::wait_for(Duration::from_secs(20), || publisher.peers() >= 1), "the subscriber connects");
 
-    let std = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("standard pipeline");
+    let std = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("standard pipeline");
     let mapper = std.mapping.expect("map");
     mapper.set_sink(publisher.chunk_sink());
     let stop = Arc::new(AtomicBool::new(false));

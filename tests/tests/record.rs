@@ -1,7 +1,7 @@
 //! Recording and replay: a recording round-trips through replay bit-exactly, keeps to its disk
 //! budget, refuses to overwrite another, and replays at its recorded timing.
 
-use pipeline::prelude::*;
+use endo_graph::prelude::*;
 use std::collections::hash_map::DefaultHasher;
 use std::hash::{Hash, Hasher};
 use std::sync::{Arc, Mutex};
@@ -16,7 +16,7 @@ fn digest_sink() -> (Seen, Sink) {
         let mut h = DefaultHasher::new();
         (f.raw.width(), f.raw.height(), f.raw.as_bytes()).hash(&mut h);
         if let Ok(mut v) = s.lock() {
-            v.push((h.finish(), f.t_source_s));
+            v.push((h.finish(), f.stamp.t_source_s));
         }
     });
     (seen, sink)
@@ -28,7 +28,7 @@ fn run(source: Box<dyn FrameSource>, lockstep: bool, frames: Option<u64>) -> (Pi
     cfg.odometry.enabled = false;
     cfg.pipeline.lockstep = lockstep;
     let (seen, sink) = digest_sink();
-    let report = pipeline::standard_pipeline(&cfg, source)
+    let report = endo_graph::standard_pipeline(&cfg, source)
         .expect("standard pipeline")
         .builder
         .max_frames(frames)
@@ -192,7 +192,7 @@ impl FrameSource for MjpegSource {
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
         let Some(jpeg) = self.frames.get(seq as usize) else { return Ok(Filled::End) };
         self.last = seq as usize;
-        pipeline::convert::mjpeg_to_rgb(jpeg, Some((48, 32)), &mut frame.raw)
+        endo_capture::convert::mjpeg_to_rgb(jpeg, Some((48, 32)), &mut frame.raw)
             .map_err(|e| SourceError::Skipped { input: "mjpeg-test".into(), reason: e.to_string() })?;
         Ok(Filled::Frame)
     }

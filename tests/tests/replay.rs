@@ -1,7 +1,7 @@
 //! The replay source: real frames play through; a corrupt or truncated file is skipped with an
 //! error that names it, counted, and playback goes on.
 
-use pipeline::prelude::*;
+use endo_graph::prelude::*;
 use std::sync::{Arc, Mutex};
 
 fn replay_pipeline(
@@ -15,13 +15,13 @@ fn replay_pipeline(
     let source = ReplaySource::open(dir, 30.0, looping).expect("opens");
     let seen = Arc::new(Mutex::new(Vec::new()));
     let sink_seen = Arc::clone(&seen);
-    let report = pipeline::standard_pipeline(&cfg, Box::new(source))
+    let report = endo_graph::standard_pipeline(&cfg, Box::new(source))
         .expect("standard pipeline")
         .builder
         .max_frames(frames)
         .sink(Box::new(move |f: &Frame| {
             if let Ok(mut s) = sink_seen.lock() {
-                s.push((f.seq, f.enhanced.width(), f.enhanced.height()));
+                s.push((f.stamp.seq, f.enhanced.width(), f.enhanced.height()));
             }
         }))
         .start()

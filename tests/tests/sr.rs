@@ -2,8 +2,8 @@
 //! rendered simulator frames; tiling seams; the enhancer stage in the pipeline; start-up errors.
 
 use config::{Config, EnhancerKind};
+use endo_eval::image_quality::psnr_y;
 use image::imageops::FilterType;
-use models::sr::metrics::psnr_y;
 use models::{SrFrames, SrNet};
 use std::path::{Path, PathBuf};
 
@@ -162,14 +162,16 @@ fn the_pipeline_super_resolves_keyframes_with_the_omdf_sr_enhancer() {
     cfg.pipeline.lockstep = true;
     cfg.enhancer.kind = EnhancerKind::OmdfSr;
     cfg.enhancer.model = repo().join(LITE_INT8);
-    let std = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("starts with the network");
+    let std = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("starts with the network");
     let mapper = std.mapping.expect("map");
-    let enhanced: std::sync::Arc<std::sync::Mutex<Vec<(u32, u32, u32, u32)>>> = std::sync::Arc::default();
+    // Per keyframe: preprocessed width and height, enhanced width and height.
+    type Seen = std::sync::Arc<std::sync::Mutex<Vec<(u32, u32, u32, u32)>>>;
+    let enhanced: Seen = std::sync::Arc::default();
     let seen = std::sync::Arc::clone(&enhanced);
     let report = std
         .builder
         .max_frames(Some(40))
-        .sink(Box::new(move |f: &pipeline::frame::Frame| {
+        .sink(Box::new(move |f: &endo_core::frame::Frame| {
             if f.pose.keyframe {
                 seen.lock().expect("lock").push((
                     f.pre.width(),
@@ -200,7 +202,7 @@ fn missing_corrupt_wrong_shape_and_wrong_scale_sr_models_fail_at_start_up_naming
     let dir = tempfile::tempdir().expect("temp dir");
     let mut cfg = tests::small_sim_config(160, 128);
     cfg.enhancer.kind = EnhancerKind::OmdfSr;
-    let start = |cfg: &Config| pipeline::standard_pipeline(cfg, tests::sim_source(cfg)).err().map(|e| e.to_string());
+    let start = |cfg: &Config| endo_graph::standard_pipeline(cfg, tests::sim_source(cfg)).err().map(|e| e.to_string());
 
     cfg.enhancer.model = dir.path().join("absent.onnx");
     let err = start(&cfg).expect("missing file refused");

@@ -1,8 +1,10 @@
 //! Against a real V4L2 capture device (a UVC camera, a grabber, v4l2loopback or vivid) when this
 //! machine has one; says it was skipped otherwise.
 
-use pipeline::prelude::*;
-use pipeline::v4l2::{V4l2Source, list_devices};
+#![cfg(feature = "v4l2")]
+
+use endo_capture::v4l2::{V4l2Source, list_devices};
+use endo_graph::prelude::*;
 
 #[test]
 fn captures_from_a_real_device_when_one_exists() {

@@ -34,7 +34,7 @@ fn steady_state_frames_do_not_allocate() {
     let tracked = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let keyframes = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let (sink_tracked, sink_keyframes) = (Arc::clone(&tracked), Arc::clone(&keyframes));
-    let report = pipeline::standard_pipeline(&cfg, tests::sim_source(&cfg))
+    let report = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg))
         .expect("standard pipeline")
         .builder
         .max_frames(Some(WARMUP + MEASURED + 10))
@@ -45,10 +45,10 @@ fn steady_state_frames_do_not_allocate() {
             if f.pose.keyframe && !f.enhanced.is_empty() {
                 sink_keyframes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             }
-            if f.seq == WARMUP || f.seq == WARMUP + MEASURED {
+            if f.stamp.seq == WARMUP || f.stamp.seq == WARMUP + MEASURED {
                 let n = allocations();
                 if let Ok(mut m) = sink_marks.lock() {
-                    if f.seq == WARMUP { m.0 = n } else { m.1 = n }
+                    if f.stamp.seq == WARMUP { m.0 = n } else { m.1 = n }
                 }
             }
         }))

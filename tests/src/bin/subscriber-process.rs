@@ -4,7 +4,7 @@
 //! Usage: `subscriber-process ENDPOINT OUT_DIR [SO_RCVBUF_BYTES]`; runs for at most 120 s.
 #![forbid(unsafe_code)]
 
-use endo_edge::net::{set_zenoh_key, subscriber};
+use endo_net::{set_zenoh_key, subscriber};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -14,7 +14,7 @@ fn main() -> std::process::ExitCode {
         eprintln!("usage: subscriber-process ENDPOINT OUT_DIR [SO_RCVBUF_BYTES]");
         return std::process::ExitCode::from(2);
     };
-    let run = || -> Result<(), endo_edge::net::NetError> {
+    let run = || -> Result<(), endo_net::NetError> {
         let mut zenoh = subscriber::connect_config(std::slice::from_ref(endpoint))?;
         if let Some(rcvbuf) = args.get(3) {
             set_zenoh_key(&mut zenoh, "transport/link/tcp/so_rcvbuf", rcvbuf, "so_rcvbuf")?;

@@ -1,0 +1,222 @@
+//! Where frames come from: `[source]`, `[sim]`, `[replay]`, `[record]`, `[v4l2]`.
+
+use serde::Deserialize;
+use std::path::PathBuf;
+
+/// Which source feeds the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SourceKind {
+    /// The hil-sim simulated endoscope.
+    Sim,
+    /// A directory of PNG/JPEG frames.
+    Replay,
+    /// A V4L2 video device.
+    V4l2,
+}
+
+/// `[source]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SourceConfig {
+    /// `sim`, `replay` or `v4l2`. Default `sim`.
+    pub kind: SourceKind,
+    /// Frame rate in frames per second, 1 to 240. Default 30. In real-time mode the source is
+    /// paced at this rate; in lockstep mode it sets the simulated clock only.
+    pub fps: f64,
+    /// Frame width in pixels, 64 to 4096 (sim and v4l2). Default 640.
+    pub width: u32,
+    /// Frame height in pixels, 64 to 4096 (sim and v4l2). Default 480.
+    pub height: u32,
+}
+
+impl Default for SourceConfig {
+    fn default() -> Self {
+        Self { kind: SourceKind::Sim, fps: 30.0, width: 640, height: 480 }
+    }
+}
+
+/// Named camera motion profiles of the simulator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MotionProfile {
+    /// A slow sweep across the cavity wall.
+    SlowSurvey,
+    /// Fast side-to-side panning.
+    FastPan,
+    /// Advancing towards the tissue and back.
+    PushIn,
+    /// A nearly still scope with physiological hand tremor.
+    Tremor,
+}
+
+impl MotionProfile {
+    /// Every profile, in documentation order.
+    pub const ALL: [MotionProfile; 4] = [Self::SlowSurvey, Self::FastPan, Self::PushIn, Self::Tremor];
+
+    /// The profile's name as written in the config and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::SlowSurvey => "slow-survey",
+            Self::FastPan => "fast-pan",
+            Self::PushIn => "push-in",
+            Self::Tremor => "tremor",
+        }
+    }
+}
+
+impl std::str::FromStr for MotionProfile {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown motion profile `{s}`; allowed: {}", Self::ALL.map(|p| p.name()).join(", ")))
+    }
+}
+
+/// `[sim]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Seed of the scene and of the motion; the same seed renders the same frames. Default 7.
+    pub seed: u64,
+    /// Camera motion profile. Default `slow-survey`.
+    pub profile: MotionProfile,
+    /// Horizontal field of view of the simulated lens in degrees, 30 to 120. Default 70.
+    pub hfov_deg: f64,
+    /// Slow breathing deformation of the cavity wall. Default true.
+    pub breathing: bool,
+    /// Standard deviation of sensor noise in 8-bit levels, 0 to 20. Default 2.
+    pub noise_sigma: f64,
+    /// Radius of the circular field of view as a fraction of the image height, 0.3 to 1.0.
+    /// Default 0.55 (the circle is clipped slightly at the top and bottom).
+    pub fov_radius: f64,
+    /// Render the surgical tool held still in view. Default true.
+    pub tool: bool,
+    /// Threads that render each frame, 1 to 16 (row bands). Default 2.
+    pub render_threads: u32,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            seed: 7,
+            profile: MotionProfile::SlowSurvey,
+            hfov_deg: 70.0,
+            breathing: true,
+            noise_sigma: 2.0,
+            fov_radius: 0.55,
+            tool: true,
+            render_threads: 2,
+        }
+    }
+}
+
+/// `[replay]`
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Directory of `.png` / `.jpg` / `.jpeg` frames, played in file-name order. Relative paths
+    /// are taken from the working directory. Required when `source.kind = "replay"`.
+    pub dir: Option<PathBuf>,
+    /// Start again from the first frame after the last. Default false.
+    #[serde(rename = "loop")]
+    pub looping: bool,
+    /// For a recording (a directory with `index.tsv`): `recorded` plays at the recorded capture
+    /// times, `fps` at `source.fps`. Plain directories always play at `source.fps`. Lockstep
+    /// mode plays as fast as the stages allow. Default `recorded`.
+    pub timing: ReplayTiming,
+}
+
+/// How a recording is paced on replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReplayTiming {
+    /// At the recorded capture times.
+    #[default]
+    Recorded,
+    /// At `source.fps`.
+    Fps,
+}
+
+/// How recorded frames are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RecordFormatConfig {
+    /// Lossless PNG.
+    #[default]
+    Png,
+    /// The device's MJPEG frames as delivered (PNG for sources without compressed frames).
+    AsDelivered,
+}
+
+/// `[record]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordConfig {
+    /// Record every captured frame. Default false.
+    pub enabled: bool,
+    /// Directory of the recording; created, and must not already hold one. Default
+    /// `recordings/latest`.
+    pub dir: PathBuf,
+    /// Disk budget in MiB, 1 to 10,000,000; frames past it are not recorded. Default 4096.
+    pub budget_mib: u64,
+    /// `png` (lossless) or `as-delivered`. Default `png`.
+    pub format: RecordFormatConfig,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            dir: PathBuf::from("recordings/latest"),
+            budget_mib: 4096,
+            format: RecordFormatConfig::Png,
+        }
+    }
+}
+
+/// Pixel formats a V4L2 device may deliver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PixelFormat {
+    /// Packed YUV 4:2:2.
+    Yuyv,
+    /// Motion JPEG.
+    Mjpeg,
+    /// Packed 8-bit RGB.
+    Rgb24,
+    /// Planar Y with interleaved UV at half resolution.
+    Nv12,
+}
+
+/// `[v4l2]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct V4l2Config {
+    /// Device node. Default `/dev/video0`.
+    pub device: PathBuf,
+    /// Requested pixel format. Default `yuyv`.
+    pub pixel_format: PixelFormat,
+    /// Number of mmap streaming buffers, 4 to 32. Default 4.
+    pub buffers: u32,
+    /// Exposure (V4L2 `exposure_absolute`, device units) to set at start, where the device has
+    /// the control; absent: leave the device's setting.
+    pub exposure: Option<i64>,
+    /// Gain (V4L2 `gain`, device units) to set at start, where the device has the control;
+    /// absent: leave the device's setting.
+    pub gain: Option<i64>,
+}
+
+impl Default for V4l2Config {
+    fn default() -> Self {
+        Self {
+            device: PathBuf::from("/dev/video0"),
+            pixel_format: PixelFormat::Yuyv,
+            buffers: 4,
+            exposure: None,
+            gain: None,
+        }
+    }
+}

@@ -1,0 +1,117 @@
+//! The schema: one struct per TOML table, in the order of the data flow. Defaults here mirror
+//! `config/sim.toml`.
+
+mod capture;
+mod keyframes;
+mod pipeline;
+mod tracking;
+
+pub use capture::*;
+pub use keyframes::*;
+pub use pipeline::*;
+pub use tracking::*;
+
+use serde::Deserialize;
+
+/// The whole configuration file.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// `[device]`: identity of this appliance.
+    pub device: DeviceConfig,
+    /// `[source]`: where frames come from and how fast.
+    pub source: SourceConfig,
+    /// `[sim]`: the simulated endoscope, used when `source.kind = "sim"`.
+    pub sim: SimConfig,
+    /// `[replay]`: a directory of recorded frames, used when `source.kind = "replay"`.
+    pub replay: ReplayConfig,
+    /// `[v4l2]`: a live video device, used when `source.kind = "v4l2"`.
+    pub v4l2: V4l2Config,
+    /// `[record]`: recording of the captured frames.
+    pub record: RecordConfig,
+    /// `[pipeline]`: pool, rings and scheduling mode.
+    pub pipeline: PipelineConfig,
+    /// `[preprocess]`: field-of-view crop and brightness normalisation.
+    pub preprocess: PreprocessConfig,
+    /// `[camera]`: intrinsics and lens distortion used by odometry.
+    pub camera: CameraConfig,
+    /// `[depth]`: where per-pixel depth comes from.
+    pub depth: DepthConfig,
+    /// `[odometry]`: features, matching, Kabsch + RANSAC, tracking loss and keyframes.
+    pub odometry: OdometryConfig,
+    /// `[enhancer]`: the resolution enhancer on the keyframe path.
+    pub enhancer: EnhancerConfig,
+    /// `[map]`: the bounded keyframe map.
+    pub map: MapConfig,
+    /// `[mesh]`: depth fusion into a voxel-block TSDF and mesh extraction.
+    pub mesh: MeshConfig,
+    /// `[stats]`: status output.
+    pub stats: StatsConfig,
+    /// `[publish]`: meshes, poses, status and keyframe images over zenoh.
+    pub publish: PublishConfig,
+}
+
+/// `[device]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeviceConfig {
+    /// Name of this tower on the network; letters, digits, `-` and `_`. Default `"tower-1"`.
+    pub name: String,
+}
+
+impl Default for DeviceConfig {
+    fn default() -> Self {
+        Self { name: "tower-1".into() }
+    }
+}
+
+/// `[stats]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StatsConfig {
+    /// Seconds between status lines, 0.1 to 3600. Default 2.
+    pub status_interval_s: f64,
+}
+
+impl Default for StatsConfig {
+    fn default() -> Self {
+        Self { status_interval_s: 2.0 }
+    }
+}
+
+/// `[publish]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PublishConfig {
+    /// Publish over zenoh while `endo-edge run` runs. Default true.
+    pub enabled: bool,
+    /// A zenoh configuration file (JSON5, zenoh's own format), relative to the working
+    /// directory like every path here. Empty: the built-in peer that listens on
+    /// `tcp/127.0.0.1:7447` only, with multicast scouting off (the same as
+    /// `config/zenoh/peer-loopback.json5`). Default empty.
+    pub zenoh_config: std::path::PathBuf,
+    /// Poses waiting to be sent, 1 to 4096 (`MAX_PUBLISH_QUEUE`); when full the oldest is
+    /// dropped and counted. (Mesh chunks wait in a queue with one place per chunk the volume
+    /// can hold, `mesh.max_blocks`, where a newer version replaces a waiting one.)
+    /// Default 64.
+    pub pose_queue: usize,
+    /// Publish each keyframe's image as JPEG. Default true.
+    pub keyframe_images: bool,
+    /// JPEG quality of keyframe images, 1 to 100. Default 85.
+    pub jpeg_quality: u8,
+    /// Seconds between status messages, 0.1 to 60. Default 1.
+    pub status_interval_s: f64,
+}
+
+impl Default for PublishConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            zenoh_config: std::path::PathBuf::new(),
+            pose_queue: 64,
+            keyframe_images: true,
+            jpeg_quality: 85,
+            status_interval_s: 1.0,
+        }
+    }
+}

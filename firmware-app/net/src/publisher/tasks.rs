@@ -1,0 +1,166 @@
+//! The publisher's tasks on the tokio runtime: mesh chunks, poses, keyframe images and the
+//! late-join queryable.
+
+use super::*;
+
+pub(super) fn count<T, E: std::fmt::Display>(shared: &Shared, r: Result<T, E>, ok: &AtomicU64) {
+    match r {
+        Ok(_) => {
+            ok.fetch_add(1, Relaxed);
+        }
+        Err(e) => {
+            let n = shared.counters.send_errors.fetch_add(1, Relaxed);
+            if n < 5 {
+                tracing::warn!("publisher: send failed: {e}");
+            }
+        }
+    }
+}
+
+pub(super) async fn mesh_task(shared: Arc<Shared>, session: zenoh::Session) {
+    loop {
+        let next = lock(&shared.mesh).pop();
+        let Some(p) = next else {
+            if shared.closing.load(Relaxed) {
+                break;
+            }
+            shared.mesh_ready.notified().await;
+            continue;
+        };
+        let key = shared.keys.mesh(p.id);
+        match p.payload {
+            Some(bytes) => {
+                let len = bytes.len() as u64;
+                let r = session
+                    .put(&key, bytes)
+                    .congestion_control(CongestionControl::Block)
+                    .priority(Priority::Data)
+                    .encoding(zenoh::bytes::Encoding::from(GLB_ENCODING))
+                    .attachment(p.stamp.to_bytes())
+                    .await;
+                if r.is_ok() {
+                    shared.counters.mesh_bytes.fetch_add(len, Relaxed);
+                }
+                count(&shared, r, &shared.counters.mesh_sent);
+            }
+            None => {
+                let r = session
+                    .delete(&key)
+                    .congestion_control(CongestionControl::Block)
+                    .attachment(p.stamp.to_bytes())
+                    .await;
+                count(&shared, r, &shared.counters.mesh_deleted);
+            }
+        }
+    }
+}
+
+pub(super) async fn pose_task(shared: Arc<Shared>, session: zenoh::Session) {
+    let key = shared.keys.pose();
+    let publisher = match session
+        .declare_publisher(key.clone())
+        .congestion_control(CongestionControl::Drop)
+        .priority(Priority::DataHigh)
+        .express(true)
+        .await
+    {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!("publisher: cannot declare {key}: {e}; poses are not published");
+            return;
+        }
+    };
+    loop {
+        let Some(s) = shared.poses.pop() else {
+            if shared.closing.load(Relaxed) {
+                break;
+            }
+            shared.pose_ready.notified().await;
+            continue;
+        };
+        let stamp = WireStamp::of(&s.stamp);
+        let payload = serde_json::to_vec(&pose_json(s.stamp.seq, s.stamp.t_source_s, &s.pose)).unwrap_or_default();
+        let r = publisher.put(payload).attachment(stamp.to_bytes()).await;
+        count(&shared, r, &shared.counters.poses_sent);
+    }
+}
+
+pub(super) async fn image_task(shared: Arc<Shared>, session: zenoh::Session) {
+    // The encoder's own buffer, swapped with the mailbox's: no copy and no allocation per image.
+    let mut buf: Vec<u8> = Vec::with_capacity(lock(&shared.image).rgb.capacity());
+    loop {
+        let taken = {
+            let mut slot = lock(&shared.image);
+            if slot.full {
+                slot.full = false;
+                std::mem::swap(&mut slot.rgb, &mut buf);
+                Some((slot.id, slot.stamp, slot.width, slot.height))
+            } else {
+                None
+            }
+        };
+        let Some((id, frame_stamp, w, h)) = taken else {
+            if shared.closing.load(Relaxed) {
+                break;
+            }
+            shared.image_ready.notified().await;
+            continue;
+        };
+        let quality = shared.jpeg_quality;
+        let rgb = std::mem::take(&mut buf);
+        let encoded = tokio::task::spawn_blocking(move || {
+            let mut jpeg = Vec::new();
+            let r = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality).encode(
+                &rgb,
+                w,
+                h,
+                image::ExtendedColorType::Rgb8,
+            );
+            (r.map(|_| jpeg), rgb)
+        })
+        .await;
+        let Ok((jpeg, rgb)) = encoded else { break };
+        buf = rgb;
+        match jpeg {
+            Ok(jpeg) => {
+                let stamp = WireStamp::of(&frame_stamp);
+                let r = session
+                    .put(shared.keys.keyframe_image(id), jpeg)
+                    .congestion_control(CongestionControl::Block)
+                    .priority(Priority::DataLow)
+                    .encoding(zenoh::bytes::Encoding::IMAGE_JPEG)
+                    .attachment(stamp.to_bytes())
+                    .await;
+                count(&shared, r, &shared.counters.keyframes_sent);
+            }
+            Err(e) => {
+                shared.counters.encode_errors.fetch_add(1, Relaxed);
+                tracing::warn!(keyframe = id, "cannot encode the keyframe image: {e}");
+            }
+        }
+    }
+}
+
+pub(super) async fn query_task(
+    shared: Arc<Shared>,
+    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+) {
+    while let Ok(query) = queryable.recv_async().await {
+        shared.counters.queries.fetch_add(1, Relaxed);
+        let chunks = lock(&shared.store).snapshot();
+        for (id, payload, stamp) in chunks {
+            let Ok(key) = KeyExpr::try_from(shared.keys.mesh(id)) else {
+                continue;
+            };
+            if !query.key_expr().intersects(&key) {
+                continue;
+            }
+            let r = query
+                .reply(key, payload)
+                .encoding(zenoh::bytes::Encoding::from(GLB_ENCODING))
+                .attachment(stamp.to_bytes())
+                .await;
+            count(&shared, r, &shared.counters.query_replies);
+        }
+    }
+}

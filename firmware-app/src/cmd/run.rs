@@ -1,0 +1,237 @@
+//! `endo-edge run`: the pipeline on the configured source, wired to the network edge, with a
+//! status line while it runs and the statistics when it ends.
+
+use crate::report;
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use config::{Config, SourceKind};
+use endo_core::runner::RunningPipeline;
+use endo_graph::prelude::*;
+use endo_map::MapCounters;
+use endo_net::publisher::{PublishOptions, Publisher};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Arguments of `run`.
+#[derive(Args)]
+pub struct RunArgs {
+    /// Configuration file.
+    #[arg(long, default_value = "config/sim.toml")]
+    config: PathBuf,
+    /// Stop after this many frames have been captured.
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// Lockstep mode: nothing dropped, every frame processed in order (overrides the config).
+    #[arg(long)]
+    lockstep: bool,
+    /// Write the final statistics as JSON to this file.
+    #[arg(long)]
+    stats_json: Option<PathBuf>,
+    /// Record every captured frame to this directory (overrides `[record]`).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Write the map's mesh to this file when the run ends: `.glb` (one node per chunk) or
+    /// `.ply`.
+    #[arg(long)]
+    mesh_out: Option<PathBuf>,
+    /// Do not publish over zenoh (overrides `publish.enabled`).
+    #[arg(long)]
+    no_publish: bool,
+    /// Listen on this zenoh endpoint instead of the configuration's (for example
+    /// `tcp/127.0.0.1:7448`, or `tcp/0.0.0.0:7447` for every interface).
+    #[arg(long)]
+    zenoh_listen: Option<String>,
+}
+
+/// The configuration file with the command line's overrides.
+fn configure(args: &RunArgs) -> Result<Config> {
+    let mut cfg = Config::load(&args.config)?;
+    if args.lockstep {
+        cfg.pipeline.lockstep = true;
+    }
+    if let Some(dir) = &args.record {
+        cfg.record.enabled = true;
+        cfg.record.dir = dir.clone();
+    }
+    if args.mesh_out.is_some() && !(cfg.map.enabled && cfg.odometry.enabled) {
+        bail!("--mesh-out needs the map: set map.enabled = true and odometry.enabled = true");
+    }
+    if args.no_publish {
+        cfg.publish.enabled = false;
+    }
+    Ok(cfg)
+}
+
+/// The configured source: the simulator, a replay, or a V4L2 device.
+fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
+    Ok(match cfg.source.kind {
+        SourceKind::Sim => endo_eval::sim_source(cfg),
+        SourceKind::Replay => {
+            let dir = cfg.replay.dir.as_deref().context("replay.dir is required for a replay source")?;
+            let recorded = cfg.replay.timing == config::ReplayTiming::Recorded;
+            Box::new(ReplaySource::open_with_timing(dir, cfg.source.fps, cfg.replay.looping, recorded)?)
+        }
+        #[cfg(feature = "v4l2")]
+        SourceKind::V4l2 => Box::new(endo_capture::v4l2::V4l2Source::open(
+            &cfg.v4l2,
+            cfg.source.width,
+            cfg.source.height,
+            cfg.source.fps,
+        )?),
+        #[cfg(not(feature = "v4l2"))]
+        SourceKind::V4l2 => bail!(
+            "source.kind = \"v4l2\" ({}): this endo-edge was built without the `v4l2` feature",
+            cfg.v4l2.device.display()
+        ),
+    })
+}
+
+/// The zenoh publisher when `publish.enabled`, sized for the source's largest image.
+fn start_publisher(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Result<Option<Publisher>> {
+    if !cfg.publish.enabled {
+        return Ok(None);
+    }
+    let (w, h) = source.max_frame_size();
+    let scale = if cfg.enhancer.kind == config::EnhancerKind::None { 1 } else { cfg.enhancer.scale as usize };
+    let image_bytes = w as usize * h as usize * scale * scale * 3;
+    let mut opts = PublishOptions::from_config(cfg, image_bytes)
+        .with_context(|| format!("{}: key `publish.zenoh_config`", args.config.display()))?;
+    if let Some(endpoint) = &args.zenoh_listen {
+        let list = serde_json::to_string(&[endpoint])?;
+        endo_net::set_zenoh_key(&mut opts.zenoh, "listen/endpoints", &list, "--zenoh-listen")?;
+        opts.zenoh_source = format!("{}, listen = {endpoint} (--zenoh-listen)", opts.zenoh_source);
+    }
+    Ok(Some(Publisher::start(opts)?))
+}
+
+/// `source` wrapped by the recorder when `record.enabled`.
+fn with_recording(cfg: &Config, source: Box<dyn FrameSource>) -> Result<Box<dyn FrameSource>> {
+    if !cfg.record.enabled {
+        return Ok(source);
+    }
+    let format = match cfg.record.format {
+        config::RecordFormatConfig::Png => RecordFormat::Png,
+        config::RecordFormatConfig::AsDelivered => RecordFormat::AsDelivered,
+    };
+    let budget = cfg.record.budget_mib.saturating_mul(1 << 20);
+    let source = Box::new(RecordingSource::new(source, &cfg.record.dir, budget, format, cfg.source.fps)?);
+    tracing::info!(dir = %cfg.record.dir.display(), budget_mib = cfg.record.budget_mib, "recording");
+    Ok(source)
+}
+
+/// Runs the pipeline until stopped, then prints and writes what it did.
+pub fn run(args: RunArgs) -> Result<ExitCode> {
+    let cfg = configure(&args)?;
+    let source = make_source(&cfg)?;
+    let publisher = start_publisher(&cfg, &args, source.as_ref())?;
+    let source = with_recording(&cfg, source)?;
+    let stop = super::stop_on_signal()?;
+    tracing::info!(config = %args.config.display(), source = source.name(), lockstep = cfg.pipeline.lockstep, "starting");
+    let standard = endo_graph::standard_pipeline(&cfg, source)?;
+    let tracking = standard.tracking.clone();
+    let mapping = standard.mapping;
+    let map_counters = mapping.as_ref().map(|m| m.counters());
+    let mut builder = standard.builder;
+    if let Some(p) = &publisher {
+        if let Some(m) = &mapping {
+            m.set_sink(p.chunk_sink());
+        }
+        builder = builder.sink(p.frame_sink());
+    }
+    let running = builder.max_frames(args.frames).stop_flag(Arc::clone(&stop)).start()?;
+    let live =
+        Live { cfg: &cfg, tracking: tracking.as_deref(), map: map_counters.as_deref(), publisher: publisher.as_ref() };
+    live.watch(&running, args.seconds);
+    let report = running.join();
+    let map_state = mapping.and_then(|m| m.join());
+    // The mapper's last chunks are queued now: send them, then say goodbye.
+    let publish_report = publisher.map(|p| p.finish(Duration::from_secs(3)));
+    print!("{report}");
+    if let Some(t) = &tracking {
+        println!("tracking: {t}");
+    }
+    if let Some(m) = &map_state {
+        println!("map: {}", m.report);
+    }
+    if let Some(r) = &publish_report {
+        println!("publish: {r}");
+    }
+    if let (Some(path), Some(m)) = (&args.mesh_out, &map_state) {
+        endo_map::encode::write_file(path, &m.chunk_list())?;
+        tracing::info!(file = %path.display(), chunks = m.chunks.len(), "mesh written");
+    }
+    if let Some(path) = &args.stats_json {
+        let value = report::stats_json(&report, tracking.as_deref(), map_state.as_ref(), publish_report.as_ref())?;
+        let json = serde_json::to_string_pretty(&value)?;
+        std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
+        tracing::info!(file = %path.display(), "statistics written");
+    }
+    if let Some(e) = &report.source_error {
+        eprintln!("error: the source stopped: {e}");
+        return Ok(ExitCode::from(1));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// What the status line and the status message read while the pipeline runs.
+struct Live<'a> {
+    cfg: &'a Config,
+    tracking: Option<&'a TrackerCounters>,
+    map: Option<&'a MapCounters>,
+    publisher: Option<&'a Publisher>,
+}
+
+impl Live<'_> {
+    /// Until the pipeline finishes (or `seconds` pass, then stops it): the status line every
+    /// `stats.status_interval_s`, the status message every `publish.status_interval_s`.
+    fn watch(&self, running: &RunningPipeline, seconds: Option<f64>) {
+        let started = Instant::now();
+        let interval = Duration::from_secs_f64(self.cfg.stats.status_interval_s);
+        let mut next_status = started + interval;
+        let mut prev = StatusCursor::new();
+        let publish_interval = Duration::from_secs_f64(self.cfg.publish.status_interval_s);
+        let mut next_publish = started + publish_interval;
+        let mut publish_prev = (Instant::now(), 0u64);
+        while !running.is_finished() {
+            std::thread::sleep(Duration::from_millis(20));
+            if seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
+                running.stop();
+            }
+            if Instant::now() >= next_status {
+                tracing::info!("{}", self.status_line(running, &mut prev));
+                next_status += interval;
+            }
+            if let Some(p) = self.publisher
+                && Instant::now() >= next_publish
+            {
+                let now = Instant::now();
+                let done = running.monitor().completed();
+                let elapsed = now.duration_since(publish_prev.0).as_secs_f64().max(1e-9);
+                let fps = (done - publish_prev.1.min(done)) as f64 / elapsed;
+                publish_prev = (now, done);
+                let report = running.monitor().report();
+                p.publish_status(&report::status_json(&self.cfg.device.name, &report, fps, self.tracking, p, self.map));
+                next_publish += publish_interval;
+            }
+        }
+    }
+
+    fn status_line(&self, running: &RunningPipeline, prev: &mut StatusCursor) -> String {
+        let mut line = running.monitor().status_line(prev);
+        if let Some(t) = self.tracking {
+            line.push_str(&format!(" | {t}"));
+        }
+        if let Some(m) = self.map {
+            line.push_str(&format!(" | {m}"));
+        }
+        if let Some(p) = self.publisher {
+            line.push_str(&format!(" | {}", p.report().status()));
+        }
+        line
+    }
+}

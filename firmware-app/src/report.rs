@@ -1,0 +1,101 @@
+//! What `endo-edge run` publishes and writes about itself: the status message and the JSON
+//! statistics. The printed summaries are the `Display` of each crate's report.
+
+use endo_core::stats::PipelineReport;
+use endo_graph::prelude::TrackerCounters;
+use endo_map::{MapCounters, MapState};
+use endo_net::publisher::{PublishReport, Publisher};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+fn get(a: &AtomicU64) -> u64 {
+    a.load(Ordering::Relaxed)
+}
+
+fn ms(us: u64) -> f64 {
+    us as f64 / 1000.0
+}
+
+/// The tracker's counters as JSON (in the status message and `--stats-json`).
+pub fn tracking_json(t: &TrackerCounters) -> serde_json::Value {
+    serde_json::json!({
+        "tracked": get(&t.tracked),
+        "lost": get(&t.lost),
+        "keyframes": get(&t.keyframes),
+        "recoveries": get(&t.recoveries),
+        "segments": get(&t.segments),
+        "fallbacks": get(&t.fallbacks),
+    })
+}
+
+/// The status message published once a period on `endo/<device>/status`
+/// (`docs/zenoh-protocol.md`).
+pub fn status_json(
+    device: &str,
+    r: &PipelineReport,
+    fps: f64,
+    tracking: Option<&TrackerCounters>,
+    publisher: &Publisher,
+    map: Option<&MapCounters>,
+) -> serde_json::Value {
+    let last = r.stages.last();
+    let stages: serde_json::Map<String, serde_json::Value> = r
+        .stages
+        .iter()
+        .map(|s| {
+            (
+                s.name.clone(),
+                serde_json::json!({
+                    "stage_p50_ms": ms(s.latency_us.p50), "stage_p99_ms": ms(s.latency_us.p99),
+                    "since_capture_p50_ms": ms(s.since_capture_us.p50), "since_capture_p99_ms": ms(s.since_capture_us.p99),
+                }),
+            )
+        })
+        .collect();
+    let drops: serde_json::Map<String, serde_json::Value> =
+        r.rings.iter().map(|g| (g.name.clone(), serde_json::json!(g.overwritten + g.dropped_newest))).collect();
+    serde_json::json!({
+        "device": device,
+        "uptime_s": r.duration_s,
+        "frames": r.completed,
+        "fps": fps,
+        "source": r.source,
+        "latency_ms": {
+            "capture_to_end_p50": last.map_or(0.0, |s| ms(s.since_capture_us.p50)),
+            "capture_to_end_p99": last.map_or(0.0, |s| ms(s.since_capture_us.p99)),
+            "stages": stages,
+        },
+        "drops": { "total": r.dropped_total, "rings": drops },
+        "tracking": {
+            "state": publisher.tracking_state(),
+            "counters": tracking.map(tracking_json),
+        },
+        "map": map.map(|m| serde_json::json!({
+            "fused": get(&m.fused), "skipped": get(&m.skipped), "chunks": get(&m.chunks),
+            "vertices": get(&m.vertices), "blocks": get(&m.blocks),
+        })),
+        "publish": publisher.report(),
+        "network": { "peers": publisher.peers(), "routers": publisher.routers() },
+    })
+}
+
+/// `--stats-json`: the pipeline's report with the tracker's, the map's and the publisher's.
+pub fn stats_json(
+    report: &PipelineReport,
+    tracking: Option<&TrackerCounters>,
+    map: Option<&MapState>,
+    publish: Option<&PublishReport>,
+) -> serde_json::Result<serde_json::Value> {
+    let mut value = serde_json::to_value(report)?;
+    if let Some(obj) = value.as_object_mut() {
+        if let Some(t) = tracking {
+            obj.insert("tracking".into(), tracking_json(t));
+        }
+        if let Some(m) = map {
+            obj.insert("map".into(), serde_json::to_value(&m.report)?);
+        }
+        if let Some(p) = publish {
+            obj.insert("publish".into(), serde_json::to_value(p)?);
+        }
+    }
+    Ok(value)
+}

@@ -1,0 +1,216 @@
+//! Replay of a directory of PNG/JPEG frames, in file-name order, or of a recording made by
+//! [`crate::record::RecordingSource`] (a directory with `index.tsv`), in recorded order and, in
+//! real-time mode, at the recorded timing.
+//!
+//! Frame sizes are read from the file headers at start so the pool can be sized; a file that
+//! cannot be decoded when its turn comes (corrupt, truncated, too large) is skipped with an error
+//! that names it, and playback goes on. Decoding writes straight into the pooled frame when the
+//! file is 8-bit RGB; other layouts are converted (the decoder allocates for those).
+
+use endo_core::frame::Frame;
+use endo_core::source::{Filled, FrameSource, Pacing, SourceError};
+use image::{ImageDecoder, ImageReader};
+use std::path::{Path, PathBuf};
+
+/// Plays the frames of a directory.
+pub struct ReplaySource {
+    name: String,
+    files: Vec<PathBuf>,
+    next: usize,
+    looping: bool,
+    fps: f64,
+    max: (u32, u32),
+    failed_in_a_row: usize,
+    /// Recorded capture times (ns from the first frame), one per file, when playing a recording.
+    times_ns: Option<Vec<u64>>,
+    lockstep: bool,
+    start: Option<std::time::Instant>,
+    /// Added to recorded times after each loop.
+    loop_offset_ns: u64,
+}
+
+/// Reads a recording's `index.tsv`: files in recorded order with their capture times.
+fn read_index(dir: &Path, index: &Path) -> Result<(Vec<PathBuf>, Vec<u64>), SourceError> {
+    let fatal = |reason: String| SourceError::Fatal { input: index.display().to_string(), reason };
+    let text = std::fs::read_to_string(index).map_err(|e| fatal(format!("cannot read: {e}")))?;
+    let (mut files, mut times) = (Vec::new(), Vec::new());
+    for (n, line) in text.lines().enumerate() {
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        let mut cols = line.split('\t');
+        let (_seq, t, file) = (cols.next(), cols.next(), cols.next());
+        let t: u64 = t
+            .and_then(|t| t.trim().parse().ok())
+            .ok_or_else(|| fatal(format!("line {}: expected `seq<TAB>t_capture_ns<TAB>file`", n + 1)))?;
+        let file = file
+            .map(str::trim)
+            .filter(|f| !f.is_empty() && !f.contains("..") && !Path::new(f).is_absolute())
+            .ok_or_else(|| fatal(format!("line {}: missing or unsafe file name", n + 1)))?;
+        if times.last().is_some_and(|&last| t < last) {
+            return Err(fatal(format!("line {}: capture time goes backwards", n + 1)));
+        }
+        files.push(dir.join(file));
+        times.push(t);
+    }
+    Ok((files, times))
+}
+
+fn is_frame_file(p: &Path) -> bool {
+    p.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+}
+
+impl ReplaySource {
+    /// Opens `dir`. Fails when it is missing, unreadable or holds no frame file with a readable
+    /// header.
+    pub fn open(dir: &Path, fps: f64, looping: bool) -> Result<Self, SourceError> {
+        Self::open_with_timing(dir, fps, looping, true)
+    }
+
+    /// Opens `dir`; a recording plays at its recorded timing when `recorded_timing` is true,
+    /// else at `fps` like a plain directory.
+    pub fn open_with_timing(dir: &Path, fps: f64, looping: bool, recorded_timing: bool) -> Result<Self, SourceError> {
+        let fatal = |reason: String| SourceError::Fatal { input: dir.display().to_string(), reason };
+        let entries = std::fs::read_dir(dir).map_err(|e| fatal(format!("cannot read the directory: {e}")))?;
+        let index = dir.join("index.tsv");
+        let (files, times_ns) = if index.is_file() {
+            let (files, times) = read_index(dir, &index)?;
+            (files, recorded_timing.then_some(times))
+        } else {
+            let mut files: Vec<PathBuf> =
+                entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_file() && is_frame_file(p)).collect();
+            files.sort();
+            (files, None)
+        };
+        if files.is_empty() {
+            return Err(fatal("no .png, .jpg or .jpeg files".into()));
+        }
+        let mut max = (0, 0);
+        for f in &files {
+            if let Ok((w, h)) = image::image_dimensions(f)
+                && w <= config::MAX_FRAME_SIDE
+                && h <= config::MAX_FRAME_SIDE
+            {
+                max = (max.0.max(w), max.1.max(h));
+            }
+        }
+        if max == (0, 0) {
+            return Err(fatal(format!("none of its {} frame files has a readable header", files.len())));
+        }
+        Ok(Self {
+            name: format!("replay:{}", dir.display()),
+            files,
+            next: 0,
+            looping,
+            fps,
+            max,
+            failed_in_a_row: 0,
+            times_ns,
+            lockstep: false,
+            start: None,
+            loop_offset_ns: 0,
+        })
+    }
+
+    /// Number of frame files found.
+    pub fn len(&self) -> usize {
+        self.files.len()
+    }
+
+    /// True when the directory held no frame files (never, once opened).
+    pub fn is_empty(&self) -> bool {
+        self.files.is_empty()
+    }
+
+    fn decode_into(&self, path: &Path, frame: &mut Frame) -> Result<(), String> {
+        let reader = ImageReader::open(path)
+            .map_err(|e| format!("cannot open: {e}"))?
+            .with_guessed_format()
+            .map_err(|e| format!("cannot read: {e}"))?;
+        let decoder = reader.into_decoder().map_err(|e| format!("not a readable image: {e}"))?;
+        let (w, h) = decoder.dimensions();
+        frame.raw.set_size(w, h).map_err(|e| format!("frame too large: {e}"))?;
+        if decoder.color_type() == image::ColorType::Rgb8 {
+            decoder
+                .read_image(frame.raw.as_bytes_mut())
+                .map_err(|e| format!("corrupt or truncated image data: {e}"))?;
+        } else {
+            let img = image::DynamicImage::from_decoder(decoder)
+                .map_err(|e| format!("corrupt or truncated image data: {e}"))?
+                .into_rgb8();
+            frame.raw.as_bytes_mut().copy_from_slice(img.as_raw());
+        }
+        Ok(())
+    }
+}
+
+impl FrameSource for ReplaySource {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn max_frame_size(&self) -> (u32, u32) {
+        self.max
+    }
+
+    fn pacing(&self) -> Pacing {
+        if self.times_ns.is_some() { Pacing::Device } else { Pacing::Rate(self.fps) }
+    }
+
+    fn set_lockstep(&mut self, on: bool) {
+        self.lockstep = on;
+    }
+
+    fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
+        if self.next >= self.files.len() {
+            if !self.looping {
+                return Ok(Filled::End);
+            }
+            if let Some(times) = &self.times_ns {
+                // The next loop starts one mean frame interval after the last frame.
+                let last = times.last().copied().unwrap_or(0);
+                let step = if times.len() > 1 { last / (times.len() as u64 - 1) } else { (1e9 / self.fps) as u64 };
+                self.loop_offset_ns += last + step;
+            }
+            self.next = 0;
+        }
+        let i = self.next;
+        self.next += 1;
+        frame.stamp.t_source_s = seq as f64 / self.fps;
+        if let Some(times) = &self.times_ns {
+            let t_ns = times[i] + self.loop_offset_ns;
+            frame.stamp.t_source_s = t_ns as f64 * 1e-9;
+            if !self.lockstep {
+                let start = *self.start.get_or_insert_with(std::time::Instant::now);
+                let due = start + std::time::Duration::from_nanos(t_ns);
+                let now = std::time::Instant::now();
+                if due > now {
+                    std::thread::sleep(due - now);
+                }
+                frame.stamp.t_capture = due;
+            }
+        }
+        let path = &self.files[i];
+        match self.decode_into(path, frame) {
+            Ok(()) => {
+                self.failed_in_a_row = 0;
+                Ok(Filled::Frame)
+            }
+            Err(reason) => {
+                // Leave the slot in a defined state.
+                let _ = frame.raw.set_size(0, 0);
+                self.failed_in_a_row += 1;
+                let input = path.display().to_string();
+                if self.looping && self.failed_in_a_row > self.files.len() {
+                    return Err(SourceError::Fatal {
+                        input,
+                        reason: format!("every frame file failed to decode; last: {reason}"),
+                    });
+                }
+                Err(SourceError::Skipped { input, reason })
+            }
+        }
+    }
+}

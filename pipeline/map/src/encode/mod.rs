@@ -1,0 +1,161 @@
+//! Mesh encodings: binary glTF 2.0 (GLB) for subscribers and viewers, PLY for tools.
+//!
+//! GLB layout: one glTF node per chunk (named `chunk <id>`, with `extras`
+//! `{"chunk": "<id>", "version": n, "keyframe": k, "t_source_s": t}`), each with one triangle
+//! primitive: `POSITION` (f32 ×3, millimetres, world frame), `NORMAL` (f32 ×3), `COLOR_0`
+//! (normalised u8 RGBA) and `u32` indices. The chunk nodes hang under one root node,
+//! `endo-world`, that scales millimetres to metres and turns the camera convention (x right,
+//! y down, z forward) into glTF's (y up): a viewer shows the map the right way up in metres,
+//! while a program that reads the accessors gets the appliance's world coordinates unchanged.
+//!
+//! [`glb`] writes and [`read_glb`] reads GLB; [`write_ply`] and [`read_ply`] PLY; every failure
+//! is an [`EncodeError`] that names what it could not read or write.
+
+mod glb;
+mod ply;
+
+pub use glb::{glb, read_glb};
+pub use ply::{read_ply, write_ply};
+
+use crate::volume::{ChunkId, Mesh};
+
+/// Why a mesh could not be encoded, written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum EncodeError {
+    /// The mesh is larger than glTF's 32-bit sizes allow.
+    #[error("mesh too large for GLB: {0} bytes of buffer")]
+    TooLarge(usize),
+    /// JSON serialisation failed.
+    #[error("cannot encode glTF JSON: {0}")]
+    Json(String),
+    /// Writing failed.
+    #[error("cannot write {file}: {source}")]
+    Io {
+        /// The file.
+        file: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A GLB could not be read.
+    #[error("not a valid endo-edge GLB: {0}")]
+    Glb(String),
+    /// A PLY file could not be read.
+    #[error("{file}: {reason}")]
+    Ply {
+        /// The file.
+        file: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Metadata of one chunk in a GLB.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChunkMeta {
+    /// Stable chunk id.
+    pub id: ChunkId,
+    /// Increments each time the chunk is meshed again.
+    pub version: u32,
+    /// The keyframe whose fusion produced this version.
+    pub keyframe_id: u32,
+    /// Source clock of that keyframe, seconds.
+    pub t_source_s: f64,
+}
+
+/// Writes `mesh` to `path`: GLB for `.glb`, PLY otherwise.
+pub fn write_file(path: &std::path::Path, chunks: &[(ChunkMeta, &Mesh)]) -> Result<(), EncodeError> {
+    let io = |source| EncodeError::Io { file: path.display().to_string(), source };
+    let is_glb = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb"));
+    if is_glb {
+        let bytes = glb(chunks)?;
+        std::fs::write(path, bytes).map_err(io)
+    } else {
+        let mut all = Mesh::default();
+        for (_, m) in chunks {
+            all.append(m);
+        }
+        let file = std::fs::File::create(path).map_err(io)?;
+        write_ply(&all, std::io::BufWriter::new(file)).map_err(io)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quad() -> Mesh {
+        Mesh {
+            positions: vec![[0.0, 0.0, 10.0], [1.0, 0.0, 10.0], [1.0, 1.0, 10.0], [0.0, 1.0, 10.0]],
+            normals: vec![[0.0, 0.0, -1.0]; 4],
+            colours: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9]],
+            indices: vec![0, 1, 2, 0, 2, 3],
+        }
+    }
+
+    #[test]
+    fn glb_round_trips_and_rejects_damage() {
+        let m = quad();
+        let meta = ChunkMeta { id: ChunkId([-2, 3, 0]), version: 7, keyframe_id: 4, t_source_s: 1.5 };
+        let bytes = glb(&[(meta, &m)]).expect("encode");
+        let back = read_glb(&bytes).expect("decode");
+        assert_eq!(back.len(), 1);
+        assert_eq!(back[0].0, meta);
+        assert_eq!(back[0].1.positions, m.positions);
+        assert_eq!(back[0].1.colours, m.colours);
+        assert_eq!(back[0].1.indices, m.indices);
+        assert!(read_glb(&bytes[..bytes.len() / 2]).is_err(), "truncated");
+        assert!(read_glb(b"not a glb at all").is_err());
+        let mut bad = bytes.clone();
+        // The last index is the final 4 bytes of the binary chunk: point it past the vertices.
+        let n = bad.len();
+        bad[n - 4..].copy_from_slice(&99u32.to_le_bytes());
+        let e = read_glb(&bad).expect_err("index past the vertices").to_string();
+        assert!(e.contains("past the 4 vertices"), "{e}");
+    }
+
+    #[test]
+    fn ply_round_trips() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("q.ply");
+        let m = quad();
+        write_file(&path, &[(ChunkMeta { id: ChunkId([0, 0, 0]), version: 1, keyframe_id: 0, t_source_s: 0.0 }, &m)])
+            .expect("write");
+        assert_eq!(read_ply(&path).expect("read"), m);
+    }
+
+    #[test]
+    fn broken_ply_is_named_and_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("bad.ply");
+        std::fs::write(&path, b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 1 1\n3 0 1 7\n").expect("write");
+        let e = read_ply(&path).expect_err("index 7 is out of range").to_string();
+        assert!(e.contains("bad.ply") && e.contains("beyond"), "{e}");
+        std::fs::write(&path, b"not a mesh").expect("write");
+        assert!(read_ply(&path).is_err());
+    }
+
+    #[test]
+    fn glb_parses_back_as_valid_gltf() {
+        let m = quad();
+        let meta = ChunkMeta { id: ChunkId([1, -2, 3]), version: 4, keyframe_id: 9, t_source_s: 1.5 };
+        let bytes = glb(&[(meta, &m)]).expect("encode");
+        let g = gltf::Gltf::from_slice(&bytes).expect("valid glTF 2.0");
+        let blob = g.blob.as_deref().expect("BIN chunk");
+        let mesh = g.meshes().next().expect("one mesh");
+        let prim = mesh.primitives().next().expect("one primitive");
+        let reader = prim.reader(|_| Some(blob));
+        let pos: Vec<[f32; 3]> = reader.read_positions().expect("positions").collect();
+        assert_eq!(pos, m.positions);
+        let idx: Vec<u32> = reader.read_indices().expect("indices").into_u32().collect();
+        assert_eq!(idx, m.indices);
+        let col: Vec<[u8; 4]> = reader.read_colors(0).expect("colours").into_rgba_u8().collect();
+        assert_eq!(col[1], [0, 255, 0, 255]);
+        let node = g.nodes().find(|n| n.mesh().is_some()).expect("chunk node");
+        assert_eq!(node.name(), Some("chunk 1_-2_3"));
+        let extras = node.extras().as_ref().expect("extras").get();
+        assert!(extras.contains("\"version\":4"), "{extras}");
+        // An empty map is still a valid file.
+        let empty = glb(&[]).expect("encode");
+        assert!(gltf::Gltf::from_slice(&empty).is_ok());
+    }
+}

@@ -1,0 +1,282 @@
+//! The `map` stage and the mapper thread.
+//!
+//! The stage runs on every frame at the end of the pipeline but only acts on keyframes with a
+//! pose: it copies the keyframe (pose, texture, depth, time) into one of a few preallocated
+//! buffers and hands it to the mapper through an inbox of `map.queue` places. In real-time
+//! mode a full inbox gives up its oldest keyframe for the newest (counted as skipped), so the
+//! frame pipeline never waits for fusion and the map's latency stays bounded; in lockstep mode
+//! the stage waits instead, so every keyframe is fused in order.
+//!
+//! The mapper thread fuses the depth into the [`Volume`], inserts the keyframe into the
+//! [`KeyframeMap`] (evicting one when full), meshes the chunks that changed, colours their
+//! vertices from the keyframe that sees each best, and calls the chunk sink with every new
+//! chunk version (an empty mesh tells a subscriber to drop a chunk that no longer exists).
+
+mod inbox;
+mod report;
+mod worker;
+
+pub use inbox::MapStage;
+pub use report::{LatencyMs, MapCounters, MapLatency, MapReport};
+pub use worker::colour_from_keyframes;
+
+use crate::keyframes::{Keyframe, KeyframeMap};
+use crate::volume::{ChunkId, ChunkScratch, Mesh, Volume, VolumeParams};
+use config::Config;
+use crossbeam_queue::ArrayQueue;
+use crossbeam_utils::sync::Parker;
+use endo_core::camera::CameraModel;
+use endo_core::frame::Stamp;
+use inbox::{Inbox, Sources};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use worker::Worker;
+
+/// A new version of one chunk, handed to the chunk sink in the mapper thread.
+#[derive(Debug, Clone, Copy)]
+pub struct ChunkUpdate<'a> {
+    /// Stable id.
+    pub id: ChunkId,
+    /// Version, from 1, incremented on every re-mesh.
+    pub version: u32,
+    /// The keyframe whose fusion produced it.
+    pub keyframe_id: u32,
+    /// That keyframe's frame: sequence number, capture time, source time.
+    pub stamp: Stamp,
+    /// The chunk's mesh; empty when the chunk was removed (its blocks were evicted).
+    pub mesh: &'a Mesh,
+}
+
+/// Receives chunk updates in the mapper thread; it must return quickly (queue, don't send).
+pub type ChunkSink = Box<dyn FnMut(&ChunkUpdate<'_>) + Send>;
+
+/// The current mesh of a chunk with its bookkeeping.
+#[derive(Debug, Clone, Default)]
+pub struct ChunkEntry {
+    /// The mesh.
+    pub mesh: Mesh,
+    /// Version.
+    pub version: u32,
+    /// Keyframe of that version.
+    pub keyframe_id: u32,
+    /// Source clock of that keyframe.
+    pub t_source_s: f64,
+    /// Bit `i` set: keyframe slot `i` coloured some of its vertices.
+    pub colour_slots: u128,
+}
+
+/// Everything the mapper built, returned when it stops.
+pub struct MapState {
+    /// The TSDF.
+    pub volume: Volume,
+    /// The keyframe map.
+    pub keyframes: KeyframeMap,
+    /// The current chunk meshes, by id.
+    pub chunks: HashMap<ChunkId, ChunkEntry>,
+    /// Final figures.
+    pub report: MapReport,
+}
+
+impl MapState {
+    /// Every chunk with its metadata, sorted by id, for export.
+    pub fn chunk_list(&self) -> Vec<(super::encode::ChunkMeta, &Mesh)> {
+        let mut v: Vec<_> = self
+            .chunks
+            .iter()
+            .map(|(&id, e)| {
+                (
+                    super::encode::ChunkMeta {
+                        id,
+                        version: e.version,
+                        keyframe_id: e.keyframe_id,
+                        t_source_s: e.t_source_s,
+                    },
+                    &e.mesh,
+                )
+            })
+            .collect();
+        v.sort_by_key(|(m, _)| m.id);
+        v
+    }
+    /// All chunks in one mesh.
+    pub fn merged_mesh(&self) -> Mesh {
+        let mut all = Mesh::default();
+        for (_, m) in self.chunk_list() {
+            all.append(m);
+        }
+        all
+    }
+}
+
+/// The handle of a running mapper: counters, the chunk sink, and the final state.
+pub struct MapperHandle {
+    thread: Option<JoinHandle<MapState>>,
+    counters: Arc<MapCounters>,
+    latency: Arc<Mutex<MapLatency>>,
+    sink: Arc<Mutex<Option<ChunkSink>>>,
+    inbox: Arc<Inbox>,
+}
+
+impl MapperHandle {
+    /// Counters, live.
+    pub fn counters(&self) -> Arc<MapCounters> {
+        Arc::clone(&self.counters)
+    }
+    /// Installs the receiver of chunk updates (replaces any earlier one).
+    pub fn set_sink(&self, sink: ChunkSink) {
+        if let Ok(mut s) = self.sink.lock() {
+            *s = Some(sink);
+        }
+    }
+    /// Keyframe→chunk latency so far.
+    pub fn latency(&self) -> (LatencyMs, LatencyMs) {
+        self.latency.lock().map_or((LatencyMs::default(), LatencyMs::default()), |l| {
+            (LatencyMs::of(&l.fuse_to_chunks_us), LatencyMs::of(&l.handover_to_chunks_us))
+        })
+    }
+    /// Waits for the mapper to fuse what it was handed and stop (after the pipeline ended and
+    /// dropped its map stage), and returns what it built. `None` if the mapper thread died.
+    pub fn join(mut self) -> Option<MapState> {
+        self.inbox.closed.store(true, Ordering::Release);
+        self.inbox.wake.unpark();
+        self.thread.take()?.join().ok()
+    }
+}
+
+impl Drop for MapperHandle {
+    fn drop(&mut self) {
+        self.inbox.closed.store(true, Ordering::Release);
+        self.inbox.wake.unpark();
+    }
+}
+
+/// Builds the map stage and starts its mapper thread, for raw frames up to `max_w × max_h`,
+/// textures enhanced up to `max_scale` and depth maps up to `depth_px` values.
+pub fn mapper(
+    cfg: &Config,
+    max_w: u32,
+    max_h: u32,
+    max_scale: u32,
+    depth_px: usize,
+) -> Result<(MapStage, MapperHandle), std::io::Error> {
+    let raw_px = max_w as usize * max_h as usize;
+    let texture_px = raw_px * (max_scale.max(1) as usize).pow(2);
+    let depth_px = depth_px.max(raw_px);
+    let buffers = cfg.map.queue.clamp(1, 8) + 2;
+    let queue = ArrayQueue::new(cfg.map.queue.clamp(1, 8));
+    let free = ArrayQueue::new(buffers);
+    for _ in 0..buffers {
+        let _ = free.push(Box::new(Keyframe::with_capacity(texture_px, depth_px)));
+    }
+    let parker = Parker::new();
+    let inbox = Arc::new(Inbox {
+        queue,
+        free,
+        closed: AtomicBool::new(false),
+        mapper_done: AtomicBool::new(false),
+        wake: parker.unparker().clone(),
+    });
+    let counters = Arc::new(MapCounters::default());
+    let latency = Arc::new(Mutex::new(MapLatency::default()));
+    let sink: Arc<Mutex<Option<ChunkSink>>> = Arc::new(Mutex::new(None));
+    let volume = Volume::new(VolumeParams::from_config(&cfg.mesh));
+    // The map keeps depth at about half the raw resolution on each axis.
+    let keyframes = KeyframeMap::new(cfg.map.capacity, cfg.map.redundant_coverage, texture_px, raw_px.div_ceil(4));
+    let worker = Worker {
+        inbox: Arc::clone(&inbox),
+        counters: Arc::clone(&counters),
+        latency: Arc::clone(&latency),
+        sink: Arc::clone(&sink),
+        volume,
+        keyframes,
+        chunks: HashMap::with_capacity(1024),
+        colour: cfg.mesh.colour,
+        scratch: ChunkScratch::default(),
+        mesh: Mesh::default(),
+        dirty: Vec::with_capacity(1024),
+    };
+    let thread = std::thread::Builder::new().name("mapper".into()).spawn(move || worker.run(parker))?;
+    let camera = CameraModel::from_config(&cfg.camera);
+    let stage = MapStage {
+        inbox: Arc::clone(&inbox),
+        counters: Arc::clone(&counters),
+        sources: Sources {
+            depth: cfg.depth.kind,
+            intrinsics: cfg.camera.intrinsics,
+            camera,
+            min_mm: cfg.mesh.min_depth_mm as f32,
+            max_mm: cfg.mesh.max_depth_mm as f32,
+            poses: cfg.map.poses,
+        },
+        first_truth: None,
+        lockstep: cfg.pipeline.lockstep,
+    };
+    Ok((stage, MapperHandle { thread: Some(thread), counters, latency, sink, inbox }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use endo_core::frame::{Frame, Intrinsics, TrackState};
+    use endo_core::stage::Stage;
+    use std::sync::atomic::AtomicU64;
+
+    fn keyframe_frame(depth: f32) -> Frame {
+        let (w, h) = (64u32, 48u32);
+        let mut f = Frame::with_capacity(w, h, 1, true);
+        f.raw.set_size(w, h).expect("fits");
+        f.pre.set_size(w, h).expect("fits");
+        f.truth.valid = true;
+        f.truth.intrinsics = Intrinsics { fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5, width: w, height: h };
+        f.truth.depth_mm.resize((w * h) as usize, depth);
+        f.pose.state = TrackState::Tracking;
+        f.pose.keyframe = true;
+        f
+    }
+
+    #[test]
+    fn degenerate_depth_yields_no_chunk_and_no_panic() {
+        let mut cfg = Config::default();
+        cfg.pipeline.lockstep = true;
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0).expect("mapper starts");
+        let chunks = Arc::new(AtomicU64::new(0));
+        let seen = Arc::clone(&chunks);
+        handle.set_sink(Box::new(move |_| {
+            seen.fetch_add(1, Ordering::Relaxed);
+        }));
+        for (i, d) in [0.0, f32::NAN, f32::INFINITY, -3.0, 1e9].into_iter().enumerate() {
+            let mut f = keyframe_frame(d);
+            f.pose.keyframe_id = i as u32;
+            stage.process(&mut f).expect("a bad depth map is not a stage failure");
+        }
+        // A keyframe whose pose is not finite is refused whole, too.
+        let mut f = keyframe_frame(50.0);
+        f.pose.world_from_camera.translation.vector.x = f64::NAN;
+        stage.process(&mut f).expect("no failure");
+        drop(stage);
+        let state = handle.join().expect("the mapper stops cleanly");
+        assert_eq!(state.report.fused, 0);
+        assert_eq!(state.report.without_depth, 6);
+        assert_eq!(chunks.load(Ordering::Relaxed), 0);
+        assert!(state.chunks.is_empty());
+        assert_eq!(state.volume.blocks_in_use(), 0);
+    }
+
+    #[test]
+    fn a_valid_keyframe_is_fused_and_meshed() {
+        let mut cfg = Config::default();
+        cfg.pipeline.lockstep = true;
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0).expect("mapper starts");
+        let mut f = keyframe_frame(40.0);
+        stage.process(&mut f).expect("processed");
+        drop(stage);
+        let state = handle.join().expect("stops");
+        assert_eq!(state.report.fused, 1);
+        assert!(state.report.vertices > 100, "{:?}", state.report);
+        // A plane at z = 40 mm, seen head-on.
+        let m = state.merged_mesh();
+        assert!(m.positions.iter().all(|p| (p[2] - 40.0).abs() < 0.3), "vertices off the plane");
+    }
+}

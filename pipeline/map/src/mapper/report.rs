@@ -1,0 +1,166 @@
+//! What the mapper counts and measures: live counters, latency histograms, and the report at
+//! the end of a run.
+
+use hdrhistogram::Histogram;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Counters of the map, shared with the status line.
+#[derive(Debug, Default)]
+pub struct MapCounters {
+    /// Keyframes the stage handed to the mapper.
+    pub handed_over: AtomicU64,
+    /// Keyframes replaced in the inbox by a newer one before the mapper took them.
+    pub skipped: AtomicU64,
+    /// Keyframes without usable depth or pose (nothing fused).
+    pub without_depth: AtomicU64,
+    /// Keyframes fused.
+    pub fused: AtomicU64,
+    /// Keyframes in the map now.
+    pub keyframes: AtomicU64,
+    /// Keyframes evicted as redundant.
+    pub evicted_redundant: AtomicU64,
+    /// Keyframes evicted as the oldest.
+    pub evicted_oldest: AtomicU64,
+    /// Voxel blocks in use now.
+    pub blocks: AtomicU64,
+    /// Voxel blocks evicted.
+    pub blocks_evicted: AtomicU64,
+    /// Voxel blocks refused (the budget was full of blocks the same keyframe needed).
+    pub blocks_refused: AtomicU64,
+    /// Chunk versions emitted (removals included).
+    pub chunks_emitted: AtomicU64,
+    /// Chunks with a mesh now.
+    pub chunks: AtomicU64,
+    /// Vertices over all chunks now.
+    pub vertices: AtomicU64,
+    /// Triangles over all chunks now.
+    pub faces: AtomicU64,
+}
+
+/// Latency histograms of the mapper, in microseconds.
+#[derive(Debug)]
+pub struct MapLatency {
+    /// Fusing one keyframe's depth into the TSDF alone.
+    pub integrate_us: Histogram<u64>,
+    /// From the mapper taking a keyframe to its last chunk emitted.
+    pub fuse_to_chunks_us: Histogram<u64>,
+    /// From the stage handing the keyframe over to its last chunk emitted (inbox wait included).
+    pub handover_to_chunks_us: Histogram<u64>,
+    /// From capture to the last chunk emitted (everything before, SR included).
+    pub capture_to_chunks_us: Histogram<u64>,
+}
+
+impl Default for MapLatency {
+    fn default() -> Self {
+        let h = || Histogram::new_with_bounds(1, 600_000_000, 3).unwrap_or_else(|_| unreachable!("valid bounds"));
+        Self { integrate_us: h(), fuse_to_chunks_us: h(), handover_to_chunks_us: h(), capture_to_chunks_us: h() }
+    }
+}
+
+/// The percentiles of one histogram, in milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct LatencyMs {
+    /// Samples.
+    pub count: u64,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl LatencyMs {
+    pub(crate) fn of(h: &Histogram<u64>) -> Self {
+        let ms = |v: u64| v as f64 / 1000.0;
+        Self { count: h.len(), p50: ms(h.value_at_quantile(0.5)), p99: ms(h.value_at_quantile(0.99)), max: ms(h.max()) }
+    }
+}
+
+/// The map's figures at the end of a run.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct MapReport {
+    /// Keyframes handed to the mapper.
+    pub handed_over: u64,
+    /// Keyframes skipped in the inbox.
+    pub skipped: u64,
+    /// Keyframes without usable depth.
+    pub without_depth: u64,
+    /// Keyframes fused.
+    pub fused: u64,
+    /// Keyframes held at the end.
+    pub keyframes: u64,
+    /// Map capacity.
+    pub capacity: usize,
+    /// Keyframes evicted as redundant.
+    pub evicted_redundant: u64,
+    /// Keyframes evicted as the oldest.
+    pub evicted_oldest: u64,
+    /// Blocks in use at the end.
+    pub blocks: u64,
+    /// Block budget.
+    pub max_blocks: usize,
+    /// Blocks evicted.
+    pub blocks_evicted: u64,
+    /// Blocks refused.
+    pub blocks_refused: u64,
+    /// Chunk versions emitted.
+    pub chunks_emitted: u64,
+    /// Chunks with a mesh at the end.
+    pub chunks: u64,
+    /// Vertices at the end.
+    pub vertices: u64,
+    /// Triangles at the end.
+    pub faces: u64,
+    /// Memory bound of the keyframe map, MiB.
+    pub keyframe_memory_mib: f64,
+    /// Memory bound of the volume, MiB.
+    pub volume_memory_mib: f64,
+    /// Fusing one keyframe into the TSDF (part of `fuse_to_chunks_ms`).
+    pub integrate_ms: LatencyMs,
+    /// Mapper taking a keyframe → last chunk emitted.
+    pub fuse_to_chunks_ms: LatencyMs,
+    /// Stage handing over → last chunk emitted.
+    pub handover_to_chunks_ms: LatencyMs,
+    /// Capture → last chunk emitted.
+    pub capture_to_chunks_ms: LatencyMs,
+}
+
+/// One line: what was fused and held, the mesh, the block budget and the fusion latency.
+impl std::fmt::Display for MapReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} keyframes fused ({} skipped, {} without depth), {} held of {}; {} chunks, {} vertices, {} faces; ",
+            self.fused,
+            self.skipped,
+            self.without_depth,
+            self.keyframes,
+            self.capacity,
+            self.chunks,
+            self.vertices,
+            self.faces
+        )?;
+        write!(
+            f,
+            "blocks {} of {} ({} evicted); keyframe to chunks p50 {:.1} ms, p99 {:.1} ms",
+            self.blocks, self.max_blocks, self.blocks_evicted, self.fuse_to_chunks_ms.p50, self.fuse_to_chunks_ms.p99
+        )
+    }
+}
+
+/// The live counters as the status line shows them.
+impl std::fmt::Display for MapCounters {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        write!(
+            f,
+            "map {} keyframes ({} skipped), {} chunks, {} vertices, {} blocks",
+            get(&self.fused),
+            get(&self.skipped),
+            get(&self.chunks),
+            get(&self.vertices),
+            get(&self.blocks)
+        )
+    }
+}

@@ -1,0 +1,224 @@
+//! The mapper thread: fusion into the volume, the keyframe map, re-meshing of the chunks that
+//! changed, and vertex colours from the keyframe that sees each vertex best.
+
+use super::inbox::Inbox;
+use super::{ChunkEntry, ChunkSink, ChunkUpdate, LatencyMs, MapCounters, MapLatency, MapReport, MapState};
+use crate::keyframes::{Keyframe, KeyframeMap};
+use crate::sample_texture;
+use crate::volume::{ChunkId, ChunkScratch, Mesh, Volume, chunk_bounds};
+use config::MeshColour;
+use crossbeam_utils::sync::Parker;
+use nalgebra::{Point3, Vector3};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+pub(crate) struct Worker {
+    pub(crate) inbox: Arc<Inbox>,
+    pub(crate) counters: Arc<MapCounters>,
+    pub(crate) latency: Arc<Mutex<MapLatency>>,
+    pub(crate) sink: Arc<Mutex<Option<ChunkSink>>>,
+    pub(crate) volume: Volume,
+    pub(crate) keyframes: KeyframeMap,
+    pub(crate) chunks: HashMap<ChunkId, ChunkEntry>,
+    pub(crate) colour: MeshColour,
+    pub(crate) scratch: ChunkScratch,
+    pub(crate) mesh: Mesh,
+    pub(crate) dirty: Vec<ChunkId>,
+}
+
+impl Worker {
+    pub(crate) fn run(mut self, parker: Parker) -> MapState {
+        // Tells the map stage the mapper is gone however this thread ends, so a stage waiting
+        // in lockstep mode for a buffer reports an error instead of waiting for ever.
+        struct Done(Arc<Inbox>);
+        impl Drop for Done {
+            fn drop(&mut self) {
+                self.0.mapper_done.store(true, Ordering::Release);
+            }
+        }
+        let _done = Done(Arc::clone(&self.inbox));
+        loop {
+            match self.inbox.queue.pop() {
+                Some(kf) => {
+                    self.process(&kf);
+                    let _ = self.inbox.free.push(kf);
+                }
+                None if self.inbox.closed.load(Ordering::Acquire) => {
+                    if self.inbox.queue.is_empty() {
+                        break;
+                    }
+                }
+                None => parker.park_timeout(Duration::from_millis(50)),
+            }
+        }
+        let report = self.report();
+        MapState { volume: self.volume, keyframes: self.keyframes, chunks: self.chunks, report }
+    }
+
+    fn report(&self) -> MapReport {
+        let c = &self.counters;
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        let (integ, f, h, cap) = self.latency.lock().map_or_else(
+            |_| Default::default(),
+            |l| {
+                (
+                    LatencyMs::of(&l.integrate_us),
+                    LatencyMs::of(&l.fuse_to_chunks_us),
+                    LatencyMs::of(&l.handover_to_chunks_us),
+                    LatencyMs::of(&l.capture_to_chunks_us),
+                )
+            },
+        );
+        MapReport {
+            handed_over: get(&c.handed_over),
+            skipped: get(&c.skipped),
+            without_depth: get(&c.without_depth),
+            fused: get(&c.fused),
+            keyframes: get(&c.keyframes),
+            capacity: self.keyframes.capacity(),
+            evicted_redundant: get(&c.evicted_redundant),
+            evicted_oldest: get(&c.evicted_oldest),
+            blocks: get(&c.blocks),
+            max_blocks: self.volume.params().max_blocks,
+            blocks_evicted: get(&c.blocks_evicted),
+            blocks_refused: get(&c.blocks_refused),
+            chunks_emitted: get(&c.chunks_emitted),
+            chunks: get(&c.chunks),
+            vertices: get(&c.vertices),
+            faces: get(&c.faces),
+            keyframe_memory_mib: self.keyframes.memory_bound_bytes() as f64 / (1 << 20) as f64,
+            volume_memory_mib: self.volume.memory_bytes() as f64 / (1 << 20) as f64,
+            integrate_ms: integ,
+            fuse_to_chunks_ms: f,
+            handover_to_chunks_ms: h,
+            capture_to_chunks_ms: cap,
+        }
+    }
+
+    fn process(&mut self, kf: &Keyframe) {
+        let t0 = Instant::now();
+        let stats = self.volume.integrate(&kf.view());
+        let t_integrated = Instant::now();
+        if stats.pixels == 0 {
+            self.counters.without_depth.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        self.counters.fused.fetch_add(1, Ordering::Relaxed);
+        match self.keyframes.insert(kf) {
+            Ok(ins) => {
+                if let Some((slot, _, _)) = ins.evicted {
+                    // Chunks coloured from the evicted keyframe take colour from the others.
+                    let bit = 1u128 << slot;
+                    for (id, e) in &self.chunks {
+                        if e.colour_slots & bit != 0 {
+                            self.volume.mark_dirty(*id);
+                        }
+                    }
+                }
+            }
+            Err(e) => tracing::warn!(keyframe = kf.id, "keyframe not kept in the map: {e}"),
+        }
+        let mut dirty = std::mem::take(&mut self.dirty);
+        self.volume.take_dirty(&mut dirty);
+        let mut sink = self.sink.lock().ok();
+        for &id in &dirty {
+            self.volume.mesh_chunk(id, &mut self.scratch, &mut self.mesh);
+            let slots = if self.colour == MeshColour::Keyframes && !self.mesh.positions.is_empty() {
+                colour_from_keyframes(&mut self.mesh, &self.keyframes, id, self.volume.params().voxel_mm)
+            } else {
+                0
+            };
+            let existed = self.chunks.contains_key(&id);
+            if self.mesh.indices.is_empty() && !existed {
+                continue;
+            }
+            let entry = self.chunks.entry(id).or_default();
+            std::mem::swap(&mut entry.mesh, &mut self.mesh);
+            entry.version += 1;
+            entry.keyframe_id = kf.id;
+            entry.t_source_s = kf.stamp.t_source_s;
+            entry.colour_slots = slots;
+            if let Some(Some(s)) = sink.as_deref_mut() {
+                s(&ChunkUpdate { id, version: entry.version, keyframe_id: kf.id, stamp: kf.stamp, mesh: &entry.mesh });
+            }
+            self.counters.chunks_emitted.fetch_add(1, Ordering::Relaxed);
+            if entry.mesh.indices.is_empty() {
+                self.chunks.remove(&id);
+            }
+        }
+        drop(sink);
+        self.dirty = dirty;
+        let now = Instant::now();
+        let handed = Some(kf.handed_over);
+        if let Ok(mut l) = self.latency.lock() {
+            let us = |d: Duration| (d.as_micros() as u64).max(1);
+            let _ = l.integrate_us.record(us(t_integrated - t0));
+            let _ = l.fuse_to_chunks_us.record(us(now - t0));
+            if let Some(h) = handed {
+                let _ = l.handover_to_chunks_us.record(us(now.saturating_duration_since(h)));
+            }
+            let _ = l.capture_to_chunks_us.record(us(now.saturating_duration_since(kf.stamp.t_capture)));
+        }
+        let c = &self.counters;
+        c.keyframes.store(self.keyframes.len() as u64, Ordering::Relaxed);
+        c.evicted_redundant.store(self.keyframes.evicted_redundant, Ordering::Relaxed);
+        c.evicted_oldest.store(self.keyframes.evicted_oldest, Ordering::Relaxed);
+        c.blocks.store(self.volume.blocks_in_use() as u64, Ordering::Relaxed);
+        c.blocks_evicted.store(self.volume.evicted_total(), Ordering::Relaxed);
+        c.blocks_refused.store(self.volume.refused_total(), Ordering::Relaxed);
+        c.chunks.store(self.chunks.len() as u64, Ordering::Relaxed);
+        let (v, f) = self.chunks.values().fold((0, 0), |(v, f), e| (v + e.mesh.positions.len(), f + e.mesh.faces()));
+        c.vertices.store(v as u64, Ordering::Relaxed);
+        c.faces.store(f as u64, Ordering::Relaxed);
+    }
+}
+
+/// Colours each vertex from the held keyframe that sees it best (most frontal, nearest),
+/// sampling its texture at the vertex's exact projection; vertices no keyframe sees keep the
+/// voxel colour. Returns the set of keyframe slots used, as bits.
+pub fn colour_from_keyframes(mesh: &mut Mesh, map: &KeyframeMap, id: ChunkId, voxel_mm: f32) -> u128 {
+    let (lo, hi) = chunk_bounds(id, voxel_mm);
+    let centre = Point3::new((lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0);
+    let radius = 0.5 * ((hi[0] - lo[0]).powi(2) * 3.0).sqrt();
+    // Keyframes whose view can reach the chunk at all.
+    let mut cand = [(0usize, None::<&Keyframe>); config::MAX_KEYFRAMES + 1];
+    let mut n = 0;
+    for (slot, k) in map.held() {
+        if k.to_camera(&centre).z + radius > 0.0 && n < cand.len() {
+            cand[n] = (slot, Some(k));
+            n += 1;
+        }
+    }
+    let mut used = 0u128;
+    for i in 0..mesh.positions.len() {
+        let p = Point3::from(mesh.positions[i]);
+        let nrm = Vector3::from(mesh.normals[i]);
+        let mut best: Option<(f32, usize, [u8; 3])> = None;
+        for &(slot, k) in &cand[..n] {
+            let Some(k) = k else { continue };
+            let Some((u, v, z)) = k.sees(&p) else {
+                continue;
+            };
+            let cam = Point3::from(k.world_from_camera.translation.vector.cast::<f32>());
+            let to_cam = (cam - p).normalize();
+            let cos = nrm.dot(&to_cam);
+            if cos < 0.2 {
+                continue;
+            }
+            let score = cos / z;
+            if best.is_some_and(|(b, _, _)| b >= score) {
+                continue;
+            }
+            if let Some(c) = sample_texture(&k.texture, &k.mapping, u, v) {
+                best = Some((score, slot, c));
+            }
+        }
+        if let Some((_, slot, c)) = best {
+            mesh.colours[i] = c;
+            used |= 1u128 << (slot % 128);
+        }
+    }
+    used
+}

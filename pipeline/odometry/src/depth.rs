@@ -1,0 +1,316 @@
+//! Depth providers: where the z-depth of a keypoint comes from.
+//!
+//! - [`TruthDepth`]: the simulator's ground truth, the oracle for evaluation;
+//! - [`ModelDepth`]: a monocular network run by tract ([`models::DepthNet`]), its output turned
+//!   into millimetres by the configured metric scale (`depth.scale_mm`; `depth.output` says
+//!   whether the network predicts depth or inverse depth).
+//!
+//! Both refuse depth at discontinuities (a keypoint on a tool edge would otherwise be lifted
+//! half onto the tool, half onto the wall behind it): the 3×3 neighbourhood must be valid and
+//! within a relative tolerance of its centre, and the depth is then interpolated bilinearly.
+
+use config::{DepthConfig, DepthKind, DepthOutput};
+use endo_core::frame::Frame;
+use models::DepthNet;
+
+/// Why depth could not be provided.
+#[derive(Debug, thiserror::Error)]
+pub enum DepthError {
+    /// The network could not be loaded or run.
+    #[error(transparent)]
+    Model(#[from] models::ModelError),
+    /// The configuration asks for something the source cannot give.
+    #[error("{0}")]
+    Unavailable(String),
+}
+
+/// A per-pixel depth source for the tracker.
+pub trait DepthProvider: Send {
+    /// A short name for logs and reports.
+    fn name(&self) -> &'static str;
+    /// Prepares the depth of `frame` (runs a network, for example). Called once per frame
+    /// before any [`DepthProvider::depth_at`].
+    fn prepare(&mut self, frame: &Frame) -> Result<(), DepthError>;
+    /// Z-depth in millimetres at raw-frame pixel `(u, v)`, or `None` where it is unknown or at
+    /// a depth edge.
+    fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32>;
+    /// Expected relative error of the depth (0 for ground truth); widens the RANSAC threshold.
+    fn relative_error(&self) -> f64 {
+        0.0
+    }
+}
+
+/// Bilinear depth at `(x, y)` of a `w × h` map, if its 3×3 neighbourhood is valid and smooth.
+#[allow(clippy::too_many_arguments)] // A per-keypoint function on the hot path: plain values, no struct to fill.
+pub fn sample_smooth(map: &[f32], w: usize, h: usize, x: f32, y: f32, min: f32, max: f32, rel_tol: f32) -> Option<f32> {
+    if !(x.is_finite() && y.is_finite()) || map.len() < w * h {
+        return None;
+    }
+    let (xi, yi) = (x.round() as i64, y.round() as i64);
+    if xi < 1 || yi < 1 || xi + 1 >= w as i64 || yi + 1 >= h as i64 {
+        return None;
+    }
+    let (xi, yi) = (xi as usize, yi as usize);
+    let centre = map[yi * w + xi];
+    if !(centre >= min && centre <= max) {
+        return None;
+    }
+    let tol = rel_tol * centre;
+    for yy in yi - 1..=yi + 1 {
+        for xx in xi - 1..=xi + 1 {
+            let d = map[yy * w + xx];
+            if !(d >= min && d <= max && (d - centre).abs() <= tol) {
+                return None;
+            }
+        }
+    }
+    let (x0, y0) = (x.floor().max(0.0) as usize, y.floor().max(0.0) as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let top = map[y0 * w + x0] * (1.0 - fx) + map[y0 * w + x1] * fx;
+    let bottom = map[y1 * w + x0] * (1.0 - fx) + map[y1 * w + x1] * fx;
+    let d = top * (1.0 - fy) + bottom * fy;
+    (d.is_finite() && d > 0.0).then_some(d)
+}
+
+/// Depth at raw-frame pixel `(u, v)` of a `fw × fh` frame from a `w × h` map covering the whole
+/// frame (a network's output), with the edge check of [`sample_smooth`] at 5 %.
+#[allow(clippy::too_many_arguments)]
+fn sample_scaled(
+    map: &[f32],
+    (w, h): (u32, u32),
+    (fw, fh): (u32, u32),
+    u: f32,
+    v: f32,
+    min: f32,
+    max: f32,
+) -> Option<f32> {
+    if fw == 0 || fh == 0 {
+        return None;
+    }
+    let x = (u + 0.5) * w as f32 / fw as f32 - 0.5;
+    let y = (v + 0.5) * h as f32 / fh as f32 - 0.5;
+    sample_smooth(map, w as usize, h as usize, x, y, min, max, 0.05)
+}
+
+/// The simulator's exact depth.
+#[derive(Debug, Clone)]
+pub struct TruthDepth {
+    min: f32,
+    max: f32,
+}
+
+impl TruthDepth {
+    /// Ground-truth depth limited to the configured range.
+    pub fn new(cfg: &DepthConfig) -> Self {
+        Self { min: cfg.min_mm.max(1e-3) as f32, max: cfg.max_mm as f32 }
+    }
+}
+
+impl DepthProvider for TruthDepth {
+    fn name(&self) -> &'static str {
+        "truth"
+    }
+    fn prepare(&mut self, _frame: &Frame) -> Result<(), DepthError> {
+        Ok(())
+    }
+    fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32> {
+        let t = &frame.truth;
+        if !t.valid {
+            return None;
+        }
+        let (w, h) = (t.intrinsics.width as usize, t.intrinsics.height as usize);
+        sample_smooth(&t.depth_mm, w, h, u, v, self.min, self.max, 0.03)
+    }
+}
+
+/// A depth network, with its output in millimetres at the network's resolution.
+#[derive(Debug)]
+pub struct ModelDepth {
+    net: DepthNet,
+    output: DepthOutput,
+    scale: f32,
+    min: f32,
+    max: f32,
+    map: Vec<f32>,
+    frame_w: u32,
+    frame_h: u32,
+    rel_error: f64,
+}
+
+impl ModelDepth {
+    /// Loads the network of `cfg.model` (checked against the manifest, test-run once).
+    pub fn new(cfg: &DepthConfig) -> Result<Self, DepthError> {
+        let net = DepthNet::load(&cfg.model)?;
+        let (w, h) = net.size();
+        Ok(Self {
+            net,
+            output: cfg.output,
+            scale: cfg.scale_mm as f32,
+            min: cfg.min_mm.max(1e-3) as f32,
+            max: cfg.max_mm as f32,
+            map: vec![0.0; w as usize * h as usize],
+            frame_w: 0,
+            frame_h: 0,
+            rel_error: cfg.model_rel_error,
+        })
+    }
+
+    /// The depth map of the last frame, millimetres, at [`ModelDepth::size`].
+    pub fn map(&self) -> &[f32] {
+        &self.map
+    }
+
+    /// Width and height of the depth map.
+    pub fn size(&self) -> (u32, u32) {
+        self.net.size()
+    }
+}
+
+impl DepthProvider for ModelDepth {
+    fn name(&self) -> &'static str {
+        "model"
+    }
+    fn prepare(&mut self, frame: &Frame) -> Result<(), DepthError> {
+        let raw = &frame.raw;
+        let out = self.net.run(raw.as_bytes(), raw.width(), raw.height())?;
+        for (m, &o) in self.map.iter_mut().zip(out) {
+            *m = match self.output {
+                DepthOutput::Depth => o * self.scale,
+                DepthOutput::InverseDepth if o > 1e-9 => self.scale / o,
+                DepthOutput::InverseDepth => 0.0,
+            };
+        }
+        self.frame_w = raw.width();
+        self.frame_h = raw.height();
+        Ok(())
+    }
+    fn depth_at(&self, _frame: &Frame, u: f32, v: f32) -> Option<f32> {
+        sample_scaled(&self.map, self.net.size(), (self.frame_w, self.frame_h), u, v, self.min, self.max)
+    }
+    fn relative_error(&self) -> f64 {
+        self.rel_error
+    }
+}
+
+impl ModelDepth {
+    /// Copies the last map into `frame.depth` (for the depth stage). False when the frame's
+    /// buffer is too small.
+    pub fn write_into(&self, frame: &mut Frame) -> bool {
+        let n = self.map.len();
+        let d = &mut frame.depth;
+        if d.mm.capacity() < n {
+            d.valid = false;
+            return false;
+        }
+        let (w, h) = self.net.size();
+        d.mm.clear();
+        d.mm.extend_from_slice(&self.map);
+        (d.width, d.height, d.valid) = (w, h, true);
+        true
+    }
+}
+
+/// The depth stage: runs a depth network on every frame in its own thread and stores the map in
+/// the frame, so that inference and tracking overlap on two cores.
+#[derive(Debug)]
+pub struct DepthStage {
+    model: ModelDepth,
+}
+
+impl DepthStage {
+    /// A stage running `model`.
+    pub fn new(model: ModelDepth) -> Self {
+        Self { model }
+    }
+    /// Values in the network's depth map (to size the frames' buffers).
+    pub fn map_pixels(&self) -> usize {
+        let (w, h) = self.model.size();
+        w as usize * h as usize
+    }
+}
+
+impl endo_core::stage::Stage for DepthStage {
+    fn name(&self) -> &'static str {
+        "depth"
+    }
+    fn process(&mut self, frame: &mut Frame) -> Result<(), endo_core::stage::StageError> {
+        let seq = frame.stamp.seq;
+        let err = |reason: String| endo_core::stage::StageError::Frame { stage: "depth", seq, reason };
+        frame.depth.valid = false;
+        self.model.prepare(frame).map_err(|e| err(e.to_string()))?;
+        if !self.model.write_into(frame) {
+            return Err(err("the frame's depth buffer is smaller than the network's map".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Depth written into the frame by a [`DepthStage`] upstream.
+#[derive(Debug, Clone)]
+pub struct FrameDepth {
+    min: f32,
+    max: f32,
+    rel_error: f64,
+}
+
+impl FrameDepth {
+    /// Reads `frame.depth`, with the limits and error of `cfg`.
+    pub fn new(cfg: &DepthConfig) -> Self {
+        Self { min: cfg.min_mm.max(1e-3) as f32, max: cfg.max_mm as f32, rel_error: cfg.model_rel_error }
+    }
+}
+
+impl DepthProvider for FrameDepth {
+    fn name(&self) -> &'static str {
+        "frame"
+    }
+    fn prepare(&mut self, _frame: &Frame) -> Result<(), DepthError> {
+        Ok(())
+    }
+    fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32> {
+        let d = &frame.depth;
+        if !d.valid {
+            return None;
+        }
+        let frame_size = (frame.raw.width(), frame.raw.height());
+        sample_scaled(&d.mm, (d.width, d.height), frame_size, u, v, self.min, self.max)
+    }
+    fn relative_error(&self) -> f64 {
+        self.rel_error
+    }
+}
+
+/// The provider `cfg` asks for; `ground_truth` says whether the source gives ground truth.
+pub fn provider(cfg: &DepthConfig, ground_truth: bool) -> Result<Box<dyn DepthProvider>, DepthError> {
+    match cfg.kind {
+        DepthKind::Truth if ground_truth => Ok(Box::new(TruthDepth::new(cfg))),
+        DepthKind::Truth => Err(DepthError::Unavailable(
+            "depth.kind = \"truth\" needs a source with ground truth (source.kind = \"sim\"); \
+             use depth.kind = \"model\" for cameras and recordings"
+                .into(),
+        )),
+        DepthKind::Model => Ok(Box::new(ModelDepth::new(cfg)?)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sampling_interpolates_smooth_depth_and_refuses_edges_and_holes() {
+        let (w, h) = (8usize, 6usize);
+        let mut map: Vec<f32> = (0..w * h).map(|i| 50.0 + (i % w) as f32 * 0.1).collect();
+        let d = sample_smooth(&map, w, h, 3.5, 2.0, 1.0, 500.0, 0.03).expect("smooth");
+        assert!((d - 50.35).abs() < 1e-4, "{d}");
+        map[2 * w + 4] = 80.0; // a step: the tool in front of the wall
+        assert_eq!(sample_smooth(&map, w, h, 3.5, 2.0, 1.0, 500.0, 0.03), None);
+        map[2 * w + 4] = 0.0; // a hole
+        assert_eq!(sample_smooth(&map, w, h, 4.0, 2.0, 1.0, 500.0, 0.03), None);
+        map[2 * w + 4] = f32::NAN;
+        assert_eq!(sample_smooth(&map, w, h, 4.0, 2.0, 1.0, 500.0, 0.03), None);
+        assert_eq!(sample_smooth(&map, w, h, 0.2, 2.0, 1.0, 500.0, 0.03), None, "border");
+        assert_eq!(sample_smooth(&map, w, h, f32::NAN, 2.0, 1.0, 500.0, 0.03), None);
+    }
+}

@@ -1,0 +1,562 @@
+//! Keypoints and descriptors for endoscopic images: FAST-9 corners spread over a grid, with
+//! intensity-centroid orientation and steered BRIEF descriptors (the ORB recipe, single scale).
+//!
+//! Why this choice: binary descriptors cost a few microseconds each and match by popcount, which
+//! fits a 15 ms budget per 640×480 frame on two cores where SIFT does not. The endoscopic
+//! difficulties are handled around the detector rather than inside it:
+//! - *uneven light*: preprocessing has normalised the brightness, the FAST threshold adapts to
+//!   the number of corners, and the grid keeps the best corners of each cell, so dim regions
+//!   keep keypoints instead of being starved by bright ones;
+//! - *specular highlights*: corners within [`SPECULAR_GUARD`] pixels of a saturated pixel are
+//!   discarded (highlights move with the light, not with the tissue);
+//! - *low texture*: the threshold drops towards [`MIN_THRESHOLD`]; what is left is judged by
+//!   matching and RANSAC, and a frame without enough support is reported as lost;
+//! - *the scope's round field of view*: corners whose descriptor patch leaves the circle are
+//!   discarded (the dark border's edge is not anatomy).
+//!
+//! A single scale is enough frame to keyframe because keyframes are renewed before the scale
+//! changes much (see the tracker).
+
+use endo_core::image::{RgbImage, luma};
+
+/// Radius of the descriptor patch; corners closer than this to the border are not used.
+pub const PATCH_RADIUS: i32 = 15;
+/// Corners within this many pixels of a specular highlight are discarded.
+pub const SPECULAR_GUARD: i32 = 6;
+/// The FAST threshold never adapts below this (8-bit levels), above sensor noise.
+pub const MIN_THRESHOLD: u8 = 5;
+/// The FAST threshold never adapts above this.
+pub const MAX_THRESHOLD: u8 = 80;
+const BORDER: i32 = PATCH_RADIUS + 2;
+const ANGLE_BINS: usize = 32;
+const MAX_CANDIDATES: usize = 1 << 15;
+
+/// A 256-bit binary descriptor.
+pub type Descriptor = [u64; 4];
+
+/// A keypoint in the coordinates of the image it was detected in.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Keypoint {
+    /// Column, sub-pixel.
+    pub x: f32,
+    /// Row, sub-pixel.
+    pub y: f32,
+    /// Corner strength.
+    pub score: f32,
+    /// Orientation in radians.
+    pub angle: f32,
+}
+
+/// Detector settings, from `[odometry]`.
+#[derive(Debug, Clone, Copy)]
+pub struct DetectorParams {
+    /// Keypoints kept per frame.
+    pub max_features: usize,
+    /// Starting FAST threshold.
+    pub fast_threshold: u8,
+    /// Grid cell side in pixels.
+    pub grid_cell: u32,
+    /// Luminance of a specular highlight.
+    pub specular_level: u8,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Candidate {
+    x: u16,
+    y: u16,
+    cell: u32,
+    score: u16,
+}
+
+/// What one detection saw, for tuning and status.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DetectionStats {
+    /// Corners after non-maximum suppression.
+    pub corners: usize,
+    /// Of those, inside the allowed region and away from highlights.
+    pub allowed: usize,
+    /// Threshold used.
+    pub threshold: u8,
+}
+
+/// FAST + steered BRIEF with all buffers allocated at construction.
+#[derive(Debug)]
+pub struct Detector {
+    params: DetectorParams,
+    threshold: u8,
+    gray: Vec<u8>,
+    smooth: Vec<u8>,
+    tmp: Vec<u16>,
+    score: Vec<u16>,
+    specular: Vec<u32>,
+    raw: Vec<Candidate>,
+    nms: Vec<Candidate>,
+    kept: Vec<Candidate>,
+    pattern: Vec<[[i8; 4]; 256]>,
+    umax: [i32; PATCH_RADIUS as usize + 1],
+}
+
+/// The 16 pixels of the radius-3 Bresenham circle, in order.
+const CIRCLE: [(i32, i32); 16] = [
+    (0, -3),
+    (1, -3),
+    (2, -2),
+    (3, -1),
+    (3, 0),
+    (3, 1),
+    (2, 2),
+    (1, 3),
+    (0, 3),
+    (-1, 3),
+    (-2, 2),
+    (-3, 1),
+    (-3, 0),
+    (-3, -1),
+    (-2, -2),
+    (-1, -3),
+];
+
+/// True when the 16-bit circular mask has 9 contiguous set bits.
+fn has_arc9(m: u16) -> bool {
+    let m = u32::from(m) | (u32::from(m) << 16);
+    let a = m & (m >> 1);
+    let b = a & (a >> 2);
+    let c = b & (b >> 4);
+    (c & (m >> 8)) & 0xffff != 0
+}
+
+impl Detector {
+    /// A detector for images up to `max_w × max_h`.
+    pub fn new(params: DetectorParams, max_w: u32, max_h: u32) -> Self {
+        let px = max_w as usize * max_h as usize;
+        let touched = |n: usize| endo_core::image::touched(n, 0u8);
+        let mut pattern = Vec::with_capacity(ANGLE_BINS);
+        let base = brief_pattern();
+        for bin in 0..ANGLE_BINS {
+            let a = bin as f64 * std::f64::consts::TAU / ANGLE_BINS as f64;
+            let (s, c) = a.sin_cos();
+            let mut rot = [[0i8; 4]; 256];
+            for (r, p) in rot.iter_mut().zip(base.iter()) {
+                let turn = |x: f64, y: f64| ((c * x - s * y).round() as i8, (s * x + c * y).round() as i8);
+                let (ax, ay) = turn(f64::from(p[0]), f64::from(p[1]));
+                let (bx, by) = turn(f64::from(p[2]), f64::from(p[3]));
+                *r = [ax, ay, bx, by];
+            }
+            pattern.push(rot);
+        }
+        let mut umax = [0i32; PATCH_RADIUS as usize + 1];
+        for (v, u) in umax.iter_mut().enumerate() {
+            let r = f64::from(PATCH_RADIUS);
+            *u = (r * r - (v * v) as f64).max(0.0).sqrt().floor() as i32;
+        }
+        Self {
+            params,
+            threshold: params.fast_threshold.clamp(MIN_THRESHOLD, MAX_THRESHOLD),
+            gray: touched(px),
+            smooth: touched(px),
+            tmp: vec![0; px],
+            score: vec![0; px],
+            specular: vec![0; (max_w as usize + 1) * (max_h as usize + 1)],
+            raw: Vec::with_capacity(MAX_CANDIDATES),
+            nms: Vec::with_capacity(MAX_CANDIDATES),
+            kept: Vec::with_capacity(MAX_CANDIDATES),
+            pattern,
+            umax,
+        }
+    }
+
+    /// The threshold the next detection starts from.
+    pub fn threshold(&self) -> u8 {
+        self.threshold
+    }
+
+    /// The luminance image of the last detection.
+    pub fn gray(&self) -> &[u8] {
+        &self.gray
+    }
+
+    /// Detects keypoints in `img` where `allowed(x, y)` holds and writes them and their
+    /// descriptors into `keypoints` and `descriptors` (cleared first; never grown beyond
+    /// `max_features`). Images larger than the detector's maximum are refused with zero keypoints.
+    pub fn detect(
+        &mut self,
+        img: &RgbImage,
+        allowed: impl Fn(f32, f32) -> bool,
+        keypoints: &mut Vec<Keypoint>,
+        descriptors: &mut Vec<Descriptor>,
+    ) -> DetectionStats {
+        keypoints.clear();
+        descriptors.clear();
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let mut stats = DetectionStats { threshold: self.threshold, ..Default::default() };
+        if w * h > self.gray.len() || (w as i32) < 2 * BORDER + 1 || (h as i32) < 2 * BORDER + 1 {
+            return stats;
+        }
+        self.prepare(img, w, h);
+        self.fast(w, h);
+        stats.corners = self.nms.len();
+        self.select(w, h, &allowed);
+        stats.allowed = self.kept.len();
+        // Adapt to the corners in the allowed region (the anchor), not the whole image.
+        self.adapt(stats.allowed);
+
+        let cap = self.params.max_features.min(keypoints.capacity()).min(descriptors.capacity());
+        for i in 0..self.kept.len().min(cap) {
+            let c = self.kept[i];
+            let (x, y) = (i32::from(c.x), i32::from(c.y));
+            let (dx, dy) = self.subpixel(x, y, w);
+            let angle = self.orientation(x, y, w);
+            let d = self.describe(x, y, angle, w);
+            keypoints.push(Keypoint { x: x as f32 + dx, y: y as f32 + dy, score: f32::from(c.score), angle });
+            descriptors.push(d);
+        }
+        // Leave the score map zeroed for the next frame.
+        for c in &self.raw {
+            self.score[c.y as usize * w + c.x as usize] = 0;
+        }
+        stats
+    }
+
+    /// Luminance, its 5×5 box-smoothed copy (for BRIEF) and the integral image of highlights.
+    fn prepare(&mut self, img: &RgbImage, w: usize, h: usize) {
+        for y in 0..h {
+            let row = img.row(y as u32);
+            let g = &mut self.gray[y * w..(y + 1) * w];
+            for (o, px) in g.iter_mut().zip(row.chunks_exact(3)) {
+                *o = luma(px[0], px[1], px[2]);
+            }
+        }
+        // Horizontal 5-tap box sums with a running sum (edges clamped), then vertical sums of
+        // five rows, written as whole-row additions the compiler vectorises.
+        for y in 0..h {
+            let g = &self.gray[y * w..(y + 1) * w];
+            let t = &mut self.tmp[y * w..(y + 1) * w];
+            let at = |x: isize| u16::from(g[x.clamp(0, w as isize - 1) as usize]);
+            let mut s: u16 = (-2..=2).map(at).sum();
+            for (x, tx) in t.iter_mut().enumerate() {
+                *tx = s;
+                s = s + at(x as isize + 3) - at(x as isize - 2);
+            }
+        }
+        for y in 0..h {
+            let r = |k: isize| (y as isize + k).clamp(0, h as isize - 1) as usize * w;
+            let (r0, r1, r2, r3, r4) = (r(-2), r(-1), r(0), r(1), r(2));
+            let out = &mut self.smooth[y * w..(y + 1) * w];
+            let t = &self.tmp;
+            for (x, o) in out.iter_mut().enumerate() {
+                let s = u32::from(t[r0 + x])
+                    + u32::from(t[r1 + x])
+                    + u32::from(t[r2 + x])
+                    + u32::from(t[r3 + x])
+                    + u32::from(t[r4 + x]);
+                *o = ((s * 2622) >> 16) as u8; // s / 25
+            }
+        }
+        let level = self.params.specular_level;
+        let iw = w + 1;
+        self.specular[..iw].fill(0);
+        for y in 0..h {
+            let mut run = 0u32;
+            self.specular[(y + 1) * iw] = 0;
+            for x in 0..w {
+                run += u32::from(self.gray[y * w + x] >= level);
+                self.specular[(y + 1) * iw + x + 1] = self.specular[y * iw + x + 1] + run;
+            }
+        }
+    }
+
+    /// FAST-9 with a sum-of-excess score and 3×3 non-maximum suppression into `self.raw`.
+    fn fast(&mut self, w: usize, h: usize) {
+        let t = i16::from(self.threshold);
+        let offs: [isize; 16] = CIRCLE.map(|(dx, dy)| dy as isize * w as isize + dx as isize);
+        let b = BORDER as usize;
+        self.raw.clear();
+        let gray = &self.gray;
+        for y in b..h - b {
+            let row = &gray[y * w..(y + 1) * w];
+            let up = &gray[(y - 3) * w..(y - 2) * w];
+            let down = &gray[(y + 3) * w..(y + 4) * w];
+            for x in b..w - b {
+                let p = i16::from(row[x]);
+                let (hi, lo) = (p + t, p - t);
+                // A 9-pixel arc of 16 always contains pixel 0 or pixel 8 (straight above and
+                // below): most pixels are rejected by these two reads.
+                let (c0, c8) = (i16::from(up[x]), i16::from(down[x]));
+                if !(c0 > hi || c8 > hi || c0 < lo || c8 < lo) {
+                    continue;
+                }
+                let (c4, c12) = (i16::from(row[x + 3]), i16::from(row[x - 3]));
+                let nb = u8::from(c0 > hi) + u8::from(c4 > hi) + u8::from(c8 > hi) + u8::from(c12 > hi);
+                let nd = u8::from(c0 < lo) + u8::from(c4 < lo) + u8::from(c8 < lo) + u8::from(c12 < lo);
+                if nb < 2 && nd < 2 {
+                    continue;
+                }
+                let i = y * w + x;
+                let at = |k: usize| i16::from(gray[(i as isize + offs[k]) as usize]);
+                let (mut bright, mut dark) = (0u16, 0u16);
+                let (mut sb, mut sd) = (0u16, 0u16);
+                for k in 0..16 {
+                    let v = at(k);
+                    if v > hi {
+                        bright |= 1 << k;
+                        sb += (v - hi) as u16;
+                    } else if v < lo {
+                        dark |= 1 << k;
+                        sd += (lo - v) as u16;
+                    }
+                }
+                let s = if has_arc9(bright) { sb } else { 0 }.max(if has_arc9(dark) { sd } else { 0 });
+                if s > 0 && self.raw.len() < MAX_CANDIDATES {
+                    self.score[i] = s;
+                    self.raw.push(Candidate { x: x as u16, y: y as u16, cell: 0, score: s });
+                }
+            }
+        }
+        // The score map keeps every candidate's score until detect() clears it, for the
+        // sub-pixel fit.
+        let score = &self.score;
+        self.nms.clear();
+        for c in &self.raw {
+            let i = c.y as usize * w + c.x as usize;
+            let s = c.score;
+            let above = [i - w - 1, i - w, i - w + 1, i - 1];
+            let below = [i + 1, i + w - 1, i + w, i + w + 1];
+            if above.iter().all(|&j| score[j] < s) && below.iter().all(|&j| score[j] <= s) {
+                self.nms.push(*c);
+            }
+        }
+    }
+
+    /// Filters corners by region and highlights and keeps the strongest of each grid cell.
+    fn select(&mut self, w: usize, h: usize, allowed: &impl Fn(f32, f32) -> bool) {
+        let cell = self.params.grid_cell.max(1) as usize;
+        let cols = w.div_ceil(cell);
+        let iw = w + 1;
+        let g = SPECULAR_GUARD as usize;
+        self.kept.clear();
+        for c in &self.nms {
+            let (x, y) = (c.x as usize, c.y as usize);
+            let (x0, y0, x1, y1) = (x.saturating_sub(g), y.saturating_sub(g), (x + g + 1).min(w), (y + g + 1).min(h));
+            let sp = &self.specular;
+            let highlights = sp[y1 * iw + x1] + sp[y0 * iw + x0] - sp[y0 * iw + x1] - sp[y1 * iw + x0];
+            if highlights == 0 && allowed(x as f32, y as f32) {
+                self.kept.push(Candidate { cell: ((y / cell) * cols + x / cell) as u32, ..*c });
+            }
+        }
+        if self.kept.is_empty() {
+            return;
+        }
+        self.kept.sort_unstable_by(|a, b| a.cell.cmp(&b.cell).then(b.score.cmp(&a.score)));
+        let mut occupied = 0usize;
+        let mut last = u32::MAX;
+        for c in &self.kept {
+            if c.cell != last {
+                occupied += 1;
+                last = c.cell;
+            }
+        }
+        let quota = self.params.max_features.div_ceil(occupied).max(1);
+        let mut n = 0usize;
+        let (mut last, mut in_cell) = (u32::MAX, 0usize);
+        for i in 0..self.kept.len() {
+            let c = self.kept[i];
+            if c.cell != last {
+                last = c.cell;
+                in_cell = 0;
+            }
+            if in_cell < quota {
+                self.kept[n] = c;
+                n += 1;
+            }
+            in_cell += 1;
+        }
+        self.kept.truncate(n);
+        self.kept.sort_unstable_by(|a, b| b.score.cmp(&a.score).then(a.y.cmp(&b.y)).then(a.x.cmp(&b.x)));
+        self.kept.truncate(self.params.max_features);
+    }
+
+    /// Moves the threshold towards 2 to 6 corners per wanted keypoint.
+    fn adapt(&mut self, corners: usize) {
+        let want = self.params.max_features;
+        if corners < 2 * want && self.threshold > MIN_THRESHOLD {
+            self.threshold -= 1;
+        } else if corners > 6 * want && self.threshold < MAX_THRESHOLD {
+            self.threshold += 1;
+        }
+    }
+
+    /// Parabolic sub-pixel offset of the score peak.
+    fn subpixel(&self, x: i32, y: i32, w: usize) -> (f32, f32) {
+        let s = |dx: i32, dy: i32| f32::from(self.score[(y + dy) as usize * w + (x + dx) as usize]);
+        let c = s(0, 0);
+        let fit = |a: f32, b: f32| {
+            let d = 2.0 * c - a - b;
+            if d > 0.0 { (0.5 * (b - a) / d).clamp(-0.5, 0.5) } else { 0.0 }
+        };
+        (fit(s(-1, 0), s(1, 0)), fit(s(0, -1), s(0, 1)))
+    }
+
+    /// Intensity-centroid orientation over the circular patch.
+    fn orientation(&self, x: i32, y: i32, w: usize) -> f32 {
+        let (mut m01, mut m10) = (0i64, 0i64);
+        let at = |dx: i32, dy: i32| i64::from(self.gray[(y + dy) as usize * w + (x + dx) as usize]);
+        for u in -PATCH_RADIUS..=PATCH_RADIUS {
+            m10 += i64::from(u) * at(u, 0);
+        }
+        for v in 1..=PATCH_RADIUS {
+            let r = self.umax[v as usize];
+            for u in -r..=r {
+                let (a, b) = (at(u, v), at(u, -v));
+                m10 += i64::from(u) * (a + b);
+                m01 += i64::from(v) * (a - b);
+            }
+        }
+        (m01 as f32).atan2(m10 as f32)
+    }
+
+    /// Steered BRIEF on the smoothed image.
+    fn describe(&self, x: i32, y: i32, angle: f32, w: usize) -> Descriptor {
+        let turns = angle.rem_euclid(std::f32::consts::TAU) / std::f32::consts::TAU;
+        let bin = ((turns * ANGLE_BINS as f32).round() as usize) % ANGLE_BINS;
+        let pat = &self.pattern[bin];
+        let at = |dx: i8, dy: i8| self.smooth[(y + i32::from(dy)) as usize * w + (x + i32::from(dx)) as usize];
+        let mut d = [0u64; 4];
+        for (k, p) in pat.iter().enumerate() {
+            if at(p[0], p[1]) < at(p[2], p[3]) {
+                d[k / 64] |= 1 << (k % 64);
+            }
+        }
+        d
+    }
+}
+
+/// 256 test pairs inside a radius-13 disc, Gaussian-distributed around the centre (σ = 31/5,
+/// as in BRIEF), from a fixed-seed generator so every build and run uses the same pattern.
+fn brief_pattern() -> Vec<[i8; 4]> {
+    let mut state = 0x2f6b_1d3a_77c9_0e15u64;
+    let mut uniform = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    };
+    let mut gauss = move || {
+        let (u, v) = (uniform(), uniform());
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos() * 31.0 / 5.0
+    };
+    let mut point = move || loop {
+        let (x, y) = (gauss().round(), gauss().round());
+        if x * x + y * y <= 13.0 * 13.0 {
+            return (x as i8, y as i8);
+        }
+    };
+    let mut out = Vec::with_capacity(256);
+    while out.len() < 256 {
+        let (a, b) = (point(), point());
+        if a != b {
+            out.push([a.0, a.1, b.0, b.1]);
+        }
+    }
+    out
+}
+
+/// Hamming distance of two descriptors.
+#[inline]
+pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
+    (a[0] ^ b[0]).count_ones() + (a[1] ^ b[1]).count_ones() + (a[2] ^ b[2]).count_ones() + (a[3] ^ b[3]).count_ones()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params() -> DetectorParams {
+        DetectorParams { max_features: 300, fast_threshold: 12, grid_cell: 32, specular_level: 235 }
+    }
+
+    /// A textured test image: a smooth random field of blobs.
+    fn texture(w: u32, h: u32, shift: (i32, i32)) -> RgbImage {
+        let mut img = RgbImage::new(w, h);
+        let b = img.as_bytes_mut();
+        for y in 0..h as i32 {
+            for x in 0..w as i32 {
+                let (u, v) = ((x - shift.0) as f64, (y - shift.1) as f64);
+                let f = (u * 0.21).sin() * (v * 0.17).cos()
+                    + (u * 0.05 + v * 0.11).sin() * 0.7
+                    + ((u * 0.37).cos() * (v * 0.29).sin()) * 0.5;
+                let g = (110.0 + 60.0 * f).clamp(0.0, 255.0) as u8;
+                let i = (y as usize * w as usize + x as usize) * 3;
+                b[i..i + 3].copy_from_slice(&[g, g, g]);
+            }
+        }
+        img
+    }
+
+    #[test]
+    fn arc_test_needs_nine_contiguous_pixels_across_the_wrap() {
+        assert!(has_arc9(0b0000_0001_1111_1111));
+        assert!(has_arc9(0b1111_1000_0000_1111)); // 5 + 4 across the wrap
+        assert!(!has_arc9(0b0000_0000_1111_1111));
+        assert!(!has_arc9(0b1010_1010_1010_1010));
+    }
+
+    #[test]
+    fn textured_images_give_spread_keypoints_and_flat_ones_none() {
+        let mut det = Detector::new(params(), 320, 240);
+        let (mut kp, mut ds) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        det.detect(&texture(320, 240, (0, 0)), |_, _| true, &mut kp, &mut ds);
+        assert!(kp.len() > 100, "only {} keypoints", kp.len());
+        assert_eq!(kp.len(), ds.len());
+        let left = kp.iter().filter(|k| k.x < 160.0).count();
+        assert!(
+            left > kp.len() / 4 && left < kp.len() * 3 / 4,
+            "the grid should spread keypoints: {left}/{}",
+            kp.len()
+        );
+        let mut flat = RgbImage::new(320, 240);
+        flat.as_bytes_mut().fill(90);
+        for _ in 0..100 {
+            det.detect(&flat, |_, _| true, &mut kp, &mut ds);
+            assert!(kp.is_empty());
+        }
+        assert_eq!(det.threshold(), MIN_THRESHOLD, "no corners should lower the threshold to its floor");
+    }
+
+    #[test]
+    fn the_region_and_highlights_exclude_keypoints() {
+        let mut det = Detector::new(params(), 320, 240);
+        let (mut kp, mut ds) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        det.detect(&texture(320, 240, (0, 0)), |x, _| x > 200.0, &mut kp, &mut ds);
+        assert!(!kp.is_empty() && kp.iter().all(|k| k.x > 199.0));
+        let mut img = texture(320, 240, (0, 0));
+        for y in 100..140u32 {
+            for x in 100..140u32 {
+                let i = (y as usize * 320 + x as usize) * 3;
+                img.as_bytes_mut()[i..i + 3].fill(255);
+            }
+        }
+        det.detect(&img, |_, _| true, &mut kp, &mut ds);
+        // The square covers 100..140; the guard is 6 px, sub-pixel offsets up to 0.5 px.
+        let near = kp.iter().filter(|k| k.x > 94.5 && k.x < 145.5 && k.y > 94.5 && k.y < 145.5).count();
+        assert_eq!(near, 0, "no keypoint next to the highlight");
+    }
+
+    #[test]
+    fn a_shifted_image_gives_the_same_descriptors_at_shifted_places() {
+        let mut det = Detector::new(params(), 320, 240);
+        let (mut ka, mut da) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        let (mut kb, mut db) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        det.detect(&texture(320, 240, (0, 0)), |_, _| true, &mut ka, &mut da);
+        det.detect(&texture(320, 240, (7, -4)), |_, _| true, &mut kb, &mut db);
+        let (mut same, mut close) = (0, 0);
+        for (k, d) in ka.iter().zip(&da) {
+            let twin = kb.iter().zip(&db).find(|(q, _)| (q.x - k.x - 7.0).abs() < 0.6 && (q.y - k.y + 4.0).abs() < 0.6);
+            if let Some((_, e)) = twin {
+                same += 1;
+                close += usize::from(hamming(d, e) < 40);
+            }
+        }
+        assert!(same > 50, "only {same} corners found again after a shift");
+        assert!(close * 10 >= same * 9, "only {close} of {same} shifted corners kept their descriptor");
+    }
+}

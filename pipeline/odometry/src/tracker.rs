@@ -1,0 +1,497 @@
+//! The tracker stage: anchored Kabsch odometry on every frame.
+//!
+//! Per frame: keypoints on the preprocessed image (optionally only on the static anchor), depth
+//! at each keypoint from the [`DepthProvider`], lifting to 3D through the undistorted camera
+//! model, matching against the current keyframe, Kabsch inside RANSAC, refinement on the inliers,
+//! plausibility checks, and the pose `T_world_camera = T_world_keyframe · T_keyframe_camera` with
+//! the first frame's camera as the world frame.
+//!
+//! Measuring against a keyframe rather than only the previous frame keeps the error from
+//! growing with every frame while the camera stays near the keyframe; when the keyframe cannot
+//! be matched, the previous frame is tried and the current frame becomes the new keyframe. A
+//! frame without a trustworthy pose is `Lost` (never a guessed or NaN pose); the following frames
+//! are matched against the last keyframe again, and after `reinit_after_lost` lost frames
+//! tracking restarts with a new segment at the last known pose. New keyframes are made when the
+//! overlap with the keyframe, the distance or the rotation from it, or the time since it cross
+//! the configured thresholds; they feed the keyframe path (the enhancer, the map).
+//!
+//! Everything is allocated in [`Tracker::new`]; `process` allocates nothing with ground-truth
+//! depth (tract allocates inside a network run).
+
+use crate::depth::DepthProvider;
+use crate::features::{Descriptor, Detector, DetectorParams, Keypoint, PATCH_RADIUS};
+use crate::kabsch::{Ransac, RansacParams};
+use crate::matcher::{Match, MatchParams, Matcher};
+use config::{AnchorMode, IntrinsicsSource, OdometryConfig};
+use endo_core::camera::CameraModel;
+use endo_core::frame::{Frame, PoseEstimate, TrackState};
+use endo_core::stage::{Stage, StageError};
+use nalgebra::{Isometry3, Point3};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Counters of the tracker, readable from any thread.
+#[derive(Debug, Default)]
+pub struct TrackerCounters {
+    /// Frames with a measured pose.
+    pub tracked: AtomicU64,
+    /// Frames without a pose.
+    pub lost: AtomicU64,
+    /// Keyframes made.
+    pub keyframes: AtomicU64,
+    /// Times tracking came back after being lost, against the last keyframe.
+    pub recoveries: AtomicU64,
+    /// Track segments started (the first one included).
+    pub segments: AtomicU64,
+    /// Poses taken from the previous frame because the keyframe could not be matched.
+    pub fallbacks: AtomicU64,
+}
+
+/// The keypoints of one frame with their descriptors and 3D points (camera frame).
+#[derive(Debug)]
+struct Features {
+    kp: Vec<Keypoint>,
+    desc: Vec<Descriptor>,
+    pts: Vec<Point3<f64>>,
+    valid3d: usize,
+}
+
+impl Features {
+    fn with_capacity(n: usize) -> Self {
+        Self { kp: Vec::with_capacity(n), desc: Vec::with_capacity(n), pts: Vec::with_capacity(n), valid3d: 0 }
+    }
+    fn copy_from(&mut self, o: &Features) {
+        self.kp.clear();
+        self.kp.extend_from_slice(&o.kp);
+        self.desc.clear();
+        self.desc.extend_from_slice(&o.desc);
+        self.pts.clear();
+        self.pts.extend_from_slice(&o.pts);
+        self.valid3d = o.valid3d;
+    }
+}
+
+#[derive(Debug)]
+struct Reference {
+    feats: Features,
+    pose: Isometry3<f64>,
+    id: u32,
+    t_source_s: f64,
+    present: bool,
+    /// Inliers of the first frame registered against this keyframe: the support a fresh
+    /// keyframe has, against which the overlap of later frames is measured.
+    base_inliers: usize,
+}
+
+/// The outcome of registering the current frame against a reference.
+#[derive(Debug, Clone, Copy)]
+struct Registration {
+    /// `T_reference_current`.
+    ref_from_cur: Isometry3<f64>,
+    matches: usize,
+    inliers: usize,
+    rms_mm: f64,
+}
+
+/// Anchored Kabsch odometry as a pipeline stage.
+pub struct Tracker {
+    cfg: OdometryConfig,
+    intrinsics: IntrinsicsSource,
+    camera: CameraModel,
+    depth: Box<dyn DepthProvider>,
+    detector: Detector,
+    matcher: Matcher,
+    ransac: Ransac,
+    cur: Features,
+    prev: Reference,
+    kf: Reference,
+    matches: Vec<Match>,
+    predicted: Vec<Keypoint>,
+    velocity: Option<Isometry3<f64>>,
+    p: Vec<Point3<f64>>,
+    q: Vec<Point3<f64>>,
+    last_pose: Isometry3<f64>,
+    lost_run: u32,
+    segment: u32,
+    started: bool,
+    next_kf_id: u32,
+    counters: Arc<TrackerCounters>,
+}
+
+impl std::fmt::Debug for Tracker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tracker").field("depth", &self.depth.name()).field("segment", &self.segment).finish()
+    }
+}
+
+fn nan_point() -> Point3<f64> {
+    Point3::new(f64::NAN, f64::NAN, f64::NAN)
+}
+
+fn finite(t: &Isometry3<f64>) -> bool {
+    t.translation.vector.iter().all(|v| v.is_finite()) && t.rotation.coords.iter().all(|v| v.is_finite())
+}
+
+impl Tracker {
+    /// A tracker for frames up to `max_w × max_h` with the given camera and depth provider.
+    /// `camera` is used when `intrinsics` is `Config`; with `Source`, each frame's ground-truth
+    /// intrinsics are used.
+    pub fn new(
+        cfg: &OdometryConfig,
+        intrinsics: IntrinsicsSource,
+        camera: CameraModel,
+        depth: Box<dyn DepthProvider>,
+        max_w: u32,
+        max_h: u32,
+    ) -> Self {
+        let n = cfg.max_features.clamp(1, config::MAX_FEATURES);
+        let params = DetectorParams {
+            max_features: n,
+            fast_threshold: cfg.fast_threshold,
+            grid_cell: cfg.grid_cell,
+            specular_level: cfg.specular_level,
+        };
+        let reference = || Reference {
+            feats: Features::with_capacity(n),
+            pose: Isometry3::identity(),
+            id: 0,
+            t_source_s: 0.0,
+            present: false,
+            base_inliers: 0,
+        };
+        Self {
+            cfg: cfg.clone(),
+            intrinsics,
+            camera,
+            depth,
+            detector: Detector::new(params, max_w, max_h),
+            matcher: Matcher::with_capacity(n),
+            ransac: Ransac::with_capacity(n),
+            cur: Features::with_capacity(n),
+            prev: reference(),
+            kf: reference(),
+            matches: Vec::with_capacity(n),
+            predicted: Vec::with_capacity(n),
+            velocity: None,
+            p: Vec::with_capacity(n),
+            q: Vec::with_capacity(n),
+            last_pose: Isometry3::identity(),
+            lost_run: 0,
+            segment: 0,
+            started: false,
+            next_kf_id: 0,
+            counters: Arc::default(),
+        }
+    }
+
+    /// The tracker's counters (share them with a status display before starting the pipeline).
+    pub fn counters(&self) -> Arc<TrackerCounters> {
+        Arc::clone(&self.counters)
+    }
+
+    fn ransac_params(&self) -> RansacParams {
+        RansacParams {
+            inlier_mm: self.cfg.inlier_mm,
+            inlier_rel: self.cfg.inlier_rel + self.depth.relative_error(),
+            max_iterations: self.cfg.ransac_max_iterations,
+            confidence: self.cfg.ransac_confidence,
+        }
+    }
+
+    /// Detects keypoints and lifts them to 3D. Returns false when the frame cannot be used.
+    fn extract(&mut self, frame: &Frame) -> Result<bool, StageError> {
+        let err = |reason: String| StageError::Frame { stage: "track", seq: frame.stamp.seq, reason };
+        if self.intrinsics == IntrinsicsSource::Source {
+            if !frame.truth.valid {
+                return Err(err(
+                    "camera.intrinsics = \"source\" but this source gives no intrinsics; set camera.intrinsics = \"config\" and fx, fy, cx, cy".into(),
+                ));
+            }
+            self.camera = CameraModel::pinhole(&frame.truth.intrinsics);
+        }
+        self.depth.prepare(frame).map_err(|e| err(e.to_string()))?;
+        let crop = frame.crop;
+        let (x0, y0) = (crop.x0 as f32, crop.y0 as f32);
+        let inner = crop.radius - PATCH_RADIUS as f32 - 2.0;
+        let anchor = self.cfg.anchor;
+        let region = self.cfg.region.map(|v| v as f32);
+        let truth = &frame.truth;
+        let (tw, th) = (truth.intrinsics.width as i64, truth.intrinsics.height as i64);
+        let on_tool = |u: f32, v: f32| {
+            // The keypoint and points 4 px around it on the tool: its patch sees the tool, not
+            // the moving background behind the tool's edge.
+            [(0i64, 0i64), (-4, 0), (4, 0), (0, -4), (0, 4)].iter().all(|&(dx, dy)| {
+                let (x, y) = (u.round() as i64 + dx, v.round() as i64 + dy);
+                x >= 0
+                    && y >= 0
+                    && x < tw
+                    && y < th
+                    && truth.tool_mask.get((y * tw + x) as usize).is_some_and(|&m| m > 127)
+            })
+        };
+        let allowed = |x: f32, y: f32| {
+            if crop.radius > 0.0 {
+                let (dx, dy) = (x - crop.cx, y - crop.cy);
+                if dx * dx + dy * dy > inner * inner || inner <= 0.0 {
+                    return false;
+                }
+            }
+            let (u, v) = (x + x0, y + y0);
+            match anchor {
+                AnchorMode::None => true,
+                AnchorMode::ToolMask => truth.valid && on_tool(u, v),
+                AnchorMode::Region => {
+                    u >= region[0] + 4.0 && v >= region[1] + 4.0 && u < region[2] - 4.0 && v < region[3] - 4.0
+                }
+            }
+        };
+        self.detector.detect(&frame.pre, allowed, &mut self.cur.kp, &mut self.cur.desc);
+        self.cur.pts.clear();
+        self.cur.valid3d = 0;
+        for k in &self.cur.kp {
+            let (u, v) = (k.x + x0, k.y + y0);
+            let p = match self.depth.depth_at(frame, u, v) {
+                Some(z) => self.camera.lift(f64::from(u), f64::from(v), f64::from(z)),
+                None => nan_point(),
+            };
+            let valid = p.coords.iter().all(|c| c.is_finite());
+            self.cur.valid3d += usize::from(valid);
+            self.cur.pts.push(if valid { p } else { nan_point() });
+        }
+        Ok(self.cur.valid3d >= self.cfg.min_inliers)
+    }
+
+    /// Registers the current features against `reference` (its keyframe or the previous frame).
+    fn register(
+        &mut self,
+        use_keyframe: bool,
+        seed: u64,
+        guide: Option<(Isometry3<f64>, f32, f32)>,
+    ) -> Option<Registration> {
+        let r = if use_keyframe { &self.kf } else { &self.prev };
+        let mut mp = MatchParams {
+            ratio: self.cfg.ratio as f32,
+            max_hamming: self.cfg.max_hamming,
+            max_disparity_px: f32::INFINITY,
+        };
+        let train = if let Some((predicted, x0, y0)) = guide {
+            // Guided matching: where each reference keypoint should appear if the camera keeps
+            // its velocity; candidates farther than the search radius are not compared. This
+            // keeps repeated texture (a staple cartridge, printed rings) from winning the ratio
+            // test against its neighbours.
+            let cur_from_ref = predicted.inverse() * r.pose;
+            self.predicted.clear();
+            for (k, p) in r.feats.kp.iter().zip(&r.feats.pts) {
+                let mut g = *k;
+                let c = cur_from_ref * p;
+                if c.z.is_finite() && c.z > 1e-3 {
+                    let px = self.camera.project_normalised(c.x / c.z, c.y / c.z);
+                    (g.x, g.y) = (px.x as f32 - x0, px.y as f32 - y0);
+                } else {
+                    (g.x, g.y) = (1e9, 1e9);
+                }
+                self.predicted.push(g);
+            }
+            mp.max_disparity_px = self.cfg.search_radius_px;
+            &self.predicted[..]
+        } else {
+            &r.feats.kp[..]
+        };
+        self.matcher.match_into((&self.cur.kp, &self.cur.desc), (train, &r.feats.desc), &mp, &mut self.matches);
+        self.p.clear();
+        self.q.clear();
+        for m in &self.matches {
+            let (a, b) = (r.feats.pts[usize::from(m.train)], self.cur.pts[usize::from(m.query)]);
+            if a.z.is_finite() && b.z.is_finite() {
+                self.p.push(a);
+                self.q.push(b);
+            }
+        }
+        let n = self.p.len();
+        if n < self.cfg.min_inliers {
+            return None;
+        }
+        self.ransac.seed(seed);
+        let prm = self.ransac_params();
+        // q ≈ T p: T maps reference camera coordinates to current ones.
+        let fit = self.ransac.fit(&self.p, &self.q, &prm, self.cfg.min_inliers)?;
+        if (fit.inliers as f64) < self.cfg.min_inlier_ratio * n as f64 || !finite(&fit.transform) {
+            return None;
+        }
+        Some(Registration {
+            ref_from_cur: fit.transform.inverse(),
+            matches: n,
+            inliers: fit.inliers,
+            rms_mm: fit.rms_mm,
+        })
+    }
+
+    /// True when the step from the previous pose to `pose` is physically plausible.
+    fn plausible(&self, pose: &Isometry3<f64>) -> bool {
+        if !finite(pose) {
+            return false;
+        }
+        if !self.prev.present {
+            return true;
+        }
+        let step = self.prev.pose.inverse() * pose;
+        step.translation.vector.norm() <= self.cfg.max_step_mm
+            && step.rotation.angle().to_degrees() <= self.cfg.max_step_deg
+    }
+
+    fn make_keyframe(&mut self, frame: &Frame, pose: Isometry3<f64>) -> u32 {
+        self.kf.feats.copy_from(&self.cur);
+        self.kf.pose = pose;
+        self.kf.id = self.next_kf_id;
+        self.kf.t_source_s = frame.stamp.t_source_s;
+        self.kf.present = true;
+        self.kf.base_inliers = 0;
+        self.next_kf_id = self.next_kf_id.wrapping_add(1);
+        self.counters.keyframes.fetch_add(1, Ordering::Relaxed);
+        self.kf.id
+    }
+
+    fn track(&mut self, frame: &Frame, out: &mut PoseEstimate) -> Result<(), StageError> {
+        let usable = self.extract(frame)?;
+        out.features = self.cur.kp.len() as u32;
+        out.features_3d = self.cur.valid3d as u32;
+        if !usable {
+            return Ok(());
+        }
+        if !self.kf.present {
+            // Start a segment: the first one at the world origin, later ones at the last pose.
+            if self.started {
+                self.segment += 1;
+            }
+            self.started = true;
+            self.counters.segments.fetch_add(1, Ordering::Relaxed);
+            let pose = self.last_pose;
+            out.keyframe_id = self.make_keyframe(frame, pose);
+            out.keyframe = true;
+            out.state = TrackState::Initialised;
+            out.world_from_camera = pose;
+            out.segment = self.segment;
+            return Ok(());
+        }
+        let seed = frame.stamp.seq;
+        let mut from_keyframe = true;
+        let guide = match (self.prev.present, self.velocity) {
+            (true, Some(v)) if self.cfg.search_radius_px > 0.0 => {
+                Some((self.prev.pose * v, frame.crop.x0 as f32, frame.crop.y0 as f32))
+            }
+            _ => None,
+        };
+        let mut reg =
+            guide.and_then(|g| self.register(true, seed, Some(g))).map(|r| (r, self.kf.pose * r.ref_from_cur));
+        if let Some((_, pose)) = reg
+            && !self.plausible(&pose)
+        {
+            reg = None;
+        }
+        if reg.is_none() {
+            reg = self.register(true, seed, None).map(|r| (r, self.kf.pose * r.ref_from_cur));
+        }
+        if let Some((_, pose)) = reg
+            && !self.plausible(&pose)
+        {
+            reg = None;
+        }
+        if reg.is_none() && self.prev.present && self.prev.id != u32::MAX {
+            from_keyframe = false;
+            reg = self.register(false, seed ^ 0x5555, None).map(|r| (r, self.prev.pose * r.ref_from_cur));
+            if let Some((_, pose)) = reg
+                && !self.plausible(&pose)
+            {
+                reg = None;
+            }
+        }
+        let Some((r, pose)) = reg else { return Ok(()) };
+        out.state = TrackState::Tracking;
+        out.world_from_camera = pose;
+        out.matches = r.matches as u32;
+        out.inliers = r.inliers as u32;
+        out.residual_mm = r.rms_mm as f32;
+        out.segment = self.segment;
+        out.keyframe_id = self.kf.id;
+        let k = &self.cfg.keyframe;
+        let from_kf = self.kf.pose.inverse() * pose;
+        // Overlap: the support left, relative to the support the keyframe had on the first frame
+        // measured against it. Relative, so that anchored mode (few keypoints on the tool) and
+        // unanchored mode (the whole view) use the same threshold.
+        if from_keyframe && self.kf.base_inliers == 0 {
+            self.kf.base_inliers = r.inliers;
+        }
+        let overlap = if from_keyframe { r.inliers as f64 / self.kf.base_inliers.max(1) as f64 } else { 0.0 };
+        let new_kf = !from_keyframe
+            || overlap < k.min_overlap
+            || from_kf.translation.vector.norm() > k.max_translation_mm
+            || from_kf.rotation.angle().to_degrees() > k.max_rotation_deg
+            || (k.max_interval_s > 0.0 && frame.stamp.t_source_s - self.kf.t_source_s > k.max_interval_s);
+        if !from_keyframe {
+            self.counters.fallbacks.fetch_add(1, Ordering::Relaxed);
+        }
+        if new_kf {
+            out.keyframe_id = self.make_keyframe(frame, pose);
+            out.keyframe = true;
+        }
+        Ok(())
+    }
+}
+
+impl Stage for Tracker {
+    fn name(&self) -> &'static str {
+        "track"
+    }
+
+    fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
+        let mut out = PoseEstimate { state: TrackState::Lost, segment: self.segment, ..PoseEstimate::default() };
+        let result = self.track(frame, &mut out);
+        if out.has_pose() {
+            if self.lost_run > 0 && out.state == TrackState::Tracking {
+                self.counters.recoveries.fetch_add(1, Ordering::Relaxed);
+            }
+            self.lost_run = 0;
+            self.last_pose = out.world_from_camera;
+            self.counters.tracked.fetch_add(1, Ordering::Relaxed);
+            // Constant-velocity prediction for guided matching on the next frame.
+            self.velocity = self.prev.present.then(|| self.prev.pose.inverse() * out.world_from_camera);
+            // The current frame becomes the previous one.
+            std::mem::swap(&mut self.prev.feats, &mut self.cur);
+            self.prev.pose = out.world_from_camera;
+            self.prev.present = true;
+            // Marks whether the previous frame is the keyframe itself (then there is no point
+            // in falling back to it).
+            self.prev.id = if out.keyframe { u32::MAX } else { 0 };
+        } else {
+            out.state = TrackState::Lost;
+            out.world_from_camera = self.last_pose;
+            self.counters.lost.fetch_add(1, Ordering::Relaxed);
+            self.lost_run += 1;
+            // A lost frame is no reference: the next frame goes back to the keyframe, unguided.
+            self.prev.present = false;
+            self.velocity = None;
+            if self.lost_run >= self.cfg.reinit_after_lost && self.kf.present {
+                self.kf.present = false;
+            }
+        }
+        frame.pose = out;
+        result
+    }
+}
+
+/// The live counters as the status line shows them.
+impl std::fmt::Display for TrackerCounters {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        let (tracked, lost) = (get(&self.tracked), get(&self.lost));
+        write!(
+            f,
+            "track {:.1}% ({} lost), {} keyframes, {} recoveries, {} segments",
+            100.0 * tracked as f64 / (tracked + lost).max(1) as f64,
+            lost,
+            get(&self.keyframes),
+            get(&self.recoveries),
+            get(&self.segments)
+        )
+    }
+}
