@@ -128,6 +128,26 @@ impl std::fmt::Debug for Scene {
     }
 }
 
+/// The periodic detail tile of the wall for scene hash `s`: capillaries, bumps and mottle.
+fn detail_tile(s: u32) -> Vec<DetailTexel> {
+    let cells = (DETAIL_MM * DETAIL_FREQ) as i32;
+    let mut detail_tile = Vec::with_capacity(DETAIL_TEXELS * DETAIL_TEXELS);
+    for j in 0..DETAIL_TEXELS {
+        for i in 0..DETAIL_TEXELS {
+            let (x, y) = (i as f32 / DETAIL_TEXELS as f32 * DETAIL_MM, j as f32 / DETAIL_TEXELS as f32 * DETAIL_MM);
+            let (fx, fy) = (x * DETAIL_FREQ, y * DETAIL_FREQ);
+            let c = perlin2_periodic(s ^ 0x3333, fx, fy, cells);
+            let b = perlin2_periodic(s ^ 0x0b0b, fx, fy, cells);
+            detail_tile.push(DetailTexel {
+                capillary: (c.0, c.1 * DETAIL_FREQ, c.2 * DETAIL_FREQ),
+                bump: (b.1, b.2),
+                mottle: b.0,
+            });
+        }
+    }
+    detail_tile
+}
+
 impl Scene {
     /// Builds the cavity and tool for `seed` (about 0.2 s: the wall table is computed here).
     pub fn new(seed: u64, breathing: bool, with_tool: bool) -> Self {
@@ -181,21 +201,7 @@ impl Scene {
             }
         }
         let radius: Vec<f32> = wall.iter().map(|t| t.r).collect();
-        let cells = (DETAIL_MM * DETAIL_FREQ) as i32;
-        let mut detail_tile = Vec::with_capacity(DETAIL_TEXELS * DETAIL_TEXELS);
-        for j in 0..DETAIL_TEXELS {
-            for i in 0..DETAIL_TEXELS {
-                let (x, y) = (i as f32 / DETAIL_TEXELS as f32 * DETAIL_MM, j as f32 / DETAIL_TEXELS as f32 * DETAIL_MM);
-                let (fx, fy) = (x * DETAIL_FREQ, y * DETAIL_FREQ);
-                let c = perlin2_periodic(s ^ 0x3333, fx, fy, cells);
-                let b = perlin2_periodic(s ^ 0x0b0b, fx, fy, cells);
-                detail_tile.push(DetailTexel {
-                    capillary: (c.0, c.1 * DETAIL_FREQ, c.2 * DETAIL_FREQ),
-                    bump: (b.1, b.2),
-                    mottle: b.0,
-                });
-            }
-        }
+        let detail_tile = detail_tile(s);
         let min_wall_radius = radius.iter().copied().fold(f32::INFINITY, f32::min);
         let mut scene = Self { seed: s, wall, radius, min_wall_radius, detail_tile, breathing, tool: None };
         if with_tool {

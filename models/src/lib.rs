@@ -310,13 +310,18 @@ impl Tiler {
                 return Err(e);
             }
         }
+        self.write_blended(out);
+        Ok(())
+    }
+
+    /// The blended tiles, normalised by their weights, as RGB8 into `out`.
+    fn write_blended(&self, out: &mut [u8]) {
         for (g, &ws) in self.wsum.iter().enumerate() {
             for c in 0..3 {
                 let v = self.acc[g * 3 + c] / ws.max(1e-6);
                 out[g * 3 + c] = (v * 255.0 + 0.5).clamp(0.0, 255.0) as u8;
             }
         }
-        Ok(())
     }
 }
 

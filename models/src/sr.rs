@@ -50,6 +50,66 @@ fn concrete(fact: &TypedFact) -> Option<Vec<usize>> {
     fact.shape.as_concrete().map(<[usize]>::to_vec)
 }
 
+/// The tile and state shapes a model's inputs and outputs declare, checked against the
+/// contract.
+struct Shapes {
+    lr: Vec<usize>,
+    st: Vec<usize>,
+    scale: usize,
+    lr_first: bool,
+    hr_first: bool,
+}
+
+/// Checks the contract of an OmDF-SR graph: `lr` float32 `[1, 3, TH, TW]` and `state_in`
+/// `[1, N, C]` in, `hr` `[1, 3, TH·s, TW·s]` and `state_out` `[1, N, C]` out.
+fn check_contract(model: &TypedModel, file: &Path) -> Result<Shapes, ModelError> {
+    let parse = |e: TractError| ModelError::Parse { file: file.to_path_buf(), reason: format!("{e:#}") };
+    let contract = |reason: String| ModelError::Contract { file: file.to_path_buf(), reason };
+    const SHAPE: &str = "the contract is lr float32 [1, 3, TH, TW] and state_in [1, N, C] in, \
+                         hr [1, 3, TH*s, TW*s] (s = 2 or 4) and state_out [1, N, C] out";
+    if model.inputs.len() != 2 || model.outputs.len() != 2 {
+        return Err(contract(format!(
+            "has {} inputs and {} outputs; {SHAPE}",
+            model.inputs.len(),
+            model.outputs.len()
+        )));
+    }
+    let mut ins = Vec::new();
+    for i in 0..2 {
+        let f = model.input_fact(i).map_err(parse)?;
+        let shape =
+            concrete(f).ok_or_else(|| contract(format!("input {i} has no fixed shape ({:?}); {SHAPE}", f.shape)))?;
+        if f.datum_type != f32::datum_type() {
+            return Err(contract(format!("input {i} is {:?}; {SHAPE}", f.datum_type)));
+        }
+        ins.push(shape);
+    }
+    let lr_first = ins[0].len() == 4;
+    let (lr, st) = if lr_first { (&ins[0], &ins[1]) } else { (&ins[1], &ins[0]) };
+    if lr.len() != 4 || lr[0] != 1 || lr[1] != 3 || lr[2] < 8 || lr[3] < 8 || lr[2] > 2048 || lr[3] > 2048 {
+        return Err(contract(format!("input shapes {ins:?}; {SHAPE}")));
+    }
+    if st.len() != 3 || st[0] != 1 || st[1] == 0 || st[2] == 0 || st[1] * st[2] > 65_536 {
+        return Err(contract(format!("input shapes {ins:?}; {SHAPE}")));
+    }
+    let mut outs = Vec::new();
+    for i in 0..2 {
+        let f = model.output_fact(i).map_err(parse)?;
+        let shape = concrete(f).ok_or_else(|| contract(format!("output {i} has no fixed shape; {SHAPE}")))?;
+        outs.push(shape);
+    }
+    let hr_first = outs[0].len() == 4;
+    let (hr, so) = if hr_first { (&outs[0], &outs[1]) } else { (&outs[1], &outs[0]) };
+    let scale = if hr.len() == 4 && lr[2] > 0 { hr[2] / lr[2] } else { 0 };
+    if hr.len() != 4 || hr[1] != 3 || !(scale == 2 || scale == 4) || hr[2] != lr[2] * scale || hr[3] != lr[3] * scale {
+        return Err(contract(format!("output shapes {outs:?} for input shapes {ins:?}; {SHAPE}")));
+    }
+    if so != st {
+        return Err(contract(format!("state_out {so:?} differs from state_in {st:?}; {SHAPE}")));
+    }
+    Ok(Shapes { lr: lr.clone(), st: st.clone(), scale, lr_first, hr_first })
+}
+
 impl SrNet {
     /// Loads, verifies, optimises and test-runs the model in `file`.
     pub fn load(file: &Path) -> Result<Self, ModelError> {
@@ -59,56 +119,9 @@ impl SrNet {
             tracing::warn!("model file {} is not listed in a MANIFEST.toml; loading it unverified", file.display());
         }
         let parse = |e: TractError| ModelError::Parse { file: file.to_path_buf(), reason: format!("{e:#}") };
-        let contract = |reason: String| ModelError::Contract { file: file.to_path_buf(), reason };
         let model = tract_onnx::onnx().model_for_read(&mut bytes.as_slice()).map_err(parse)?;
         let model = model.into_typed().map_err(parse)?;
-        const SHAPE: &str = "the contract is lr float32 [1, 3, TH, TW] and state_in [1, N, C] in, \
-                             hr [1, 3, TH*s, TW*s] (s = 2 or 4) and state_out [1, N, C] out";
-        if model.inputs.len() != 2 || model.outputs.len() != 2 {
-            return Err(contract(format!(
-                "has {} inputs and {} outputs; {SHAPE}",
-                model.inputs.len(),
-                model.outputs.len()
-            )));
-        }
-        let mut ins = Vec::new();
-        for i in 0..2 {
-            let f = model.input_fact(i).map_err(parse)?;
-            let shape = concrete(f)
-                .ok_or_else(|| contract(format!("input {i} has no fixed shape ({:?}); {SHAPE}", f.shape)))?;
-            if f.datum_type != f32::datum_type() {
-                return Err(contract(format!("input {i} is {:?}; {SHAPE}", f.datum_type)));
-            }
-            ins.push(shape);
-        }
-        let lr_first = ins[0].len() == 4;
-        let (lr, st) = if lr_first { (&ins[0], &ins[1]) } else { (&ins[1], &ins[0]) };
-        if lr.len() != 4 || lr[0] != 1 || lr[1] != 3 || lr[2] < 8 || lr[3] < 8 || lr[2] > 2048 || lr[3] > 2048 {
-            return Err(contract(format!("input shapes {ins:?}; {SHAPE}")));
-        }
-        if st.len() != 3 || st[0] != 1 || st[1] == 0 || st[2] == 0 || st[1] * st[2] > 65_536 {
-            return Err(contract(format!("input shapes {ins:?}; {SHAPE}")));
-        }
-        let mut outs = Vec::new();
-        for i in 0..2 {
-            let f = model.output_fact(i).map_err(parse)?;
-            let shape = concrete(f).ok_or_else(|| contract(format!("output {i} has no fixed shape; {SHAPE}")))?;
-            outs.push(shape);
-        }
-        let hr_first = outs[0].len() == 4;
-        let (hr, so) = if hr_first { (&outs[0], &outs[1]) } else { (&outs[1], &outs[0]) };
-        let scale = if hr.len() == 4 && lr[2] > 0 { hr[2] / lr[2] } else { 0 };
-        if hr.len() != 4
-            || hr[1] != 3
-            || !(scale == 2 || scale == 4)
-            || hr[2] != lr[2] * scale
-            || hr[3] != lr[3] * scale
-        {
-            return Err(contract(format!("output shapes {outs:?} for input shapes {ins:?}; {SHAPE}")));
-        }
-        if so != st {
-            return Err(contract(format!("state_out {so:?} differs from state_in {st:?}; {SHAPE}")));
-        }
+        let Shapes { lr, st, scale, lr_first, hr_first } = check_contract(&model, file)?;
         let plan: Arc<TypedSimplePlan> = model.into_optimized().map_err(parse)?.into_runnable().map_err(parse)?;
         let state = plan.spawn().map_err(parse)?;
         let n = st[1] * st[2];

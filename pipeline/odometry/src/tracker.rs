@@ -351,28 +351,10 @@ impl Tracker {
         self.kf.id
     }
 
-    fn track(&mut self, frame: &Frame, out: &mut PoseEstimate) -> Result<(), StageError> {
-        let usable = self.extract(frame)?;
-        out.features = self.cur.kp.len() as u32;
-        out.features_3d = self.cur.valid3d as u32;
-        if !usable {
-            return Ok(());
-        }
-        if !self.kf.present {
-            // Start a segment: the first one at the world origin, later ones at the last pose.
-            if self.started {
-                self.segment += 1;
-            }
-            self.started = true;
-            self.counters.segments.fetch_add(1, Ordering::Relaxed);
-            let pose = self.last_pose;
-            out.keyframe_id = self.make_keyframe(frame, pose);
-            out.keyframe = true;
-            out.state = TrackState::Initialised;
-            out.world_from_camera = pose;
-            out.segment = self.segment;
-            return Ok(());
-        }
+    /// The frame against the keyframe, first guided by the constant-velocity prediction, then
+    /// unguided, then against the previous frame; the first plausible pose wins. Returns the
+    /// registration, the pose and whether it was measured against the keyframe.
+    fn register_cascade(&mut self, frame: &Frame) -> Option<(Registration, Isometry3<f64>, bool)> {
         let seed = frame.stamp.seq;
         let mut from_keyframe = true;
         let guide = match (self.prev.present, self.velocity) {
@@ -405,7 +387,32 @@ impl Tracker {
                 reg = None;
             }
         }
-        let Some((r, pose)) = reg else { return Ok(()) };
+        reg.map(|(r, pose)| (r, pose, from_keyframe))
+    }
+
+    fn track(&mut self, frame: &Frame, out: &mut PoseEstimate) -> Result<(), StageError> {
+        let usable = self.extract(frame)?;
+        out.features = self.cur.kp.len() as u32;
+        out.features_3d = self.cur.valid3d as u32;
+        if !usable {
+            return Ok(());
+        }
+        if !self.kf.present {
+            // Start a segment: the first one at the world origin, later ones at the last pose.
+            if self.started {
+                self.segment += 1;
+            }
+            self.started = true;
+            self.counters.segments.fetch_add(1, Ordering::Relaxed);
+            let pose = self.last_pose;
+            out.keyframe_id = self.make_keyframe(frame, pose);
+            out.keyframe = true;
+            out.state = TrackState::Initialised;
+            out.world_from_camera = pose;
+            out.segment = self.segment;
+            return Ok(());
+        }
+        let Some((r, pose, from_keyframe)) = self.register_cascade(frame) else { return Ok(()) };
         out.state = TrackState::Tracking;
         out.world_from_camera = pose;
         out.matches = r.matches as u32;
