@@ -14,6 +14,14 @@ pub enum ConfigError {
         /// The underlying I/O error (in the message, not a separate cause, so it is said once).
         error: std::io::Error,
     },
+    /// The file is larger than any configuration (a device node, the wrong file).
+    #[error("{file}: larger than {limit} bytes; not a configuration file")]
+    TooLarge {
+        /// The file.
+        file: String,
+        /// [`crate::MAX_CONFIG_BYTES`].
+        limit: u64,
+    },
     /// The file is not valid TOML, or a key is unknown or of the wrong type.
     #[error("{file}: line {line}, column {column}: key `{key}`: {message}")]
     Parse {

@@ -36,13 +36,32 @@ pub const MAX_KEYFRAMES: usize = 128;
 pub const MAX_BLOCKS: usize = 65_536;
 /// Most poses waiting for the network (`publish.pose_queue`).
 pub const MAX_PUBLISH_QUEUE: usize = 4096;
+/// Largest configuration file read: the commented default is about 12 KiB.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// True when `name` may name a device (`device.name`) and so a folder and a key-expression
+/// chunk: 1 to 64 letters, digits, `-` and `_`. Whatever comes from the network is checked
+/// against the same rule before it names anything on disk.
+pub fn is_device_name(name: &str) -> bool {
+    !name.is_empty() && name.len() <= 64 && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
 
 impl Config {
     /// Reads, parses and validates the configuration file at `path`.
     pub fn load(path: impl AsRef<Path>) -> ConfigResult<Self> {
         let path = path.as_ref();
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read { file: file.clone(), error })?;
+        let read = |error| ConfigError::Read { file: file.clone(), error };
+        // Bounded, so that a device node or a huge file cannot take the memory.
+        let mut text = String::new();
+        std::io::Read::read_to_string(
+            &mut std::io::Read::take(std::fs::File::open(path).map_err(read)?, MAX_CONFIG_BYTES + 1),
+            &mut text,
+        )
+        .map_err(read)?;
+        if text.len() as u64 > MAX_CONFIG_BYTES {
+            return Err(ConfigError::TooLarge { file, limit: MAX_CONFIG_BYTES });
+        }
         Self::from_toml_str(&file, &text)
     }
 
@@ -155,6 +174,26 @@ mod tests {
     fn missing_file_is_named() {
         let e = Config::load("/nonexistent/endo.toml").expect_err("a missing file").to_string();
         assert!(e.starts_with("/nonexistent/endo.toml: cannot read"), "{e}");
+    }
+
+    #[test]
+    fn an_endless_or_huge_file_is_refused_without_reading_it_all() {
+        let e = Config::load("/dev/zero").expect_err("not a configuration").to_string();
+        assert!(e.starts_with("/dev/zero: larger than 1048576 bytes"), "{e}");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let big = dir.path().join("big.toml");
+        std::fs::write(&big, "#".repeat(MAX_CONFIG_BYTES as usize + 1)).expect("write");
+        assert!(Config::load(&big).expect_err("too large").to_string().contains("larger than"));
+    }
+
+    #[test]
+    fn device_names_are_safe_as_folders_and_keys() {
+        for ok in ["tower-1", "OR_3", "a", &"x".repeat(64)] {
+            assert!(is_device_name(ok), "{ok}");
+        }
+        for bad in ["", "..", ".", "a/b", "a b", "*", "a\\b", "é", &"x".repeat(65)] {
+            assert!(!is_device_name(bad), "{bad:?}");
+        }
     }
 
     #[test]

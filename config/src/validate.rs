@@ -44,9 +44,7 @@ pub(crate) fn validate(cfg: &Config) -> Result<(), Problems> {
 /// The device name, the source and the simulator, replay, V4L2 and recording.
 fn device_and_source(cfg: &Config, p: &mut Problems) {
     let name = &cfg.device.name;
-    let name_ok =
-        !name.is_empty() && name.len() <= 64 && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-    if !name_ok {
+    if !crate::is_device_name(name) {
         p.push("device.name", &format!("{name:?}"), "1 to 64 characters of letters, digits, `-` and `_`");
     }
 

@@ -224,6 +224,20 @@ fn unavailable_or_missing_inputs_fail_clearly() {
     let out = bin().arg("run").arg("--config").arg(&cfg).output().expect("runs");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/frames"));
+    // Durations that no clock can hold, and device names that would leave --out, are refused
+    // with the argument named (no panic, nothing started).
+    let out_dir = tmp.path().join("sub");
+    for (key, args) in [
+        ("--seconds", vec!["subscribe", "--seconds", "1e20", "--out"]),
+        ("--seconds", vec!["subscribe", "--seconds", "NaN", "--out"]),
+        ("--device", vec!["subscribe", "--device", "../x", "--out"]),
+        ("--seconds", vec!["run", "--no-publish", "--seconds", "1e20", "--config", "config/sim.toml", "--mesh-out"]),
+    ] {
+        let out = bin().args(&args).arg(&out_dir).output().expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(key) && !err.contains("panicked"), "{args:?}: {err}");
+    }
 }
 
 #[test]
@@ -386,6 +400,22 @@ fn mesh_eval_measures_the_mesh_against_the_truth() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.ply") && err.contains("x, y, z"), "{err}");
+    // One triangle a kilometre across: refused before any memory is taken for its samples.
+    let giant = tmp.path().join("giant.ply");
+    let ply = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n\
+               element face 1\nproperty list uchar int vertex_indices\nend_header\n\
+               0 0 0\n1000000 0 0\n0 1000000 0\n3 0 1 2\n";
+    std::fs::write(&giant, ply).expect("write");
+    let out = bin()
+        .args(["mesh-eval", "--seconds", "1", "--config"])
+        .arg(&cfg)
+        .arg("--mesh")
+        .arg(&giant)
+        .output()
+        .expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("giant.ply") && err.contains("points"), "{err}");
 }
 
 #[test]

@@ -130,3 +130,46 @@ fn a_device_slower_than_configured_shows_in_the_status() {
     let _ = running.join();
     assert!(line.contains("SLOWER than the configured 100.0"), "{line}");
 }
+
+/// A stage that panics on one frame, as a bug in a stage would.
+struct PanicsAt(u64);
+
+impl Stage for PanicsAt {
+    fn name(&self) -> &'static str {
+        "panics"
+    }
+    fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
+        assert!(frame.stamp.seq != self.0, "a bug on frame {}", self.0);
+        Ok(())
+    }
+}
+
+#[test]
+fn a_stage_that_panics_ends_the_run_and_is_named_in_the_report() {
+    let mut cfg = small_sim_config(96, 72);
+    cfg.sim.render_threads = 1;
+    for lockstep in [true, false] {
+        let (seen, sink) = recording_sink();
+        let report = PipelineBuilder::new(sim_source(&cfg))
+            .lockstep(lockstep)
+            .stage("capture", 2, WhenFull::OverwriteOldest, Box::new(PanicsAt(5)))
+            .stage("next", 2, WhenFull::DropNewest, Box::new(SlowStage { per_frame: Duration::ZERO }))
+            .max_frames(Some(40))
+            .sink(sink)
+            .start()
+            .expect("starts")
+            .join();
+        assert_eq!(report.panicked, ["stage-panics"], "lockstep {lockstep}: {report:#?}");
+        let seen = seen.lock().expect("lock").clone();
+        assert!(seen.iter().all(|&s| s < 5), "nothing after the panic reaches the sink: {seen:?}");
+    }
+    // A run without a panic names none.
+    let report = PipelineBuilder::new(sim_source(&cfg))
+        .lockstep(true)
+        .stage("capture", 2, WhenFull::OverwriteOldest, Box::new(PanicsAt(u64::MAX)))
+        .max_frames(Some(10))
+        .start()
+        .expect("starts")
+        .join();
+    assert!(report.panicked.is_empty() && report.completed == 10, "{report:#?}");
+}

@@ -333,3 +333,45 @@ fn the_official_python_zenoh_client_loads_every_mesh() {
     // dropped on the way, so this asks for a stream of valid poses, not every one.
     assert!(v["poses"].as_f64().expect("poses") >= 0.3 * frames as f64, "{v}");
 }
+
+#[test]
+fn hostile_keys_never_write_outside_the_output_folder() {
+    use zenoh::Wait;
+    let _serial = serial();
+    let port = tests::free_port();
+    let peer = zenoh::open(tests::zenoh_peer_on(port, &[]).zenoh).wait().expect("a peer on loopback");
+    let root = tempfile::tempdir().expect("tempdir");
+    let out = root.path().join("out");
+    let opts = SubscribeOptions {
+        zenoh: subscriber::connect_config(&[format!("tcp/127.0.0.1:{port}")]).expect("subscriber config"),
+        device: "*".into(),
+        out: out.clone(),
+        seconds: Some(4.0),
+        until_gone: false,
+        keyframes: true,
+        progress_s: 0.0,
+    };
+    let sub = std::thread::spawn(move || subscriber::run(opts, Arc::new(AtomicBool::new(false))));
+    let long = "x".repeat(65);
+    let hostile = ["endo/../status".to_string(), format!("endo/{long}/status"), "endo/../keyframe/1/image".into()];
+    let end = Instant::now() + Duration::from_millis(2500);
+    let mut refused_by_zenoh = 0;
+    while Instant::now() < end {
+        for key in &hostile {
+            if peer.put(key.as_str(), "{}").wait().is_err() {
+                refused_by_zenoh += 1;
+            }
+        }
+        peer.put("endo/ok-1/status", "{}").wait().expect("a valid key");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let report = sub.join().expect("subscriber thread").expect("the subscriber runs");
+    let _ = peer.close().wait();
+    assert!(report.status >= 1 && out.join("ok-1/status.json").is_file(), "{report:?}");
+    assert!(report.invalid >= 1, "the long device name is refused: {report:?} ({refused_by_zenoh} refused by zenoh)");
+    let beside: Vec<_> = std::fs::read_dir(root.path()).expect("list").flatten().map(|e| e.file_name()).collect();
+    assert_eq!(beside, ["out"], "nothing is written beside --out");
+    let folders: Vec<_> =
+        std::fs::read_dir(&out).expect("list").flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name()).collect();
+    assert_eq!(folders, ["ok-1"], "only the valid device has a folder");
+}

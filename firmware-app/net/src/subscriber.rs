@@ -193,6 +193,12 @@ impl State {
                 return Ok(());
             }
         };
+        // The device names a folder under `--out`: only names that pass `device.name`'s rule,
+        // so that no key (`endo/../status`, a long name) reaches outside it or fails a write.
+        if !config::is_device_name(&device) {
+            self.invalid(&key, "device name is not 1 to 64 letters, digits, `-` and `_`");
+            return Ok(());
+        }
         let stamp = s.attachment().and_then(|a| WireStamp::from_bytes(&a.to_bytes()));
         let age_ns = stamp.map(|st| crate::unix_ns_now().saturating_sub(st.t_capture_unix_ns));
         let dir = self.out.join(&device);

@@ -9,6 +9,9 @@ pub mod run;
 pub mod sim_export;
 pub mod subscribe;
 
+/// The longest `--seconds` a command takes: a week.
+pub const MAX_SECONDS: f64 = 7.0 * 24.0 * 3600.0;
+
 /// `endo-edge check-config FILE`: `ok`, or exit 1 with one line per problem.
 pub fn check_config(file: &Path) -> Result<ExitCode> {
     match Config::load(file) {

@@ -64,6 +64,11 @@ fn configure(args: &RunArgs) -> Result<Config> {
     if args.no_publish {
         cfg.publish.enabled = false;
     }
+    if let Some(s) = args.seconds
+        && !(s > 0.0 && s <= super::MAX_SECONDS)
+    {
+        bail!("--seconds {s}: must be more than 0 and at most {} (a week)", super::MAX_SECONDS);
+    }
     Ok(cfg)
 }
 
@@ -170,6 +175,10 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
         tracing::info!(file = %path.display(), "statistics written");
+    }
+    if !report.panicked.is_empty() {
+        eprintln!("error: {} panicked (the log above says where); the run is incomplete", report.panicked.join(", "));
+        return Ok(ExitCode::from(1));
     }
     if let Some(e) = &report.source_error {
         eprintln!("error: the source stopped: {e}");

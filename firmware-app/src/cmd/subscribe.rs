@@ -43,9 +43,15 @@ pub fn subscribe(args: SubscribeArgs) -> Result<ExitCode> {
     };
     let stop = super::stop_on_signal()?;
     if let Some(s) = args.seconds
-        && !(s > 0.0 && s.is_finite())
+        && !(s > 0.0 && s <= super::MAX_SECONDS)
     {
-        bail!("--seconds {s}: must be a positive number of seconds");
+        bail!("--seconds {s}: must be more than 0 and at most {} (a week)", super::MAX_SECONDS);
+    }
+    if args.device != "*" && !config::is_device_name(&args.device) {
+        bail!(
+            "--device {:?}: a device name is 1 to 64 letters, digits, `-` and `_` (or `*` for every device)",
+            args.device
+        );
     }
     let opts = subscriber::SubscribeOptions {
         zenoh,

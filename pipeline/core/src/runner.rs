@@ -497,6 +497,7 @@ impl Monitor {
             pool_slots: self.pool.slots(),
             peak_rss_kib: peak_rss_kib(),
             source_error: self.source_error(),
+            panicked: Vec::new(),
         }
     }
 }
@@ -525,13 +526,20 @@ impl RunningPipeline {
     }
 
     /// Waits for every thread to end (after `stop`, a frame limit or the end of the source)
-    /// and returns the final report.
+    /// and returns the final report, which names every thread that panicked. (A stage that
+    /// panics ends its thread; the ring before it then drops what it is given, so the other
+    /// threads still finish.)
     pub fn join(self) -> PipelineReport {
+        let mut panicked = Vec::new();
         for t in self.threads {
+            let name = t.thread().name().unwrap_or("unnamed").to_string();
             if t.join().is_err() {
-                tracing::error!("a pipeline thread panicked");
+                tracing::error!(thread = %name, "a pipeline thread panicked");
+                panicked.push(name);
             }
         }
-        self.monitor.report()
+        let mut report = self.monitor.report();
+        report.panicked = panicked;
+        report
     }
 }

@@ -188,6 +188,9 @@ pub struct PipelineReport {
     pub pool_slots: usize,
     /// The error that stopped the source, if one did.
     pub source_error: Option<String>,
+    /// Threads that panicked (`source`, `stage-<name>`), in the order they were joined; a run
+    /// with any is a failed run.
+    pub panicked: Vec<String>,
     /// Peak resident set size of the process in KiB (Linux `VmHWM`), when known.
     pub peak_rss_kib: Option<u64>,
 }

@@ -2,7 +2,7 @@
 //! a file or measured against the simulator's ground truth.
 
 use crate::DepthArg;
-use crate::surface::{SurfaceErrors, align_poses, sample_surface, surface_errors, thin, truth_surface};
+use crate::surface::{SurfaceErrors, align_poses, sample_count, sample_surface, surface_errors, thin, truth_surface};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use config::{Config, EnhancerKind, MapPoses, MotionProfile};
@@ -90,6 +90,11 @@ pub struct MeshEvalArgs {
     #[arg(long)]
     mesh: Option<PathBuf>,
 }
+
+/// Spacing of the points sampled on the evaluated mesh, mm (finer than the 1 mm F-score).
+const SAMPLE_SPACING_MM: f32 = 0.25;
+/// Most points sampled on the evaluated mesh (12 bytes each, plus the search tree).
+const MAX_SURFACE_SAMPLES: f64 = 2e7;
 
 /// What a keyframe contributes to the reference: its true pose, estimated pose and the
 /// ground-truth surface it saw.
@@ -250,8 +255,16 @@ pub fn mesh_eval(args: MeshEvalArgs) -> Result<std::process::ExitCode> {
         Some(path) => (encode::read_ply(path)?, Isometry3::identity(), path.display().to_string()),
         None => (run.state.merged_mesh(), alignment(&run, args.run.poses), "the map".to_string()),
     };
+    // A few triangles spanning kilometres would ask for more points than memory holds.
+    let needed = sample_count(&mesh, SAMPLE_SPACING_MM);
+    if needed > MAX_SURFACE_SAMPLES {
+        bail!(
+            "{source}: sampling its surface every {SAMPLE_SPACING_MM} mm takes {needed:.3e} points, more than the \
+             {MAX_SURFACE_SAMPLES:.0e} a mesh-eval holds; is it in millimetres?"
+        );
+    }
     let align32 = align.cast::<f32>();
-    let samples: Vec<Point3<f32>> = sample_surface(&mesh, 0.25).iter().map(|p| align32 * p).collect();
+    let samples: Vec<Point3<f32>> = sample_surface(&mesh, SAMPLE_SPACING_MM).iter().map(|p| align32 * p).collect();
     let e: SurfaceErrors = surface_errors(&samples, &run.reference);
     let area_mm2 = mesh.area_mm2();
     let enhancer = match run.cfg.enhancer.kind {

@@ -83,6 +83,25 @@ impl PointIndex {
     }
 }
 
+/// How many points [`sample_surface`] gives for `mesh` at `spacing`, computed without making
+/// them (infinite for a mesh with non-finite coordinates), so that a caller can refuse a mesh
+/// whose sampling would not fit in memory before it starts.
+pub fn sample_count(mesh: &Mesh, spacing: f32) -> f64 {
+    let mut total = mesh.positions.len() as f64;
+    for t in mesh.indices.chunks_exact(3) {
+        let p = |i: u32| Vector3::from(mesh.positions[i as usize]);
+        let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
+        let longest = (b - a).norm().max((c - b).norm()).max((a - c).norm());
+        let n = f64::from((longest / spacing).ceil().max(1.0));
+        if !n.is_finite() {
+            return f64::INFINITY;
+        }
+        // The barycentric grid of side n without its three corners.
+        total += (n + 1.0) * (n + 2.0) / 2.0 - 3.0;
+    }
+    total
+}
+
 /// Points on the mesh's triangles, about `spacing` millimetres apart (vertices included).
 pub fn sample_surface(mesh: &Mesh, spacing: f32) -> Vec<Point3<f32>> {
     let mut out: Vec<Point3<f32>> = mesh.positions.iter().map(|p| Point3::from(*p)).collect();
@@ -250,6 +269,22 @@ pub fn thin(points: &[Point3<f32>], cell: f32) -> Vec<Point3<f32>> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn sample_count_is_the_number_of_samples() {
+        let mesh = Mesh {
+            positions: vec![[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 2.0, 0.0], [3.0, 2.0, 1.0]],
+            normals: vec![[0.0, 0.0, 1.0]; 4],
+            colours: vec![[0; 3]; 4],
+            indices: vec![0, 1, 2, 1, 3, 2],
+        };
+        for spacing in [0.25, 0.5, 1.0, 7.0] {
+            assert_eq!(sample_count(&mesh, spacing), super::sample_surface(&mesh, spacing).len() as f64, "{spacing}");
+        }
+        let mut huge = mesh.clone();
+        huge.positions[1] = [f32::MAX, 0.0, 0.0];
+        assert!(sample_count(&huge, 0.25) > 1e30);
+    }
+
     use super::*;
 
     #[test]

@@ -228,6 +228,62 @@ fn finish(mut root: json::Root, bin: Vec<u8>, children: Vec<json::Index<json::No
     glb.to_vec().map_err(|e| EncodeError::Json(e.to_string()))
 }
 
+/// Checks what the reader of the gltf crate indexes without checking: every node's mesh, every
+/// primitive's accessors, their buffer views and buffers exist; every accessor a primitive uses
+/// is dense, of a known type, and lies inside its view with a stride of at least one element;
+/// every view lies inside the binary chunk.
+fn check_layout(root: &json::Root, blob_len: usize) -> Result<(), String> {
+    for (n, node) in root.nodes.iter().enumerate() {
+        if node.mesh.is_some_and(|m| m.value() >= root.meshes.len()) {
+            return Err(format!("node {n} refers to a mesh that does not exist"));
+        }
+    }
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, prim) in mesh.primitives.iter().enumerate() {
+            let used = prim.attributes.values().chain(prim.indices.as_ref());
+            for index in used {
+                check_accessor(root, index.value(), blob_len).map_err(|e| format!("mesh {m} primitive {p}: {e}"))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn check_accessor(root: &json::Root, a: usize, blob_len: usize) -> Result<(), String> {
+    let acc = root.accessors.get(a).ok_or_else(|| format!("accessor {a} does not exist"))?;
+    if acc.sparse.is_some() {
+        return Err(format!("accessor {a} is sparse (not supported)"));
+    }
+    let (Checked::Valid(component), Checked::Valid(kind)) = (&acc.component_type, &acc.type_) else {
+        return Err(format!("accessor {a} has an unknown component type or type"));
+    };
+    let comp = component.0.size() as u64;
+    let elem = comp * kind.multiplicity() as u64;
+    let v = acc.buffer_view.ok_or_else(|| format!("accessor {a} has no buffer view"))?.value();
+    let view = root.buffer_views.get(v).ok_or_else(|| format!("accessor {a}: buffer view {v} does not exist"))?;
+    if view.buffer.value() >= root.buffers.len() {
+        return Err(format!("buffer view {v} refers to a buffer that does not exist"));
+    }
+    let stride = view.byte_stride.map_or(elem, |s| s.0 as u64);
+    if stride < elem || !stride.is_multiple_of(comp) {
+        return Err(format!("buffer view {v}: stride {stride} for elements of {elem} bytes"));
+    }
+    let view_off = view.byte_offset.map_or(0, |o| o.0);
+    let view_end = view_off.checked_add(view.byte_length.0).filter(|&e| e <= blob_len as u64);
+    if view_end.is_none() {
+        return Err(format!("buffer view {v} lies outside the {blob_len}-byte binary chunk"));
+    }
+    let count = acc.count.0;
+    if count > 0 {
+        let last = (count - 1).checked_mul(stride).and_then(|x| x.checked_add(elem));
+        let end = last.and_then(|x| x.checked_add(acc.byte_offset.map_or(0, |o| o.0)));
+        if end.is_none_or(|e| e > view.byte_length.0) {
+            return Err(format!("accessor {a}: {count} elements do not fit buffer view {v}"));
+        }
+    }
+    Ok(())
+}
+
 /// Reads a GLB written by [`glb`] (or any GLB of triangle meshes): every node named
 /// `chunk <id>` becomes one chunk with its metadata from the node's `extras`; other meshes get
 /// id `0_0_0`. Positions, normals and colours are read as stored (millimetres, world frame, for
@@ -235,6 +291,10 @@ fn finish(mut root: json::Root, bin: Vec<u8>, children: Vec<json::Index<json::No
 /// non-triangle primitives are errors: a decoded mesh is always safe to use.
 pub fn read_glb(bytes: &[u8]) -> Result<Vec<(ChunkMeta, Mesh)>, EncodeError> {
     let fail = |m: String| EncodeError::Glb(m);
+    // The gltf crate's validation and reader trust some indices and every stride (its
+    // validation indexes the POSITION accessor unchecked): check those before either runs.
+    let raw = gltf::Gltf::from_slice_without_validation(bytes).map_err(|e| fail(e.to_string()))?;
+    check_layout(raw.document.as_json(), raw.blob.as_deref().map_or(0, <[u8]>::len)).map_err(fail)?;
     let doc = gltf::Gltf::from_slice(bytes).map_err(|e| fail(e.to_string()))?;
     let blob = doc.blob.as_deref();
     let mut out = Vec::new();

@@ -113,6 +113,53 @@ mod tests {
         assert!(e.contains("past the 4 vertices"), "{e}");
     }
 
+    /// A GLB of `quad()` whose JSON `change` edits, as a peer on the network could send it.
+    fn tampered(change: impl Fn(&mut serde_json::Value)) -> Vec<u8> {
+        let meta = ChunkMeta { id: ChunkId([1, 2, 3]), version: 1, keyframe_id: 1, t_source_s: 0.0 };
+        let bytes = glb(&[(meta, &quad())]).expect("encodes");
+        let g = gltf::binary::Glb::from_slice(&bytes).expect("container");
+        let mut json: serde_json::Value = serde_json::from_slice(&g.json).expect("json");
+        change(&mut json);
+        let mut text = serde_json::to_vec(&json).expect("json");
+        while !text.len().is_multiple_of(4) {
+            text.push(b' ');
+        }
+        let out = gltf::binary::Glb {
+            header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
+            json: std::borrow::Cow::Owned(text),
+            bin: g.bin.clone(),
+        };
+        out.to_vec().expect("container")
+    }
+
+    #[test]
+    fn hostile_glb_layouts_are_errors_not_panics() {
+        type Change = Box<dyn Fn(&mut serde_json::Value)>;
+        let cases: Vec<(&str, Change)> = vec![
+            ("position stride 4", Box::new(|j| j["bufferViews"][0]["byteStride"] = 4.into())),
+            (
+                "accessor index past the list",
+                Box::new(|j| j["meshes"][0]["primitives"][0]["attributes"]["POSITION"] = 99.into()),
+            ),
+            ("indices past the list", Box::new(|j| j["meshes"][0]["primitives"][0]["indices"] = 1000.into())),
+            ("count past the view", Box::new(|j| j["accessors"][0]["count"] = 1_000_000.into())),
+            ("view past the blob", Box::new(|j| j["bufferViews"][1]["byteLength"] = 1_000_000.into())),
+            ("view offset overflow", Box::new(|j| j["bufferViews"][0]["byteOffset"] = u64::MAX.into())),
+            ("view of a missing buffer", Box::new(|j| j["bufferViews"][0]["buffer"] = 7.into())),
+            ("node of a missing mesh", Box::new(|j| j["nodes"][0]["mesh"] = 5.into())),
+        ];
+        for (what, change) in &cases {
+            let bytes = tampered(change);
+            match std::panic::catch_unwind(|| read_glb(&bytes)) {
+                Ok(Err(e)) => assert!(e.to_string().starts_with("not a valid endo-edge GLB"), "{what}: {e}"),
+                Ok(Ok(_)) => panic!("{what}: accepted"),
+                Err(_) => panic!("{what}: read_glb panicked"),
+            }
+        }
+        // The untouched file still reads.
+        assert_eq!(read_glb(&tampered(|_| {})).expect("valid")[0].1.positions.len(), 4);
+    }
+
     #[test]
     fn ply_round_trips() {
         let dir = tempfile::tempdir().expect("tempdir");
