@@ -34,6 +34,27 @@ pub mod manifest;
 pub mod sr;
 
 pub use depth::{DepthNet, ModelError};
+
+/// Runs a model load, turning a panic inside it into an error that names `file`: tract panics
+/// on some malformed graphs instead of returning an error, and a model file comes from outside.
+/// Nothing outlives the panic but the error (the half-built graph is dropped), hence
+/// `AssertUnwindSafe`.
+pub(crate) fn guarded<T>(
+    file: &std::path::Path,
+    load: impl FnOnce() -> Result<T, ModelError>,
+) -> Result<T, ModelError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(load)).unwrap_or_else(|payload| {
+        let what = payload
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "no message".into());
+        Err(ModelError::Parse {
+            file: file.to_path_buf(),
+            reason: format!("the ONNX loader failed on this graph: {what}"),
+        })
+    })
+}
 pub use sr::{SrFrames, SrNet};
 
 /// Why tiling could not be set up or run.
@@ -328,6 +349,14 @@ impl Tiler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_panic_while_loading_is_an_error_naming_the_file() {
+        let file = std::path::Path::new("models/odd.onnx");
+        let e = guarded::<()>(file, || panic!("index out of bounds")).expect_err("the panic is caught").to_string();
+        assert!(e.contains("models/odd.onnx") && e.contains("index out of bounds"), "{e}");
+        assert_eq!(guarded(file, || Ok(7)).expect("no panic, no error"), 7);
+    }
     use std::convert::Infallible;
 
     fn frame(w: usize, h: usize) -> Vec<u8> {

@@ -113,6 +113,10 @@ fn check_contract(model: &TypedModel, file: &Path) -> Result<Shapes, ModelError>
 impl SrNet {
     /// Loads, verifies, optimises and test-runs the model in `file`.
     pub fn load(file: &Path) -> Result<Self, ModelError> {
+        crate::guarded(file, || Self::load_unguarded(file))
+    }
+
+    fn load_unguarded(file: &Path) -> Result<Self, ModelError> {
         let bytes = std::fs::read(file).map_err(|source| ModelError::Read { file: file.to_path_buf(), source })?;
         let verified = manifest::verify(file, &bytes)?;
         if verified == Verified::Unlisted {

@@ -143,6 +143,27 @@ fn a_recording_replays_at_its_recorded_timing() {
 }
 
 #[test]
+fn a_recording_cut_off_mid_line_still_replays_what_it_holds() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("rec");
+    let recording = RecordingSource::new(sim(96, 72, 30.0), &dir, 1 << 30, RecordFormat::Png, 30.0).expect("records");
+    let (live, _) = run(Box::new(recording), true, Some(12));
+    assert_eq!(live.completed, 12);
+    let index = dir.join("index.tsv");
+    let whole = std::fs::read_to_string(&index).expect("index");
+    assert!(whole.ends_with('\n') && whole.lines().all(|l| l.starts_with('#') || l.split('\t').count() == 3));
+    // Torn in the time column, and torn in the file name: the last line only is left out.
+    for torn in ["12\t4000", "12\t400000000\tframes/000000"] {
+        std::fs::write(&index, format!("{whole}{torn}")).expect("write");
+        let replay = ReplaySource::open(&dir, 30.0, false).expect("a torn last line is tolerated");
+        assert_eq!(replay.len(), 12, "{torn}");
+    }
+    // A damaged line before the end is still an error.
+    std::fs::write(&index, format!("5\tx\tframes/x.png\n{whole}")).expect("write");
+    assert!(ReplaySource::open(&dir, 30.0, false).is_err());
+}
+
+#[test]
 fn a_damaged_index_is_a_clear_error() {
     let tmp = tempfile::tempdir().expect("tempdir");
     std::fs::write(tmp.path().join("index.tsv"), "# seq\tt\tfile\n0\tnot-a-number\tframes/0.png\n").expect("write");

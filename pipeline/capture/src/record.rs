@@ -16,6 +16,7 @@ use crossbeam_queue::ArrayQueue;
 use crossbeam_utils::sync::{Parker, Unparker};
 use endo_core::frame::Frame;
 use endo_core::source::{Filled, FrameSource, Pacing, SourceError};
+use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -154,6 +155,7 @@ fn write_loop(
     let c = &shared.counters;
     // Once the budget is reached the recording ends there, without gaps from smaller frames.
     let mut budget_reached = false;
+    let mut line = String::with_capacity(64);
     loop {
         let Some(mut job) = shared.full.pop() else {
             if shared.closing.load(Ordering::Acquire) && shared.full.is_empty() {
@@ -177,8 +179,10 @@ fn write_loop(
                 }
             }
             Ok(data) => {
-                let written = std::fs::write(dir.join(&name), &data)
-                    .and_then(|()| writeln!(index, "{}\t{}\t{}", job.seq, job.t_ns, name));
+                // One write per index line, so that a crash leaves at most one torn last line.
+                line.clear();
+                let _ = writeln!(line, "{}\t{}\t{}", job.seq, job.t_ns, name);
+                let written = std::fs::write(dir.join(&name), &data).and_then(|()| index.write_all(line.as_bytes()));
                 match written {
                     Ok(()) => {
                         c.written.fetch_add(1, Ordering::Relaxed);
@@ -202,7 +206,10 @@ fn write_loop(
         // Cannot fail: every job came from `free`, which has room for all of them.
         let _ = shared.free.push(job);
     }
-    let _ = index.flush();
+    // The index reaches the disk when the recording closes.
+    if let Err(e) = index.flush().and_then(|()| index.sync_all()) {
+        tracing::warn!(dir = %dir.display(), error = %e, "recording index not synced to disk");
+    }
 }
 
 fn encode_png(job: &Job) -> Result<Vec<u8>, String> {

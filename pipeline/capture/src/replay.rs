@@ -34,9 +34,16 @@ fn read_index(dir: &Path, index: &Path) -> Result<(Vec<PathBuf>, Vec<u64>), Sour
     let fatal = |reason: String| SourceError::Fatal { input: index.display().to_string(), reason };
     let text = std::fs::read_to_string(index).map_err(|e| fatal(format!("cannot read: {e}")))?;
     let (mut files, mut times) = (Vec::new(), Vec::new());
+    // A recording cut off by a crash or a power loss may end in a line written in part (the
+    // writer writes each line at once): that one line is left out, with a warning.
+    let torn = (!text.ends_with('\n')).then(|| text.lines().count().saturating_sub(1));
     for (n, line) in text.lines().enumerate() {
         if line.starts_with('#') || line.trim().is_empty() {
             continue;
+        }
+        if torn == Some(n) && !complete_line(dir, line) {
+            tracing::warn!(file = %index.display(), line = n + 1, "the last line is incomplete (the recording was cut off); left out");
+            break;
         }
         let mut cols = line.split('\t');
         let (_seq, t, file) = (cols.next(), cols.next(), cols.next());
@@ -54,6 +61,13 @@ fn read_index(dir: &Path, index: &Path) -> Result<(Vec<PathBuf>, Vec<u64>), Sour
         times.push(t);
     }
     Ok((files, times))
+}
+
+/// True when an index line has its three columns, a number in the second and a file of `dir`
+/// in the third.
+fn complete_line(dir: &Path, line: &str) -> bool {
+    let cols: Vec<&str> = line.split('\t').collect();
+    cols.len() == 3 && cols[1].trim().parse::<u64>().is_ok() && dir.join(cols[2].trim()).is_file()
 }
 
 fn is_frame_file(p: &Path) -> bool {
