@@ -44,6 +44,18 @@ pub enum ConfigError {
         /// One entry per offending key.
         problems: Vec<Problem>,
     },
+    /// The configuration would need more memory than `limits.max_memory_mib` allows.
+    #[error("{file}: needs an estimated {estimate}; over the limit of {limit_mib} MiB (limits.max_memory_mib{}); lower the keys named", if *.from_machine { ", here half of this machine's memory" } else { "" })]
+    Memory {
+        /// The file.
+        file: String,
+        /// The estimate, part by part with the keys that drive each.
+        estimate: crate::memory::Estimate,
+        /// The limit that applied.
+        limit_mib: u64,
+        /// True when the limit is the default share of the machine's memory.
+        from_machine: bool,
+    },
 }
 
 /// One key whose value is not allowed.

@@ -14,6 +14,7 @@
 #![forbid(unsafe_code)]
 
 mod error;
+pub mod memory;
 mod schema;
 mod validate;
 
@@ -70,7 +71,23 @@ impl Config {
         let de = toml::Deserializer::new(text);
         let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| error::parse_error(file, text, e))?;
         validate::validate(&cfg).map_err(|v| v.into_error(file))?;
+        cfg.check_memory(file, memory::machine_memory())?;
         Ok(cfg)
+    }
+
+    /// The memory this configuration needs, refused when over `limits.max_memory_mib` (or,
+    /// when that is 0, half of `machine` bytes); `file` names it in the error.
+    pub fn check_memory(&self, file: &str, machine: Option<u64>) -> ConfigResult<memory::Estimate> {
+        let estimate = memory::estimate(self);
+        match memory::limit_mib(self, machine) {
+            Some(limit_mib) if estimate.total_mib() > limit_mib => Err(ConfigError::Memory {
+                file: file.to_string(),
+                estimate,
+                limit_mib,
+                from_machine: self.limits.max_memory_mib == 0,
+            }),
+            _ => Ok(estimate),
+        }
     }
 }
 
@@ -197,9 +214,23 @@ mod tests {
     }
 
     #[test]
+    fn a_config_over_its_memory_limit_is_refused_naming_the_keys() {
+        let text =
+            "[source]\nwidth = 4096\nheight = 4096\n[pipeline]\npool_frames = 64\n[limits]\nmax_memory_mib = 1024\n";
+        let e = err(text);
+        assert!(e.starts_with("t.toml: needs an estimated "), "{e}");
+        assert!(e.contains("over the limit of 1024 MiB (limits.max_memory_mib)"), "{e}");
+        assert!(e.contains("frame pool") && e.contains("pipeline.pool_frames"), "{e}");
+        let cfg = Config::default();
+        let e = cfg.check_memory("d.toml", Some(32 << 20)).expect_err("16 MiB is too little").to_string();
+        assert!(e.contains("half of this machine's memory"), "{e}");
+        assert!(cfg.check_memory("d.toml", Some(8 << 30)).is_ok());
+    }
+
+    #[test]
     fn shipped_files_are_valid() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        for name in ["sim.toml", "v4l2.toml", "replay-phantom.toml"] {
+        for name in ["sim.toml", "v4l2.toml", "replay-phantom.toml", "service.toml"] {
             let path = root.join(name);
             if let Err(e) = Config::load(&path) {
                 panic!("{name}: {e}");

@@ -62,8 +62,11 @@ fn device_and_source(cfg: &Config, p: &mut Problems) {
     if s.kind == SourceKind::Replay && cfg.replay.dir.is_none() {
         p.push("replay.dir", &"(missing)", "a directory of PNG/JPEG frames when source.kind = \"replay\"");
     }
+    p.range("replay.max_gap_s", cfg.replay.max_gap_s, 0.01, 60.0);
     p.range("v4l2.buffers", cfg.v4l2.buffers, 4, 32);
+    p.range("v4l2.timeout_ms", cfg.v4l2.timeout_ms, 50, 60_000);
     p.range("record.budget_mib", cfg.record.budget_mib, 1, 10_000_000);
+    p.range("record.sync_interval_s", cfg.record.sync_interval_s, 0.1, 3600.0);
 }
 
 /// Ring capacities, and a pool large enough for the rings and stages in use.
@@ -204,4 +207,5 @@ fn map_and_publish(cfg: &Config, p: &mut Problems) {
     p.range("publish.pose_queue", pb.pose_queue, 1, MAX_PUBLISH_QUEUE);
     p.range("publish.jpeg_quality", pb.jpeg_quality, 1, 100);
     p.range("publish.status_interval_s", pb.status_interval_s, 0.1, 60.0);
+    p.range("limits.max_memory_mib", cfg.limits.max_memory_mib, 0, 1 << 24);
 }

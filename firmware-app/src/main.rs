@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 mod cmd;
 mod report;
+mod service;
 
 /// Default log filter: our own messages at info, zenoh's own only when they matter.
 const LOG_DEFAULT: &str = "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn,zenoh_link_tls=warn,\

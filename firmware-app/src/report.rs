@@ -74,7 +74,7 @@ pub fn status_json(
             "vertices": get(&m.vertices), "blocks": get(&m.blocks),
         })),
         "publish": publisher.report(),
-        "network": { "peers": publisher.peers(), "routers": publisher.routers() },
+        "network": { "peers": publisher.peers(), "routers": publisher.routers(), "state": publisher.network() },
     })
 }
 

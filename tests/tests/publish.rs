@@ -72,7 +72,8 @@ fn chunk_files(dir: &Path) -> Vec<PathBuf> {
 /// Every sent chunk has gone out of the queue.
 fn drained(p: &Publisher) -> bool {
     let r: PublishReport = p.report();
-    r.mesh_waiting == 0 && r.mesh_sent + r.mesh_deleted + r.mesh_dropped + r.mesh_superseded >= r.mesh_updates
+    r.mesh_waiting == 0
+        && r.mesh_sent + r.mesh_deleted + r.mesh_dropped + r.mesh_superseded + r.mesh_unrouted >= r.mesh_updates
 }
 
 #[test]
@@ -235,8 +236,10 @@ fn a_frozen_then_killed_subscriber_never_stalls_the_pipeline() {
     assert!(healthy.mesh_sent > 0, "chunks went out before the freeze: {healthy:?}");
     let absorbed = |r: &PublishReport| r.mesh_superseded + r.mesh_dropped + r.keyframes_replaced;
     assert!(absorbed(&frozen) > absorbed(&healthy), "drop counters move while frozen: {healthy:?} -> {frozen:?}");
-    // Once the frozen reader was gone, the sending task went on (it was not left blocked).
-    assert!(pr.mesh_sent > frozen.mesh_sent, "sending resumed after the kill: {frozen:?} -> {pr:?}");
+    // Once the frozen reader was gone, the sending task went on (it was not left blocked):
+    // with nobody subscribed, what it took from the queue counts as unrouted, not sent.
+    let taken = |r: &PublishReport| r.mesh_sent + r.mesh_unrouted;
+    assert!(taken(&pr) > taken(&frozen), "sending resumed after the kill: {frozen:?} -> {pr:?}");
     assert!(finish_s < 6.0, "finish is bounded by its grace period: {finish_s} s");
 }
 

@@ -114,7 +114,7 @@ impl Default for SimConfig {
 }
 
 /// `[replay]`
-#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReplayConfig {
     /// Directory of `.png` / `.jpg` / `.jpeg` frames, played in file-name order. Relative paths
@@ -127,6 +127,16 @@ pub struct ReplayConfig {
     /// times, `fps` at `source.fps`. Plain directories always play at `source.fps`. Lockstep
     /// mode plays as fast as the stages allow. Default `recorded`.
     pub timing: ReplayTiming,
+    /// For a recording played at its recorded timing: the longest wait between two frames, in
+    /// seconds, 0.01 to 60. A longer gap in the recorded capture times (the recording was
+    /// paused, or the clock jumped) is played as this long, with a warning. Default 1.
+    pub max_gap_s: f64,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self { dir: None, looping: false, timing: ReplayTiming::Recorded, max_gap_s: 1.0 }
+    }
 }
 
 /// How a recording is paced on replay.
@@ -164,6 +174,10 @@ pub struct RecordConfig {
     pub budget_mib: u64,
     /// `png` (lossless) or `as-delivered`. Default `png`.
     pub format: RecordFormatConfig,
+    /// Seconds between flushes of the recording to the disk (`fsync` of the frames written
+    /// since and of the index), 0.1 to 3600; at most this much is lost in a power cut. The
+    /// index is also flushed when the recording closes. Default 5.
+    pub sync_interval_s: f64,
 }
 
 impl Default for RecordConfig {
@@ -173,6 +187,7 @@ impl Default for RecordConfig {
             dir: PathBuf::from("recordings/latest"),
             budget_mib: 4096,
             format: RecordFormatConfig::Png,
+            sync_interval_s: 5.0,
         }
     }
 }
@@ -207,6 +222,9 @@ pub struct V4l2Config {
     /// Gain (V4L2 `gain`, device units) to set at start, where the device has the control;
     /// absent: leave the device's setting.
     pub gain: Option<i64>,
+    /// Longest wait for a frame in milliseconds, 50 to 60,000; a device that delivers nothing
+    /// for this long is reported as stalled and reopened. Default 1000.
+    pub timeout_ms: u32,
 }
 
 impl Default for V4l2Config {
@@ -217,6 +235,7 @@ impl Default for V4l2Config {
             buffers: 4,
             exposure: None,
             gain: None,
+            timeout_ms: 1000,
         }
     }
 }

@@ -49,6 +49,31 @@ pub struct Config {
     pub stats: StatsConfig,
     /// `[publish]`: meshes, poses, status and keyframe images over zenoh.
     pub publish: PublishConfig,
+    /// `[models]`: which model files the appliance loads.
+    pub models: ModelsConfig,
+    /// `[limits]`: resources the configuration may claim.
+    pub limits: LimitsConfig,
+}
+
+/// `[models]`
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsConfig {
+    /// Load model files that no `MANIFEST.toml` lists (your own exports), with a warning. When
+    /// false, `endo-edge run` refuses them: only files whose checksum a manifest vouches for
+    /// reach the live path. Default false.
+    pub allow_unlisted: bool,
+}
+
+/// `[limits]`
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// The most memory, in MiB, that the configuration may need (frame pool, keyframe map,
+    /// mesh volume, models; see `endo-edge check-config`), 0 to 16,777,216. A configuration
+    /// estimated to need more is refused at `check-config` and at start, naming the keys that
+    /// drive it. 0: half of the machine's memory. Default 0.
+    pub max_memory_mib: u64,
 }
 
 /// `[device]`
@@ -101,6 +126,10 @@ pub struct PublishConfig {
     pub jpeg_quality: u8,
     /// Seconds between status messages, 0.1 to 60. Default 1.
     pub status_interval_s: f64,
+    /// Allow the zenoh configuration to listen on an address other than loopback without TLS
+    /// (anyone on that network could then read the video and the map). When false such a
+    /// configuration is refused at start; when true it starts with a warning. Default false.
+    pub allow_plaintext: bool,
 }
 
 impl Default for PublishConfig {
@@ -112,6 +141,7 @@ impl Default for PublishConfig {
             keyframe_images: true,
             jpeg_quality: 85,
             status_interval_s: 1.0,
+            allow_plaintext: false,
         }
     }
 }

@@ -51,6 +51,18 @@ pub enum NetError {
         /// zenoh's reason.
         reason: String,
     },
+    /// The configuration listens beyond loopback without TLS.
+    #[error(
+        "{context}: listens on {endpoints} without TLS, so anyone on that network could read the video, \
+         poses and map; use a tls/ endpoint (see config/zenoh/tls-server.json5) or set \
+         publish.allow_plaintext = true"
+    )]
+    Plaintext {
+        /// Where the configuration came from.
+        context: String,
+        /// The exposed endpoints.
+        endpoints: String,
+    },
     /// The tokio runtime could not be built.
     #[error("cannot start the network runtime: {0}")]
     Runtime(std::io::Error),
@@ -91,6 +103,87 @@ pub fn zenoh_config_from_str(file: &str, text: &str) -> Result<zenoh::Config, Ne
 pub fn set_zenoh_key(cfg: &mut zenoh::Config, key: &str, json5: &str, what: &str) -> Result<(), NetError> {
     cfg.insert_json5(key, json5)
         .map_err(|e| NetError::Config { file: what.into(), reason: format!("`{key}` = {json5}: {e}") })
+}
+
+/// zenoh's transports that carry plain text over a network (TLS and QUIC are encrypted and
+/// authenticated; Unix sockets never leave the machine; others zenoh refuses itself).
+const PLAIN: [&str; 3] = ["tcp", "udp", "ws"];
+
+/// The endpoints (`proto/address`) listed under `key` of a zenoh configuration for its mode:
+/// a list, or a map per mode (`{ router: [...], peer: [...] }`, zenoh's defaults included).
+fn endpoints(cfg: &zenoh::Config, key: &str) -> Vec<String> {
+    fn collect(v: &serde_json::Value, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::String(s) => out.push(s.clone()),
+            serde_json::Value::Array(a) => a.iter().for_each(|v| collect(v, out)),
+            _ => {}
+        }
+    }
+    let mode = cfg.get_json("mode").ok().map(|m| m.trim().trim_matches('"').to_string());
+    let mode = mode.filter(|m| !m.is_empty() && m != "null").unwrap_or_else(|| "peer".into());
+    let mut out = Vec::new();
+    if let Ok(text) = cfg.get_json(key)
+        && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
+    {
+        match &v {
+            serde_json::Value::Object(m) => {
+                if let Some(v) = m.get(&mode) {
+                    collect(v, &mut out);
+                }
+            }
+            v => collect(v, &mut out),
+        }
+    }
+    out
+}
+
+/// True when an endpoint's address is on this machine only (`127.0.0.0/8`, `::1`, `localhost`).
+pub fn is_loopback_endpoint(endpoint: &str) -> bool {
+    let address = endpoint.split_once('/').map_or(endpoint, |(_, a)| a);
+    // Drop zenoh's `?metadata` and `#config` parts.
+    let address = address.split(['?', '#']).next().unwrap_or(address);
+    let host = match address.rsplit_once(':') {
+        Some((h, port)) if port.chars().all(|c| c.is_ascii_digit()) => h,
+        _ => address,
+    };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.eq_ignore_ascii_case("localhost") {
+        return true;
+    }
+    host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// The listening endpoints that would carry plain text beyond this machine.
+pub fn plaintext_exposure(cfg: &zenoh::Config) -> Vec<String> {
+    endpoints(cfg, "listen/endpoints")
+        .into_iter()
+        .filter(|e| {
+            let proto = e.split_once('/').map_or("", |(p, _)| p);
+            PLAIN.contains(&proto) && !is_loopback_endpoint(e)
+        })
+        .collect()
+}
+
+/// Refuses a zenoh configuration that listens beyond loopback without TLS, unless
+/// `allow_plaintext` (`publish.allow_plaintext`), then warns for each such endpoint. Plain-text
+/// connections to a router beyond loopback are warned about too.
+pub fn check_exposure(cfg: &zenoh::Config, source: &str, allow_plaintext: bool) -> Result<(), NetError> {
+    let exposed = plaintext_exposure(cfg);
+    if !exposed.is_empty() {
+        if !allow_plaintext {
+            return Err(NetError::Plaintext { context: source.to_string(), endpoints: exposed.join(", ") });
+        }
+        for e in &exposed {
+            tracing::warn!(endpoint = %e, "LISTENING WITHOUT TLS beyond this machine (publish.allow_plaintext = true): anyone on that network can read the video, poses and map");
+        }
+    }
+    for e in endpoints(cfg, "connect/endpoints") {
+        let proto = e.split_once('/').map_or("", |(p, _)| p);
+        if PLAIN.contains(&proto) && !is_loopback_endpoint(&e) {
+            tracing::warn!(endpoint = %e, "connecting without TLS: the router link is plain text");
+        }
+    }
+    Ok(())
 }
 
 /// The key expressions of one device.
@@ -184,7 +277,13 @@ mod tests {
         let text = format!("{cfg}");
         assert!(text.contains("127.0.0.1:7447"), "{text}");
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/zenoh");
-        for name in ["peer-loopback.json5", "client-router.json5", "tls-client.json5"] {
+        for name in [
+            "peer-loopback.json5",
+            "client-router.json5",
+            "tls-client.json5",
+            "tls-server.json5",
+            "viewer-client.json5",
+        ] {
             load_zenoh_config(&file.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
         }
     }
@@ -197,6 +296,52 @@ mod tests {
         assert!(e.to_string().contains("bad.json5"), "{e}");
         let e = load_zenoh_config(Path::new("/nonexistent/z.json5")).expect_err("missing");
         assert!(e.to_string().contains("/nonexistent/z.json5"), "{e}");
+    }
+
+    #[test]
+    fn plaintext_beyond_loopback_is_refused_unless_allowed() {
+        for (e, lo) in [
+            ("tcp/127.0.0.1:7447", true),
+            ("tcp/127.4.5.6:1", true),
+            ("tcp/[::1]:7447", true),
+            ("tcp/localhost:7447", true),
+            ("tcp/0.0.0.0:7447", false),
+            ("tcp/[::]:7447", false),
+            ("tcp/192.168.10.2:7447", false),
+            ("udp/10.0.0.1:7447", false),
+            ("tcp/or-router.example:7447", false),
+            ("tcp/127.0.0.1:7447#iface=lo", true),
+        ] {
+            assert_eq!(is_loopback_endpoint(e), lo, "{e}");
+        }
+        let built_in = load_zenoh_config(Path::new("")).expect("parses");
+        assert!(plaintext_exposure(&built_in).is_empty());
+        assert!(check_exposure(&built_in, "built-in", false).is_ok());
+        let mut open = built_in.clone();
+        set_zenoh_key(&mut open, "listen/endpoints", r#"["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7448"]"#, "t")
+            .expect("set");
+        assert_eq!(plaintext_exposure(&open), vec!["tcp/0.0.0.0:7448".to_string()]);
+        let e = check_exposure(&open, "t.json5", false).expect_err("refused").to_string();
+        assert!(e.starts_with("t.json5: listens on tcp/0.0.0.0:7448 without TLS"), "{e}");
+        assert!(e.contains("publish.allow_plaintext = true"), "{e}");
+        assert!(check_exposure(&open, "t.json5", true).is_ok(), "allowed explicitly");
+        let mut client = built_in.clone();
+        set_zenoh_key(&mut client, "mode", r#""client""#, "t").expect("set");
+        set_zenoh_key(&mut client, "listen/endpoints", r#"{ router: ["tcp/[::]:7447"], peer: ["tcp/[::]:0"] }"#, "t")
+            .expect("set");
+        assert!(plaintext_exposure(&client).is_empty(), "a client listens on nothing here");
+        let mut per_mode = built_in.clone();
+        set_zenoh_key(
+            &mut per_mode,
+            "listen/endpoints",
+            r#"{ peer: ["tcp/10.1.1.1:7447"], router: ["tls/10.1.1.1:7448"] }"#,
+            "t",
+        )
+        .expect("set");
+        assert_eq!(plaintext_exposure(&per_mode), vec!["tcp/10.1.1.1:7447".to_string()]);
+        let mut tls = built_in;
+        set_zenoh_key(&mut tls, "listen/endpoints", r#"["tls/0.0.0.0:7447"]"#, "t").expect("set");
+        assert!(plaintext_exposure(&tls).is_empty());
     }
 
     #[test]

@@ -43,7 +43,9 @@ pub struct RunArgs {
     #[arg(long)]
     no_publish: bool,
     /// Listen on this zenoh endpoint instead of the configuration's (for example
-    /// `tcp/127.0.0.1:7448`, or `tcp/0.0.0.0:7447` for every interface).
+    /// `tcp/127.0.0.1:7448`; beyond loopback use TLS, `tls/0.0.0.0:7447` with the certificates
+    /// in the zenoh configuration: plain `tcp/` beyond loopback is refused unless
+    /// `publish.allow_plaintext = true`).
     #[arg(long)]
     zenoh_listen: Option<String>,
 }
@@ -79,7 +81,11 @@ fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
         SourceKind::Replay => {
             let dir = cfg.replay.dir.as_deref().context("replay.dir is required for a replay source")?;
             let recorded = cfg.replay.timing == config::ReplayTiming::Recorded;
-            Box::new(ReplaySource::open_with_timing(dir, cfg.source.fps, cfg.replay.looping, recorded)?)
+            Box::new(
+                ReplaySource::open_with_timing(dir, cfg.source.fps, cfg.replay.looping, recorded)?
+                    .with_max_size(cfg.source.width, cfg.source.height)
+                    .with_max_gap(Duration::from_secs_f64(cfg.replay.max_gap_s)),
+            )
         }
         #[cfg(feature = "v4l2")]
         SourceKind::V4l2 => Box::new(endo_capture::v4l2::V4l2Source::open(
@@ -114,28 +120,35 @@ fn start_publisher(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Re
     Ok(Some(Publisher::start(opts)?))
 }
 
-/// `source` wrapped by the recorder when `record.enabled`.
-fn with_recording(cfg: &Config, source: Box<dyn FrameSource>) -> Result<Box<dyn FrameSource>> {
+/// A source, and the counters of its recording when one is made.
+type Recorded = (Box<dyn FrameSource>, Option<Arc<RecordCounters>>);
+
+/// `source` wrapped by the recorder when `record.enabled`, with the recording's counters.
+fn with_recording(cfg: &Config, source: Box<dyn FrameSource>) -> Result<Recorded> {
     if !cfg.record.enabled {
-        return Ok(source);
+        return Ok((source, None));
     }
     let format = match cfg.record.format {
         config::RecordFormatConfig::Png => RecordFormat::Png,
         config::RecordFormatConfig::AsDelivered => RecordFormat::AsDelivered,
     };
     let budget = cfg.record.budget_mib.saturating_mul(1 << 20);
-    let source = Box::new(RecordingSource::new(source, &cfg.record.dir, budget, format, cfg.source.fps)?);
-    tracing::info!(dir = %cfg.record.dir.display(), budget_mib = cfg.record.budget_mib, "recording");
-    Ok(source)
+    let mut opts = RecordOptions::new(budget, format, cfg.source.fps);
+    opts.sync_interval = Duration::from_secs_f64(cfg.record.sync_interval_s);
+    let recording = RecordingSource::with_options(source, &cfg.record.dir, opts)?;
+    let counters = recording.counters_handle();
+    tracing::info!(dir = %cfg.record.dir.display(), budget_mib = cfg.record.budget_mib, sync_interval_s = cfg.record.sync_interval_s, "recording");
+    Ok((Box::new(recording), Some(counters)))
 }
 
 /// Runs the pipeline until stopped, then prints and writes what it did.
 pub fn run(args: RunArgs) -> Result<ExitCode> {
     let cfg = configure(&args)?;
+    endo_graph::check_models_listed(&cfg)?;
+    let stop = super::stop_on_signal()?;
     let source = make_source(&cfg)?;
     let publisher = start_publisher(&cfg, &args, source.as_ref())?;
-    let source = with_recording(&cfg, source)?;
-    let stop = super::stop_on_signal()?;
+    let (source, recording) = with_recording(&cfg, source)?;
     tracing::info!(config = %args.config.display(), source = source.name(), lockstep = cfg.pipeline.lockstep, "starting");
     let standard = endo_graph::standard_pipeline(&cfg, source)?;
     let tracking = standard.tracking.clone();
@@ -149,13 +162,23 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         builder = builder.sink(p.frame_sink());
     }
     let running = builder.max_frames(args.frames).stop_flag(Arc::clone(&stop)).start()?;
-    let live =
-        Live { cfg: &cfg, tracking: tracking.as_deref(), map: map_counters.as_deref(), publisher: publisher.as_ref() };
-    live.watch(&running, args.seconds);
+    let live = Live {
+        cfg: &cfg,
+        tracking: tracking.as_deref(),
+        map: map_counters.as_deref(),
+        publisher: publisher.as_ref(),
+        recording: recording.as_deref(),
+    };
+    let mut service = crate::service::Service::from_env();
+    service.ready(&format!("running {}", args.config.display()));
+    live.watch(&running, args.seconds, &mut service);
+    service.stopping();
     let report = running.join();
     let map_state = mapping.and_then(|m| m.join());
-    // The mapper's last chunks are queued now: send them, then say goodbye.
-    let publish_report = publisher.map(|p| p.finish(Duration::from_secs(3)));
+    // The mapper's last chunks are queued now: send them, then say goodbye. A signal leaves
+    // less time, so that the whole stop stays within its 2 s.
+    let grace = if super::signalled() { Duration::from_millis(700) } else { Duration::from_secs(3) };
+    let publish_report = publisher.map(|p| p.finish(grace));
     print!("{report}");
     if let Some(t) = &tracking {
         println!("tracking: {t}");
@@ -165,6 +188,9 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     }
     if let Some(r) = &publish_report {
         println!("publish: {r}");
+    }
+    if let Some(r) = &recording {
+        println!("record: {r}");
     }
     if let (Some(path), Some(m)) = (&args.mesh_out, &map_state) {
         endo_map::encode::write_file(path, &m.chunk_list())?;
@@ -184,6 +210,14 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         eprintln!("error: the source stopped: {e}");
         return Ok(ExitCode::from(1));
     }
+    if let Some(r) = recording.as_deref().filter(|r| r.lost() > 0) {
+        eprintln!(
+            "error: {} captured frames are missing from the recording in {} ({r})",
+            r.lost(),
+            cfg.record.dir.display()
+        );
+        return Ok(ExitCode::from(1));
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -193,12 +227,13 @@ struct Live<'a> {
     tracking: Option<&'a TrackerCounters>,
     map: Option<&'a MapCounters>,
     publisher: Option<&'a Publisher>,
+    recording: Option<&'a RecordCounters>,
 }
 
 impl Live<'_> {
     /// Until the pipeline finishes (or `seconds` pass, then stops it): the status line every
     /// `stats.status_interval_s`, the status message every `publish.status_interval_s`.
-    fn watch(&self, running: &RunningPipeline, seconds: Option<f64>) {
+    fn watch(&self, running: &RunningPipeline, seconds: Option<f64>, service: &mut crate::service::Service) {
         let started = Instant::now();
         let interval = Duration::from_secs_f64(self.cfg.stats.status_interval_s);
         let mut next_status = started + interval;
@@ -206,14 +241,21 @@ impl Live<'_> {
         let publish_interval = Duration::from_secs_f64(self.cfg.publish.status_interval_s);
         let mut next_publish = started + publish_interval;
         let mut publish_prev = (Instant::now(), 0u64);
+        let mut next_tick = started;
+        let mut last_line = String::new();
         while !running.is_finished() {
             std::thread::sleep(Duration::from_millis(20));
             if seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
                 running.stop();
             }
             if Instant::now() >= next_status {
-                tracing::info!("{}", self.status_line(running, &mut prev));
+                last_line = self.status_line(running, &mut prev);
+                tracing::info!("{last_line}");
                 next_status += interval;
+            }
+            if Instant::now() >= next_tick {
+                service.tick(crate::service::progress(&running.monitor().report()), &last_line);
+                next_tick += Duration::from_millis(500);
             }
             if let Some(p) = self.publisher
                 && Instant::now() >= next_publish
@@ -239,7 +281,10 @@ impl Live<'_> {
             line.push_str(&format!(" | {m}"));
         }
         if let Some(p) = self.publisher {
-            line.push_str(&format!(" | {}", p.report().status()));
+            line.push_str(&format!(" | {}", p.status()));
+        }
+        if let Some(r) = self.recording {
+            line.push_str(&format!(" | {r}"));
         }
         line
     }

@@ -16,5 +16,5 @@ pub mod replay;
 #[cfg(feature = "v4l2")]
 pub mod v4l2;
 
-pub use record::{RecordFormat, RecordingSource};
+pub use record::{RecordCounters, RecordFormat, RecordOptions, RecordingSource};
 pub use replay::ReplaySource;

@@ -46,8 +46,99 @@ pub struct RecordCounters {
     pub over_budget: AtomicU64,
     /// Frames that failed to write (I/O error).
     pub failed: AtomicU64,
+    /// Frames left out because the disk was full; the recording stopped at the first.
+    pub disk_full: AtomicU64,
     /// Bytes written.
     pub bytes: AtomicU64,
+    /// Flushes to the disk (every `record.sync_interval_s`, and at close).
+    pub syncs: AtomicU64,
+    /// Set when the recording stopped early (disk full); later frames count in `disk_full`.
+    pub stopped: AtomicBool,
+}
+
+impl RecordCounters {
+    /// Frames captured but not in the recording for a reason other than the configured budget:
+    /// the writer behind, a write error, a full disk.
+    pub fn lost(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+            + self.failed.load(Ordering::Relaxed)
+            + self.disk_full.load(Ordering::Relaxed)
+    }
+}
+
+impl std::fmt::Display for RecordCounters {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        write!(
+            f,
+            "rec {} frames {:.0} MiB, lost {} (behind {}, failed {}, disk full {}), over budget {}{}",
+            g(&self.written),
+            g(&self.bytes) as f64 / 1_048_576.0,
+            self.lost(),
+            g(&self.dropped),
+            g(&self.failed),
+            g(&self.disk_full),
+            g(&self.over_budget),
+            if self.stopped.load(Ordering::Relaxed) { ", STOPPED: disk full" } else { "" }
+        )
+    }
+}
+
+/// Where a recording's files go: the disk, or a stand-in that fails on purpose.
+pub trait Storage: Send + 'static {
+    /// Writes a whole new file.
+    fn write_file(&mut self, path: &Path, data: &[u8]) -> std::io::Result<()>;
+    /// Flushes everything written so far to stable storage.
+    fn sync(&mut self, dir: &Path) -> std::io::Result<()>;
+}
+
+/// The disk: plain files, flushed with `fsync` of each file written since the last flush.
+#[derive(Default)]
+pub struct Disk {
+    unsynced: Vec<PathBuf>,
+}
+
+impl Storage for Disk {
+    fn write_file(&mut self, path: &Path, data: &[u8]) -> std::io::Result<()> {
+        std::fs::write(path, data)?;
+        self.unsynced.push(path.to_path_buf());
+        Ok(())
+    }
+
+    fn sync(&mut self, dir: &Path) -> std::io::Result<()> {
+        for p in self.unsynced.drain(..) {
+            std::fs::File::open(&p)?.sync_all()?;
+        }
+        // The directories hold the new names.
+        std::fs::File::open(dir.join("frames"))?.sync_all()?;
+        std::fs::File::open(dir)?.sync_all()
+    }
+}
+
+/// True for the errors of a full disk or an exhausted quota.
+fn is_disk_full(e: &std::io::Error) -> bool {
+    matches!(e.kind(), std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded)
+}
+
+/// How a recording is written.
+pub struct RecordOptions {
+    /// Disk budget in bytes.
+    pub budget_bytes: u64,
+    /// PNG, or the device's MJPEG.
+    pub format: RecordFormat,
+    /// The source's frame rate, for the metadata.
+    pub fps: f64,
+    /// Time between flushes to the disk.
+    pub sync_interval: Duration,
+    /// Where the files go.
+    pub storage: Box<dyn Storage>,
+}
+
+impl RecordOptions {
+    /// To the disk, flushed every 5 s.
+    pub fn new(budget_bytes: u64, format: RecordFormat, fps: f64) -> Self {
+        Self { budget_bytes, format, fps, sync_interval: Duration::from_secs(5), storage: Box::new(Disk::default()) }
+    }
 }
 
 struct Job {
@@ -63,7 +154,7 @@ struct Shared {
     free: ArrayQueue<Job>,
     full: ArrayQueue<Job>,
     closing: AtomicBool,
-    counters: RecordCounters,
+    counters: Arc<RecordCounters>,
     wake_writer: Unparker,
 }
 
@@ -75,6 +166,7 @@ pub struct RecordingSource<S: FrameSource> {
     writer: Option<std::thread::JoinHandle<()>>,
     first: Option<Instant>,
     lockstep: bool,
+    stop: Option<Arc<AtomicBool>>,
 }
 
 /// Why a recording could not start.
@@ -89,8 +181,14 @@ pub struct RecordError {
 
 impl<S: FrameSource> RecordingSource<S> {
     /// Records `inner`'s frames into `dir` (created; it must not already hold a recording),
-    /// writing at most `budget_bytes`.
+    /// writing at most `budget_bytes`, flushed to the disk every 5 s.
     pub fn new(inner: S, dir: &Path, budget_bytes: u64, format: RecordFormat, fps: f64) -> Result<Self, RecordError> {
+        Self::with_options(inner, dir, RecordOptions::new(budget_bytes, format, fps))
+    }
+
+    /// Records `inner`'s frames into `dir` as `opts` say.
+    pub fn with_options(inner: S, dir: &Path, opts: RecordOptions) -> Result<Self, RecordError> {
+        let RecordOptions { budget_bytes, format, fps, sync_interval, storage } = opts;
         let fail = |reason: String| RecordError { dir: dir.display().to_string(), reason };
         if dir.join("index.tsv").exists() {
             return Err(fail("already holds a recording (index.tsv); choose another directory".into()));
@@ -98,7 +196,7 @@ impl<S: FrameSource> RecordingSource<S> {
         std::fs::create_dir_all(dir.join("frames")).map_err(|e| fail(format!("cannot create: {e}")))?;
         let (w, h) = inner.max_frame_size();
         let meta = format!(
-            "{{\n  \"format\": \"endo-edge recording\",\n  \"version\": 1,\n  \"source\": {:?},\n  \"max_width\": {w},\n  \"max_height\": {h},\n  \"fps\": {fps},\n  \"started_unix_s\": {}\n}}\n",
+            "{{\n  \"format\": \"{RECORDING_FORMAT}\",\n  \"version\": {RECORDING_VERSION},\n  \"source\": {:?},\n  \"max_width\": {w},\n  \"max_height\": {h},\n  \"fps\": {fps},\n  \"started_unix_s\": {}\n}}\n",
             inner.name(),
             std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
         );
@@ -126,89 +224,152 @@ impl<S: FrameSource> RecordingSource<S> {
             free,
             full: ArrayQueue::new(QUEUE),
             closing: AtomicBool::new(false),
-            counters: RecordCounters::default(),
+            counters: Arc::default(),
             wake_writer: parker.unparker().clone(),
         });
         let writer_shared = Arc::clone(&shared);
         let writer_dir = dir.to_path_buf();
         let writer = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || write_loop(&writer_shared, &writer_dir, index, budget_bytes, format, &parker))
+            .spawn(move || {
+                let mut w = Writer {
+                    shared: &writer_shared,
+                    dir: &writer_dir,
+                    index,
+                    storage,
+                    budget: budget_bytes,
+                    budget_reached: false,
+                    sync_interval,
+                    last_sync: Instant::now(),
+                };
+                w.run(format, &parker);
+            })
             .map_err(|e| fail(format!("cannot start the writer thread: {e}")))?;
-        Ok(Self { inner, dir: dir.to_path_buf(), shared, writer: Some(writer), first: None, lockstep: false })
+        Ok(Self {
+            inner,
+            dir: dir.to_path_buf(),
+            shared,
+            writer: Some(writer),
+            first: None,
+            lockstep: false,
+            stop: None,
+        })
     }
 
     /// The recording's counters.
     pub fn counters(&self) -> &RecordCounters {
         &self.shared.counters
     }
+
+    /// The recording's counters, to read while the pipeline owns the source.
+    pub fn counters_handle(&self) -> Arc<RecordCounters> {
+        Arc::clone(&self.shared.counters)
+    }
 }
 
-fn write_loop(
-    shared: &Shared,
-    dir: &Path,
-    mut index: std::fs::File,
+/// The `format` of `recording.json`.
+pub const RECORDING_FORMAT: &str = "endo-edge recording";
+/// The `version` of `recording.json` this build writes and reads.
+pub const RECORDING_VERSION: u32 = 1;
+
+/// The writer thread's state.
+struct Writer<'a> {
+    shared: &'a Shared,
+    dir: &'a Path,
+    index: std::fs::File,
+    storage: Box<dyn Storage>,
     budget: u64,
-    format: RecordFormat,
-    parker: &Parker,
-) {
-    let c = &shared.counters;
-    // Once the budget is reached the recording ends there, without gaps from smaller frames.
-    let mut budget_reached = false;
-    let mut line = String::with_capacity(64);
-    loop {
-        let Some(mut job) = shared.full.pop() else {
-            if shared.closing.load(Ordering::Acquire) && shared.full.is_empty() {
-                break;
+    /// Once the budget is reached the recording ends there, without gaps from smaller frames.
+    budget_reached: bool,
+    sync_interval: Duration,
+    last_sync: Instant,
+}
+
+impl Writer<'_> {
+    fn run(&mut self, format: RecordFormat, parker: &Parker) {
+        let mut line = String::with_capacity(64);
+        loop {
+            let Some(mut job) = self.shared.full.pop() else {
+                if self.shared.closing.load(Ordering::Acquire) && self.shared.full.is_empty() {
+                    break;
+                }
+                parker.park_timeout(Duration::from_millis(5));
+                continue;
+            };
+            self.write(&mut job, format, &mut line);
+            job.encoded.clear();
+            // Cannot fail: every job came from `free`, which has room for all of them.
+            let _ = self.shared.free.push(job);
+            if self.last_sync.elapsed() >= self.sync_interval {
+                self.sync();
             }
-            parker.park_timeout(Duration::from_millis(5));
-            continue;
-        };
+        }
+        // Everything reaches the disk when the recording closes.
+        self.sync();
+    }
+
+    fn sync(&mut self) {
+        self.last_sync = Instant::now();
+        let r = self.index.flush().and_then(|()| self.index.sync_all()).and_then(|()| self.storage.sync(self.dir));
+        match r {
+            Ok(()) => {
+                self.shared.counters.syncs.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => tracing::warn!(dir = %self.dir.display(), error = %e, "recording not flushed to disk"),
+        }
+    }
+
+    fn write(&mut self, job: &mut Job, format: RecordFormat, line: &mut String) {
+        let c = &self.shared.counters;
+        if c.stopped.load(Ordering::Relaxed) {
+            c.disk_full.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
         let as_jpeg = format == RecordFormat::AsDelivered && !job.encoded.is_empty();
         let name = format!("frames/{:08}.{}", job.seq, if as_jpeg { "jpg" } else { "png" });
-        let bytes = if as_jpeg { Ok(std::mem::take(&mut job.encoded)) } else { encode_png(&job) };
-        match bytes {
-            Ok(data) if budget_reached || c.bytes.load(Ordering::Relaxed) + data.len() as u64 > budget => {
-                c.over_budget.fetch_add(1, Ordering::Relaxed);
-                if !budget_reached {
-                    tracing::warn!(dir = %dir.display(), budget, "recording disk budget reached; later frames are not recorded");
-                    budget_reached = true;
-                }
-                if as_jpeg {
-                    job.encoded = data;
-                }
-            }
-            Ok(data) => {
-                // One write per index line, so that a crash leaves at most one torn last line.
-                line.clear();
-                let _ = writeln!(line, "{}\t{}\t{}", job.seq, job.t_ns, name);
-                let written = std::fs::write(dir.join(&name), &data).and_then(|()| index.write_all(line.as_bytes()));
-                match written {
-                    Ok(()) => {
-                        c.written.fetch_add(1, Ordering::Relaxed);
-                        c.bytes.fetch_add(data.len() as u64, Ordering::Relaxed);
-                    }
-                    Err(e) => {
-                        c.failed.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(file = %dir.join(&name).display(), error = %e, "frame not recorded");
-                    }
-                }
-                if as_jpeg {
-                    job.encoded = data;
-                }
-            }
+        let data = if as_jpeg { Ok(std::mem::take(&mut job.encoded)) } else { encode_png(job) };
+        let data = match data {
+            Ok(data) => data,
             Err(e) => {
                 c.failed.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(seq = job.seq, error = %e, "frame not recorded");
+                return;
+            }
+        };
+        if self.budget_reached || c.bytes.load(Ordering::Relaxed) + data.len() as u64 > self.budget {
+            c.over_budget.fetch_add(1, Ordering::Relaxed);
+            if !self.budget_reached {
+                tracing::warn!(dir = %self.dir.display(), budget = self.budget, "recording disk budget reached; later frames are not recorded");
+                self.budget_reached = true;
+            }
+        } else {
+            // One write per index line, so that a crash leaves at most one torn last line.
+            line.clear();
+            let _ = writeln!(line, "{}\t{}\t{}", job.seq, job.t_ns, name);
+            let path = self.dir.join(&name);
+            let written = self.storage.write_file(&path, &data).and_then(|()| self.index.write_all(line.as_bytes()));
+            match written {
+                Ok(()) => {
+                    c.written.fetch_add(1, Ordering::Relaxed);
+                    c.bytes.fetch_add(data.len() as u64, Ordering::Relaxed);
+                }
+                Err(e) => {
+                    // No partial file stays behind.
+                    let _ = std::fs::remove_file(&path);
+                    if is_disk_full(&e) {
+                        c.disk_full.fetch_add(1, Ordering::Relaxed);
+                        c.stopped.store(true, Ordering::Relaxed);
+                        tracing::error!(file = %path.display(), error = %e, "disk full: the recording stops here (the frames before are kept)");
+                    } else {
+                        c.failed.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(file = %path.display(), error = %e, "frame not recorded");
+                    }
+                }
             }
         }
-        job.encoded.clear();
-        // Cannot fail: every job came from `free`, which has room for all of them.
-        let _ = shared.free.push(job);
-    }
-    // The index reaches the disk when the recording closes.
-    if let Err(e) = index.flush().and_then(|()| index.sync_all()) {
-        tracing::warn!(dir = %dir.display(), error = %e, "recording index not synced to disk");
+        if as_jpeg {
+            job.encoded = data;
+        }
     }
 }
 
@@ -240,6 +401,7 @@ impl<S: FrameSource> Drop for RecordingSource<S> {
             dropped = c.dropped.load(Ordering::Relaxed),
             over_budget = c.over_budget.load(Ordering::Relaxed),
             failed = c.failed.load(Ordering::Relaxed),
+            disk_full = c.disk_full.load(Ordering::Relaxed),
             mib = c.bytes.load(Ordering::Relaxed) as f64 / 1_048_576.0,
             "recording closed"
         );
@@ -263,6 +425,10 @@ impl<S: FrameSource> FrameSource for RecordingSource<S> {
         self.lockstep = on;
         self.inner.set_lockstep(on);
     }
+    fn set_stop(&mut self, stop: Arc<AtomicBool>) {
+        self.stop = Some(Arc::clone(&stop));
+        self.inner.set_stop(stop);
+    }
     fn encoded(&self) -> Option<&[u8]> {
         self.inner.encoded()
     }
@@ -276,7 +442,7 @@ impl<S: FrameSource> FrameSource for RecordingSource<S> {
             let first = *self.first.get_or_insert(frame.stamp.t_capture);
             let mut job = self.shared.free.pop();
             // In lockstep mode nothing is dropped: wait for the writer instead.
-            while job.is_none() && self.lockstep {
+            while job.is_none() && self.lockstep && !self.stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed)) {
                 std::thread::sleep(Duration::from_micros(200));
                 job = self.shared.free.pop();
             }

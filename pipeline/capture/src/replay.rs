@@ -2,15 +2,21 @@
 //! [`crate::record::RecordingSource`] (a directory with `index.tsv`), in recorded order and, in
 //! real-time mode, at the recorded timing.
 //!
-//! Frame sizes are read from the file headers at start so the pool can be sized; a file that
-//! cannot be decoded when its turn comes (corrupt, truncated, too large) is skipped with an error
-//! that names it, and playback goes on. Decoding writes straight into the pooled frame when the
+//! Frame sizes are read from the file headers at start so the pool can be sized; the appliance
+//! caps them with [`ReplaySource::with_max_size`] at the configured frame size, so that no file
+//! header can claim the memory. A file that cannot be decoded when its turn comes (corrupt,
+//! truncated, larger than the cap) is skipped with an error that names it, and playback goes
+//! on. A recording's `recording.json` must be of a format version this build reads; gaps in
+//! its capture times are played at most [`ReplaySource::with_max_gap`] long. Decoding writes straight into the pooled frame when the
 //! file is 8-bit RGB; other layouts are converted (the decoder allocates for those).
 
 use endo_core::frame::Frame;
 use endo_core::source::{Filled, FrameSource, Pacing, SourceError};
 use image::{ImageDecoder, ImageReader};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
 
 /// Plays the frames of a directory.
 pub struct ReplaySource {
@@ -25,8 +31,31 @@ pub struct ReplaySource {
     times_ns: Option<Vec<u64>>,
     lockstep: bool,
     start: Option<std::time::Instant>,
-    /// Added to recorded times after each loop.
-    loop_offset_ns: u64,
+    /// Added to recorded times after each loop, minus the time cut from long gaps.
+    loop_offset_ns: i128,
+    max_gap: Duration,
+    stop: Option<Arc<AtomicBool>>,
+}
+
+/// Checks a recording's `recording.json`: its format and a version this build reads.
+fn check_metadata(file: &Path) -> Result<(), SourceError> {
+    let fatal = |reason: String| SourceError::Fatal { input: file.display().to_string(), reason };
+    let text = std::fs::read(file).map_err(|e| fatal(format!("cannot read: {e}")))?;
+    if text.len() > 64 << 10 {
+        return Err(fatal("larger than 64 KiB; not recording metadata".into()));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&text).map_err(|e| fatal(format!("not JSON: {e}")))?;
+    let format = v.get("format").and_then(|f| f.as_str());
+    if format != Some(crate::record::RECORDING_FORMAT) {
+        return Err(fatal(format!("`format` is {format:?}, not {:?}", crate::record::RECORDING_FORMAT)));
+    }
+    match v.get("version").and_then(serde_json::Value::as_u64) {
+        Some(n) if n == u64::from(crate::record::RECORDING_VERSION) => Ok(()),
+        Some(n) => {
+            Err(fatal(format!("format version {n}; this endo-edge reads version {}", crate::record::RECORDING_VERSION)))
+        }
+        None => Err(fatal("no `version` number".into())),
+    }
 }
 
 /// Reads a recording's `index.tsv`: files in recorded order with their capture times.
@@ -90,6 +119,10 @@ impl ReplaySource {
         let entries = std::fs::read_dir(dir).map_err(|e| fatal(format!("cannot read the directory: {e}")))?;
         let index = dir.join("index.tsv");
         let (files, times_ns) = if index.is_file() {
+            let meta = dir.join("recording.json");
+            if meta.exists() {
+                check_metadata(&meta)?;
+            }
             let (files, times) = read_index(dir, &index)?;
             (files, recorded_timing.then_some(times))
         } else {
@@ -125,7 +158,24 @@ impl ReplaySource {
             lockstep: false,
             start: None,
             loop_offset_ns: 0,
+            max_gap: Duration::from_secs(1),
+            stop: None,
         })
+    }
+
+    /// Caps the frame size at `width × height` (the configured `source.width`/`height`): the
+    /// pool is sized for no more, whatever a file header claims, and a larger frame is skipped
+    /// with an error naming it.
+    pub fn with_max_size(mut self, width: u32, height: u32) -> Self {
+        self.max = (self.max.0.min(width), self.max.1.min(height));
+        self
+    }
+
+    /// The longest wait between two frames of a recording at its recorded timing (`replay.max_gap_s`;
+    /// default 1 s): a longer gap plays this long, with a warning.
+    pub fn with_max_gap(mut self, gap: Duration) -> Self {
+        self.max_gap = gap;
+        self
     }
 
     /// Number of frame files found.
@@ -145,6 +195,12 @@ impl ReplaySource {
             .map_err(|e| format!("cannot read: {e}"))?;
         let decoder = reader.into_decoder().map_err(|e| format!("not a readable image: {e}"))?;
         let (w, h) = decoder.dimensions();
+        if w > self.max.0 || h > self.max.1 {
+            return Err(format!(
+                "{w}x{h} is larger than the {}x{} the pool was sized for (source.width, source.height)",
+                self.max.0, self.max.1
+            ));
+        }
         frame.raw.set_size(w, h).map_err(|e| format!("frame too large: {e}"))?;
         if decoder.color_type() == image::ColorType::Rgb8 {
             decoder
@@ -177,6 +233,10 @@ impl FrameSource for ReplaySource {
         self.lockstep = on;
     }
 
+    fn set_stop(&mut self, stop: Arc<AtomicBool>) {
+        self.stop = Some(stop);
+    }
+
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
         if self.next >= self.files.len() {
             if !self.looping {
@@ -186,7 +246,7 @@ impl FrameSource for ReplaySource {
                 // The next loop starts one mean frame interval after the last frame.
                 let last = times.last().copied().unwrap_or(0);
                 let step = if times.len() > 1 { last / (times.len() as u64 - 1) } else { (1e9 / self.fps) as u64 };
-                self.loop_offset_ns += last + step;
+                self.loop_offset_ns += i128::from(last + step);
             }
             self.next = 0;
         }
@@ -194,14 +254,22 @@ impl FrameSource for ReplaySource {
         self.next += 1;
         frame.stamp.t_source_s = seq as f64 / self.fps;
         if let Some(times) = &self.times_ns {
-            let t_ns = times[i] + self.loop_offset_ns;
+            // Recorded gaps longer than `max_gap` are played `max_gap` long.
+            if i > 0 {
+                let gap = times[i].saturating_sub(times[i - 1]);
+                let max = u64::try_from(self.max_gap.as_nanos()).unwrap_or(u64::MAX);
+                if gap > max {
+                    tracing::warn!(file = %self.files[i].display(), gap_s = gap as f64 * 1e-9, played_s = self.max_gap.as_secs_f64(), "gap in the recorded capture times; played shorter");
+                    self.loop_offset_ns -= i128::from(gap - max);
+                }
+            }
+            let t_ns = u64::try_from((i128::from(times[i]) + self.loop_offset_ns).max(0)).unwrap_or(u64::MAX);
             frame.stamp.t_source_s = t_ns as f64 * 1e-9;
             if !self.lockstep {
                 let start = *self.start.get_or_insert_with(std::time::Instant::now);
-                let due = start + std::time::Duration::from_nanos(t_ns);
-                let now = std::time::Instant::now();
-                if due > now {
-                    std::thread::sleep(due - now);
+                let due = start + Duration::from_nanos(t_ns);
+                if !endo_core::source::sleep_unless_stopped(due, self.stop.as_deref()) {
+                    return Ok(Filled::End);
                 }
                 frame.stamp.t_capture = due;
             }

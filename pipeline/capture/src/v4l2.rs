@@ -4,9 +4,10 @@
 //! straight into the pooled frame ([`crate::convert`]). The buffer's driver timestamp becomes the
 //! frame's capture time when the driver says it is on `CLOCK_MONOTONIC` (the usual case; else the
 //! dequeue time stands in, with a warning). A corrupt MJPEG frame, or a buffer the
-//! driver flags as damaged, is dropped and counted. When the device goes away the source reports
-//! it, tries to reopen it with a growing back-off (0.1 s to 2 s), and resumes when it is back,
-//! without restarting the appliance.
+//! driver flags as damaged, is dropped and counted. When the device goes away, or stalls (no
+//! frame within `v4l2.timeout_ms`), the source reports it, reopens it with a growing back-off
+//! (0.1 s to 2 s), and resumes when it is back, without restarting the appliance; every wait
+//! ends within 50 ms of the pipeline being stopped.
 //!
 //! All `unsafe` code lives in the `v4l` crate (ioctl and mmap); this module needs none.
 
@@ -176,6 +177,8 @@ pub struct V4l2Source {
     /// `(instant, CLOCK_MONOTONIC)` read together, to turn driver timestamps into instants.
     clock_ref: (Instant, Duration),
     warned_clock: bool,
+    stalls: u64,
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 fn monotonic_now() -> Duration {
@@ -219,8 +222,10 @@ fn open_device(path: &Path, cfg: &V4l2Config, want: (u32, u32, f64)) -> Result<O
             tracing::warn!(device = %path.display(), control = what, error = %e, "control not set");
         }
     }
-    let stream = Stream::with_buffers(&dev, Type::VideoCapture, cfg.buffers)
+    let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, cfg.buffers)
         .map_err(|e| format!("cannot start streaming: {e}"))?;
+    // A device that stops delivering without an error must not hold the capture thread.
+    stream.set_timeout(Duration::from_millis(u64::from(cfg.timeout_ms)));
     let stride = fmt.stride as usize;
     Ok(Open { stream, _dev: dev, width: fmt.width, height: fmt.height, stride })
 }
@@ -252,6 +257,8 @@ impl V4l2Source {
             has_encoded: false,
             clock_ref: (Instant::now(), monotonic_now()),
             warned_clock: false,
+            stalls: 0,
+            stop: None,
         })
     }
 
@@ -262,11 +269,10 @@ impl V4l2Source {
 
     fn reconnect(&mut self) -> Result<(), SourceError> {
         let State::Lost { next_try, backoff } = self.state else { return Ok(()) };
-        let now = Instant::now();
-        if next_try > now {
-            std::thread::sleep(next_try - now);
-        }
         let input = self.cfg.device.display().to_string();
+        if !endo_core::source::sleep_unless_stopped(next_try, self.stop.as_deref()) {
+            return Err(SourceError::Skipped { input, reason: "stopped while waiting for the device".into() });
+        }
         match (self.opener)() {
             Ok(device) if (device.geometry().0, device.geometry().1) == self.size => {
                 tracing::info!(device = %input, "device back; capture resumed");
@@ -309,6 +315,10 @@ impl FrameSource for V4l2Source {
         Some(self.want.2)
     }
 
+    fn set_stop(&mut self, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+        self.stop = Some(stop);
+    }
+
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
         self.has_encoded = false;
         self.reconnect()?;
@@ -319,6 +329,16 @@ impl FrameSource for V4l2Source {
         let (w, h, stride) = device.geometry();
         let buf = match device.next() {
             Ok(buf) => buf,
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
+                self.stalls += 1;
+                let reason = format!(
+                    "stalled: no frame within {} ms (v4l2.timeout_ms); reopening (stall {})",
+                    self.cfg.timeout_ms, self.stalls
+                );
+                tracing::warn!(device = %input, "{reason}");
+                self.state = State::Lost { next_try: Instant::now(), backoff: BACKOFF_FIRST };
+                return Err(SourceError::Skipped { input, reason });
+            }
             Err(e) => {
                 tracing::warn!(device = %input, error = %e, "device lost; reconnecting");
                 self.state = State::Lost { next_try: Instant::now(), backoff: BACKOFF_FIRST };
@@ -380,6 +400,8 @@ mod tests {
         opens: usize,
         sequence: u32,
         current: Vec<u8>,
+        /// Dequeues to time out (as a stalled device's do) before the next payload.
+        stalls: usize,
     }
 
     struct FakeDevice {
@@ -393,6 +415,10 @@ mod tests {
         }
         fn next(&mut self) -> std::io::Result<Buffer<'_>> {
             let mut s = self.script.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+            if s.stalls > 0 {
+                s.stalls -= 1;
+                return Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "VIDIOC_DQBUF"));
+            }
             match s.buffers.pop_front().flatten() {
                 Some((data, damaged)) => {
                     s.sequence += 1;
@@ -423,6 +449,47 @@ mod tests {
 
     fn rgb_frame(v: u8) -> Option<(Vec<u8>, bool)> {
         Some((vec![v; 24], false))
+    }
+
+    #[test]
+    fn a_stalled_device_is_reported_reopened_and_resumed() {
+        let script = Arc::new(Mutex::new(Script::default()));
+        {
+            let mut s = script.lock().expect("lock");
+            s.buffers.extend([rgb_frame(10), rgb_frame(20), rgb_frame(30)]);
+            s.stalls = 0;
+        }
+        let mut src = source(&script, PixelFormat::Rgb24);
+        let mut frame = Frame::with_capacity(4, 2, 1, false);
+        assert!(src.fill(0, &mut frame).is_ok());
+        script.lock().expect("lock").stalls = 1;
+        let e = src.fill(1, &mut frame).expect_err("stall").to_string();
+        assert!(e.starts_with("/dev/video-test: stalled: no frame within 1000 ms (v4l2.timeout_ms)"), "{e}");
+        assert!(src.fill(2, &mut frame).is_ok(), "resumes after the reopen");
+        assert_eq!(frame.raw.as_bytes()[0], 20);
+        assert_eq!(script.lock().expect("lock").opens, 2, "reopened once");
+    }
+
+    #[test]
+    fn a_stop_ends_the_wait_for_a_lost_device() {
+        let script = Arc::new(Mutex::new(Script::default()));
+        script.lock().expect("lock").refuse_opens = 100;
+        let mut src = source(&script, PixelFormat::Rgb24);
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        src.set_stop(Arc::clone(&stop));
+        let mut frame = Frame::with_capacity(4, 2, 1, false);
+        // Lost with the longest back-off pending.
+        src.state = State::Lost { next_try: Instant::now() + Duration::from_secs(30), backoff: BACKOFF_MAX };
+        let flag = Arc::clone(&stop);
+        let setter = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(100));
+            flag.store(true, std::sync::atomic::Ordering::Relaxed);
+        });
+        let t0 = Instant::now();
+        let e = src.fill(0, &mut frame).expect_err("stopped").to_string();
+        let _ = setter.join();
+        assert!(e.contains("stopped while waiting"), "{e}");
+        assert!(t0.elapsed() < Duration::from_secs(5), "the wait ended at the stop, not after 30 s");
     }
 
     #[test]

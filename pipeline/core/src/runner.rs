@@ -129,6 +129,7 @@ impl PipelineBuilder {
         let Self { mut source, mut stages, pool_frames, lockstep, max_frames, max_scale, depth_pixels, sink, stop } =
             self;
         source.set_lockstep(lockstep);
+        source.set_stop(Arc::clone(&stop));
         if stages.is_empty() {
             return Err(PipelineError::Setup("a pipeline needs at least one stage".into()));
         }

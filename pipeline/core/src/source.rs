@@ -1,6 +1,26 @@
 //! The one interface every frame source implements: the simulator, replay, and V4L2 devices.
 
 use crate::frame::Frame;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// How often a waiting source looks at the stop flag.
+pub const STOP_POLL: Duration = Duration::from_millis(50);
+
+/// Sleeps until `until`, waking every [`STOP_POLL`] to look at `stop`; false when it was set.
+pub fn sleep_unless_stopped(until: Instant, stop: Option<&AtomicBool>) -> bool {
+    loop {
+        if stop.is_some_and(|s| s.load(Ordering::Relaxed)) {
+            return false;
+        }
+        let now = Instant::now();
+        if now >= until {
+            return true;
+        }
+        std::thread::sleep((until - now).min(STOP_POLL));
+    }
+}
 
 /// How a source is timed.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,6 +81,9 @@ pub trait FrameSource: Send {
     /// Told once before the first frame: in lockstep mode a self-timed source must not wait
     /// for its timing (a recording plays as fast as the stages allow).
     fn set_lockstep(&mut self, _on: bool) {}
+    /// Told once before the first frame: the flag that stops the pipeline. A source that waits
+    /// (for a device, or for a recorded time) must notice it within [`STOP_POLL`] and return.
+    fn set_stop(&mut self, _stop: Arc<AtomicBool>) {}
     /// The frame last filled as the device compressed it (MJPEG), when there is one.
     fn encoded(&self) -> Option<&[u8]> {
         None
@@ -92,6 +115,9 @@ impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
     }
     fn set_lockstep(&mut self, on: bool) {
         (**self).set_lockstep(on);
+    }
+    fn set_stop(&mut self, stop: Arc<AtomicBool>) {
+        (**self).set_stop(stop);
     }
     fn encoded(&self) -> Option<&[u8]> {
         (**self).encoded()

@@ -39,7 +39,7 @@ use std::sync::Arc;
 /// The types most users of the assembled pipeline need, from every crate of the data flow.
 pub mod prelude {
     pub use crate::{GraphError, StandardPipeline, standard_pipeline};
-    pub use endo_capture::{RecordFormat, RecordingSource, ReplaySource};
+    pub use endo_capture::{RecordCounters, RecordFormat, RecordOptions, RecordingSource, ReplaySource};
     pub use endo_core::prelude::*;
     pub use endo_enhance::{Bicubic, BicubicEnhancer};
     pub use endo_odometry::{DepthProvider, Tracker, TrackerCounters};
@@ -75,6 +75,57 @@ pub enum GraphError {
     /// A stage's thread or the pipeline could not be set up.
     #[error(transparent)]
     Pipeline(#[from] PipelineError),
+    /// A model file that no `MANIFEST.toml` lists, with `models.allow_unlisted = false`.
+    #[error(
+        "{key} = {}: not listed with its checksum in any MANIFEST.toml beside it; the appliance loads \
+         only listed models (set models.allow_unlisted = true to load your own export)",
+        file.display()
+    )]
+    UnlistedModel {
+        /// The configuration key that names it.
+        key: &'static str,
+        /// The file.
+        file: PathBuf,
+    },
+    /// A model file's manifest check failed (unreadable, or a checksum that differs).
+    #[error("{key}: {source}")]
+    ModelCheck {
+        /// The configuration key that names it.
+        key: &'static str,
+        /// Why.
+        #[source]
+        source: models::ModelError,
+    },
+}
+
+/// The model files `cfg` will load, with their keys.
+pub fn configured_models(cfg: &config::Config) -> Vec<(&'static str, &std::path::Path)> {
+    let mut out = Vec::new();
+    if cfg.odometry.enabled && cfg.depth.kind == config::DepthKind::Model {
+        out.push(("depth.model", cfg.depth.model.as_path()));
+    }
+    if cfg.enhancer.kind == EnhancerKind::OmdfSr {
+        out.push(("enhancer.model", cfg.enhancer.model.as_path()));
+    }
+    out
+}
+
+/// Refuses the model files of `cfg` that no manifest lists, unless `models.allow_unlisted`
+/// (then each is loaded with a warning). A listed file whose checksum differs is refused
+/// either way.
+pub fn check_models_listed(cfg: &config::Config) -> Result<(), GraphError> {
+    for (key, file) in configured_models(cfg) {
+        let bytes = std::fs::read(file).map_err(|source| GraphError::ModelCheck {
+            key,
+            source: models::ModelError::Read { file: file.to_path_buf(), source },
+        })?;
+        let verified = models::manifest::verify(file, &bytes)
+            .map_err(|e| GraphError::ModelCheck { key, source: models::ModelError::Manifest(e) })?;
+        if verified == models::manifest::Verified::Unlisted && !cfg.models.allow_unlisted {
+            return Err(GraphError::UnlistedModel { key, file: file.to_path_buf() });
+        }
+    }
+    Ok(())
 }
 
 /// The standard chain of this release, ready to start, with the tracker's counters.

@@ -14,10 +14,12 @@
 //! - A liveliness token `endo/<device>/alive` and a queryable on `endo/<device>/mesh/**` that
 //!   replies with each current chunk on its own key.
 
+mod link;
 mod report;
 mod tasks;
 
-use tasks::{count, image_task, mesh_task, pose_task, query_task};
+use link::Link;
+use tasks::count;
 
 pub use report::PublishReport;
 
@@ -57,6 +59,8 @@ pub struct PublishOptions {
     pub jpeg_quality: u8,
     /// Bytes of the largest keyframe image (RGB), allocated at start.
     pub image_capacity: usize,
+    /// Allow listening beyond loopback without TLS (`publish.allow_plaintext`).
+    pub allow_plaintext: bool,
 }
 
 impl PublishOptions {
@@ -82,6 +86,7 @@ impl PublishOptions {
             keyframe_images: p.keyframe_images,
             jpeg_quality: p.jpeg_quality,
             image_capacity,
+            allow_plaintext: p.allow_plaintext,
         })
     }
 }
@@ -123,6 +128,11 @@ pub struct PublishCounters {
     pub query_replies: AtomicU64,
     /// zenoh operations that failed (put, delete, reply).
     pub send_errors: AtomicU64,
+    /// Chunk versions and removals not sent because no subscriber matched (none connected,
+    /// or the router down); the queryable still serves the chunks to whoever joins.
+    pub mesh_unrouted: AtomicU64,
+    /// Poses, keyframe images and status messages not sent because no subscriber matched.
+    pub unrouted: AtomicU64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -277,6 +287,8 @@ impl Shared {
             queries: c.queries.load(Relaxed),
             query_replies: c.query_replies.load(Relaxed),
             send_errors: c.send_errors.load(Relaxed),
+            mesh_unrouted: c.mesh_unrouted.load(Relaxed),
+            unrouted: c.unrouted.load(Relaxed),
         }
     }
 }
@@ -309,18 +321,18 @@ pub fn pose_json(seq: u64, t_source_s: f64, p: &PoseEstimate) -> serde_json::Val
 pub struct Publisher {
     runtime: tokio::runtime::Runtime,
     shared: Arc<Shared>,
-    session: zenoh::Session,
-    token: Option<zenoh::liveliness::LivelinessToken>,
-    senders: Vec<tokio::task::JoinHandle<()>>,
-    query_task: tokio::task::JoinHandle<()>,
+    link: Arc<Link>,
     status_seq: AtomicU64,
 }
 
 impl Publisher {
     /// Opens the zenoh session, declares the liveliness token and the queryable, and starts the
-    /// sending tasks. Fails with the configuration's source named when the session cannot open
-    /// (a port in use, an unreachable router with `exit_on_failure`, a bad certificate).
+    /// sending tasks. In client mode the session opens in the background, retrying with
+    /// back-off while no router is reachable; the pipeline does not wait for it. Fails with the
+    /// configuration's source named when it listens beyond loopback without TLS (unless
+    /// allowed), or when a peer's session cannot open (a port in use, a bad certificate).
     pub fn start(opts: PublishOptions) -> Result<Self, NetError> {
+        crate::check_exposure(&opts.zenoh, &opts.zenoh_source, opts.allow_plaintext)?;
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .thread_name("endo-publish")
@@ -329,7 +341,7 @@ impl Publisher {
             .map_err(NetError::Runtime)?;
         let keys = Keys::new(&opts.device);
         let shared = Arc::new(Shared {
-            keys: keys.clone(),
+            keys,
             counters: PublishCounters::default(),
             closing: AtomicBool::new(false),
             mesh: Mutex::new(MeshQueue::new(opts.mesh_queue)),
@@ -350,31 +362,22 @@ impl Publisher {
             jpeg_quality: opts.jpeg_quality.clamp(1, 100),
             state: AtomicU8::new(0),
         });
-        let source = opts.zenoh_source.clone();
-        let (session, token, queryable) = runtime.block_on(async {
-            let session = zenoh::open(opts.zenoh)
-                .await
-                .map_err(|e| NetError::Open { context: source.clone(), reason: e.to_string() })?;
-            let token = session
-                .liveliness()
-                .declare_token(keys.alive())
-                .await
-                .map_err(|e| NetError::Declare { what: keys.alive(), reason: e.to_string() })?;
-            let queryable = session.declare_queryable(keys.mesh_all()).await.map_err(|e| NetError::Declare {
-                what: format!("queryable {}", keys.mesh_all()),
-                reason: e.to_string(),
-            })?;
-            Ok::<_, NetError>((session, token, queryable))
-        })?;
-        let mut senders = Vec::new();
-        senders.push(runtime.spawn(mesh_task(Arc::clone(&shared), session.clone())));
-        senders.push(runtime.spawn(pose_task(Arc::clone(&shared), session.clone())));
-        if opts.keyframe_images {
-            senders.push(runtime.spawn(image_task(Arc::clone(&shared), session.clone())));
+        let client = link::is_client(&opts.zenoh);
+        let link = Arc::new(Link { client, ..Link::default() });
+        if client {
+            let task = link::connect_in_background(
+                Arc::clone(&shared),
+                Arc::clone(&link),
+                opts.zenoh,
+                opts.zenoh_source,
+                opts.device,
+            );
+            *lock(&link.connector) = Some(runtime.spawn(task));
+        } else {
+            let opened = link::open_now(&runtime, &shared, opts.zenoh, &opts.zenoh_source)?;
+            link.install(opened, &opts.device, &opts.zenoh_source);
         }
-        let query_task = runtime.spawn(query_task(Arc::clone(&shared), queryable));
-        tracing::info!(device = %opts.device, zenoh = %opts.zenoh_source, zid = %session.zid(), "publishing on {}/**", keys.root);
-        Ok(Self { runtime, shared, session, token: Some(token), senders, query_task, status_seq: AtomicU64::new(0) })
+        Ok(Self { runtime, shared, link, status_seq: AtomicU64::new(0) })
     }
 
     /// The chunk sink to install on the mapper (`MapperHandle::set_sink`).
@@ -400,19 +403,28 @@ impl Publisher {
         }
     }
 
-    /// Sends a status message (JSON) on `endo/<device>/status`, without waiting.
+    /// Sends a status message (JSON) on `endo/<device>/status`, without waiting; counted as
+    /// unrouted when no subscriber matches or the session is not open.
     pub fn publish_status(&self, status: &serde_json::Value) {
         let seq = self.status_seq.fetch_add(1, Relaxed);
         let stamp = WireStamp { seq, t_capture_unix_ns: crate::unix_ns_now(), t_source_s: 0.0 };
         let payload = serde_json::to_vec(status).unwrap_or_default();
-        let session = self.session.clone();
+        let Some(session) = self.link.session().cloned() else {
+            self.shared.counters.unrouted.fetch_add(1, Relaxed);
+            return;
+        };
         let shared = Arc::clone(&self.shared);
         self.runtime.spawn(async move {
-            let r = session
-                .put(shared.keys.status(), payload)
-                .congestion_control(CongestionControl::Drop)
-                .attachment(stamp.to_bytes())
-                .await;
+            let key = shared.keys.status();
+            let publisher = match session.declare_publisher(key).congestion_control(CongestionControl::Drop).await {
+                Ok(p) => p,
+                Err(e) => return count::<(), _>(&shared, Err(e), &shared.counters.status_sent),
+            };
+            if !tasks::matched(&publisher).await {
+                shared.counters.unrouted.fetch_add(1, Relaxed);
+                return;
+            }
+            let r = publisher.put(payload).attachment(stamp.to_bytes()).await;
             count(&shared, r, &shared.counters.status_sent);
         });
     }
@@ -420,12 +432,30 @@ impl Publisher {
     /// zenoh peers connected to this session now (subscribers, or the router in client mode
     /// counts as none: see [`Publisher::routers`]).
     pub fn peers(&self) -> usize {
-        self.runtime.block_on(async { self.session.info().peers_zid().await.count() })
+        self.link.session().map_or(0, |s| self.runtime.block_on(async { s.info().peers_zid().await.count() }))
     }
 
     /// zenoh routers this session is connected to now.
     pub fn routers(&self) -> usize {
-        self.runtime.block_on(async { self.session.info().routers_zid().await.count() })
+        self.link.session().map_or(0, |s| self.runtime.block_on(async { s.info().routers_zid().await.count() }))
+    }
+
+    /// The network's state in a few words: `peer`, `client, router connected`, or `no router`
+    /// with the attempts and the last reason.
+    pub fn network(&self) -> String {
+        match (self.link.client, self.link.session()) {
+            (false, _) => format!("peer, {} connected", self.peers()),
+            (true, Some(_)) if self.routers() > 0 => "router connected".into(),
+            (true, Some(_)) => "no router (reconnecting)".into(),
+            (true, None) => {
+                format!("no router ({} attempts: {})", self.link.attempts.load(Relaxed), lock(&self.link.last_error))
+            }
+        }
+    }
+
+    /// The status line's part: the network's state and what was sent.
+    pub fn status(&self) -> String {
+        format!("{} | {}", self.network(), self.report().status())
     }
 
     /// The counters as of now.
@@ -435,30 +465,36 @@ impl Publisher {
 
     /// Sends what is still queued (waiting at most `grace`), withdraws the liveliness token and
     /// the queryable, and closes the session.
-    pub fn finish(mut self, grace: Duration) -> PublishReport {
+    pub fn finish(self, grace: Duration) -> PublishReport {
         self.shared.closing.store(true, Relaxed);
         self.shared.mesh_ready.notify_one();
         self.shared.pose_ready.notify_one();
         self.shared.image_ready.notify_one();
-        let senders = std::mem::take(&mut self.senders);
-        let token = self.token.take();
-        let session = self.session.clone();
+        if let Some(c) = lock(&self.link.connector).take() {
+            c.abort();
+        }
+        let declared = lock(&self.link.declared).take();
+        let session = self.link.session().cloned();
         self.runtime.block_on(async {
-            let all = async {
-                for t in senders {
-                    let _ = t.await;
+            if let Some(d) = declared {
+                let all = async {
+                    for t in d.senders {
+                        let _ = t.await;
+                    }
+                };
+                if tokio::time::timeout(grace, all).await.is_err() {
+                    tracing::warn!("publisher: gave up sending the rest after {grace:?}");
                 }
-            };
-            if tokio::time::timeout(grace, all).await.is_err() {
-                tracing::warn!("publisher: gave up sending the rest after {grace:?}");
+                let _ = tokio::time::timeout(grace, d.token.undeclare()).await;
+                d.query_task.abort();
             }
-            if let Some(t) = token {
-                let _ = t.undeclare().await;
+            if let Some(s) = session {
+                let _ = tokio::time::timeout(grace, s.close()).await;
             }
-            let _ = session.close().await;
         });
-        self.query_task.abort();
-        self.shared.report()
+        let report = self.shared.report();
+        self.runtime.shutdown_timeout(Duration::from_millis(100));
+        report
     }
 }
 

@@ -44,6 +44,11 @@ pub struct PublishReport {
     pub query_replies: u64,
     /// zenoh operations that failed.
     pub send_errors: u64,
+    /// Chunk versions and removals not sent because no subscriber matched.
+    pub mesh_unrouted: u64,
+    /// Poses, images and status messages not sent because no subscriber matched (or no
+    /// session was open).
+    pub unrouted: u64,
 }
 
 /// The run's totals, one line, as `endo-edge run` prints them at exit.
@@ -51,25 +56,27 @@ impl std::fmt::Display for PublishReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{} chunk versions, {} sent ({} MiB), {} superseded, {} dropped, {} deleted; {} poses sent ({} dropped); ",
+            "{} chunk versions, {} sent ({} MiB), {} superseded, {} dropped, {} deleted, {} unrouted; {} poses sent ({} dropped); ",
             self.mesh_updates,
             self.mesh_sent,
             self.mesh_bytes >> 20,
             self.mesh_superseded,
             self.mesh_dropped,
             self.mesh_deleted,
+            self.mesh_unrouted,
             self.poses_sent,
             self.poses_dropped
         )?;
         write!(
             f,
-            "{} keyframe images ({} replaced); {} status; {} queries ({} replies); {} send errors",
+            "{} keyframe images ({} replaced); {} status; {} queries ({} replies); {} send errors; {} unrouted",
             self.keyframes_sent,
             self.keyframes_replaced,
             self.status_sent,
             self.queries,
             self.query_replies,
-            self.send_errors
+            self.send_errors,
+            self.unrouted
         )
     }
 }
@@ -83,14 +90,15 @@ impl PublishReport {
                 let r = self.0;
                 write!(
                     f,
-                    "publish {} chunks ({} superseded, {} dropped, {} waiting), {} poses ({} dropped), {} keyframes",
+                    "publish {} chunks ({} superseded, {} dropped, {} waiting), {} poses ({} dropped), {} keyframes, {} unrouted",
                     r.mesh_sent,
                     r.mesh_superseded,
                     r.mesh_dropped,
                     r.mesh_waiting,
                     r.poses_sent,
                     r.poses_dropped,
-                    r.keyframes_sent
+                    r.keyframes_sent,
+                    r.mesh_unrouted + r.unrouted
                 )
             }
         }

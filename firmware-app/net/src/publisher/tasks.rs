@@ -17,7 +17,36 @@ pub(super) fn count<T, E: std::fmt::Display>(shared: &Shared, r: Result<T, E>, o
     }
 }
 
+/// True when a subscriber somewhere matches `publisher`'s key expression (an error counts as
+/// a match, so that the send is tried and its error counted).
+pub(super) async fn matched(publisher: &zenoh::pubsub::Publisher<'_>) -> bool {
+    publisher.matching_status().await.map_or(true, |m| m.matching())
+}
+
+/// A publisher on a key family (`.../mesh/**`) that only says whether anyone subscribes.
+async fn probe(session: &zenoh::Session, key: String) -> Option<zenoh::pubsub::Publisher<'static>> {
+    match session.declare_publisher(key.clone()).await {
+        Ok(p) => Some(p),
+        Err(e) => {
+            tracing::warn!("publisher: cannot declare {key}: {e}; sends there are counted as sent");
+            None
+        }
+    }
+}
+
+/// Counts one message with no subscriber in `counter`; true when that was so (and it is not
+/// to be sent).
+async fn unrouted(probe: Option<&zenoh::pubsub::Publisher<'_>>, counter: &AtomicU64) -> bool {
+    let Some(p) = probe else { return false };
+    if matched(p).await {
+        return false;
+    }
+    counter.fetch_add(1, Relaxed);
+    true
+}
+
 pub(super) async fn mesh_task(shared: Arc<Shared>, session: zenoh::Session) {
+    let probe = probe(&session, shared.keys.mesh_all()).await;
     loop {
         let next = lock(&shared.mesh).pop();
         let Some(p) = next else {
@@ -27,6 +56,9 @@ pub(super) async fn mesh_task(shared: Arc<Shared>, session: zenoh::Session) {
             shared.mesh_ready.notified().await;
             continue;
         };
+        if unrouted(probe.as_ref(), &shared.counters.mesh_unrouted).await {
+            continue;
+        }
         let key = shared.keys.mesh(p.id);
         match p.payload {
             Some(bytes) => {
@@ -78,6 +110,9 @@ pub(super) async fn pose_task(shared: Arc<Shared>, session: zenoh::Session) {
             shared.pose_ready.notified().await;
             continue;
         };
+        if unrouted(Some(&publisher), &shared.counters.unrouted).await {
+            continue;
+        }
         let stamp = WireStamp::of(&s.stamp);
         let payload = serde_json::to_vec(&pose_json(s.stamp.seq, s.stamp.t_source_s, &s.pose)).unwrap_or_default();
         let r = publisher.put(payload).attachment(stamp.to_bytes()).await;
@@ -86,6 +121,7 @@ pub(super) async fn pose_task(shared: Arc<Shared>, session: zenoh::Session) {
 }
 
 pub(super) async fn image_task(shared: Arc<Shared>, session: zenoh::Session) {
+    let probe = probe(&session, format!("{}/keyframe/**", shared.keys.root)).await;
     // The encoder's own buffer, swapped with the mailbox's: no copy and no allocation per image.
     let mut buf: Vec<u8> = Vec::with_capacity(lock(&shared.image).rgb.capacity());
     loop {
@@ -106,6 +142,10 @@ pub(super) async fn image_task(shared: Arc<Shared>, session: zenoh::Session) {
             shared.image_ready.notified().await;
             continue;
         };
+        if unrouted(probe.as_ref(), &shared.counters.unrouted).await {
+            // The image stays in `buf`, whose capacity the next swap reuses.
+            continue;
+        }
         let quality = shared.jpeg_quality;
         let rgb = std::mem::take(&mut buf);
         let encoded = tokio::task::spawn_blocking(move || {
