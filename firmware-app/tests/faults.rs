@@ -37,6 +37,12 @@ fn text(out: &Output) -> (String, String) {
     (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
+/// Runs `endo-edge ARGS --config CFG` to its end: the exit code and what it wrote to stderr.
+fn run_with(args: &[&str], cfg: &Path) -> (Option<i32>, String) {
+    let out = bin().args(args).arg("--config").arg(cfg).output().expect("runs");
+    (out.status.code(), text(&out).1)
+}
+
 fn sigterm(child: &Child) {
     // The shell's built-in `kill`: no procps package needed.
     let killed = Command::new("sh").args(["-c", &format!("kill -TERM {}", child.id())]).status().expect("sh runs");
@@ -129,54 +135,32 @@ fn an_unlisted_model_is_refused_unless_allowed() {
         .expect("copy");
     let depth =
         format!("[depth]\nkind = \"model\"\nmodel = {:?}\n[pipeline]\npool_frames = 20\n", own.display().to_string());
-    let cfg = config(tmp.path(), &depth);
-    let out = bin()
-        .args(["run", "--lockstep", "--frames", "3", "--no-publish", "--config"])
-        .arg(&cfg)
-        .output()
-        .expect("runs");
-    let (_, err) = text(&out);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let args = ["run", "--lockstep", "--frames", "3", "--no-publish"];
+    let (code, err) = run_with(&args, &config(tmp.path(), &depth));
+    assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains("depth.model") && err.contains("my-depth.onnx") && err.contains("models.allow_unlisted = true"),
         "{err}"
     );
-    let cfg = config(tmp.path(), &format!("{depth}[models]\nallow_unlisted = true\n"));
-    let out = bin()
-        .args(["run", "--lockstep", "--frames", "3", "--no-publish", "--config"])
-        .arg(&cfg)
-        .output()
-        .expect("runs");
-    let (_, err) = text(&out);
-    assert!(out.status.success(), "{err}");
+    let (code, err) = run_with(&args, &config(tmp.path(), &format!("{depth}[models]\nallow_unlisted = true\n")));
+    assert_eq!(code, Some(0), "{err}");
     assert!(err.contains("not listed in a MANIFEST.toml"), "loaded with a warning: {err}");
 }
 
 #[test]
 fn listening_beyond_loopback_without_tls_is_refused_unless_allowed() {
     let tmp = tempfile::tempdir().expect("tempdir");
-    let cfg = config(tmp.path(), "");
     let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("port");
     let listen = format!("tcp/0.0.0.0:{port}");
-    let out = bin()
-        .args(["run", "--lockstep", "--frames", "3", "--zenoh-listen", &listen, "--config"])
-        .arg(&cfg)
-        .output()
-        .expect("runs");
-    let (_, err) = text(&out);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let args = ["run", "--lockstep", "--frames", "3", "--zenoh-listen", &listen];
+    let (code, err) = run_with(&args, &config(tmp.path(), ""));
+    assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains(&format!("listens on {listen} without TLS")) && err.contains("publish.allow_plaintext"),
         "{err}"
     );
-    let cfg = config(tmp.path(), "allow_plaintext = true\n");
-    let out = bin()
-        .args(["run", "--lockstep", "--frames", "3", "--zenoh-listen", &listen, "--config"])
-        .arg(&cfg)
-        .output()
-        .expect("runs");
-    let (_, err) = text(&out);
-    assert!(out.status.success(), "{err}");
+    let (code, err) = run_with(&args, &config(tmp.path(), "allow_plaintext = true\n"));
+    assert_eq!(code, Some(0), "{err}");
     assert!(err.contains("LISTENING WITHOUT TLS"), "warned loudly: {err}");
 }
 

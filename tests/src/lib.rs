@@ -79,3 +79,46 @@ pub fn wait_for(limit: Duration, mut cond: impl FnMut() -> bool) -> bool {
     }
     cond()
 }
+
+/// Feeds a publisher a tracked pose every 20 ms and a keyframe image every fifth frame, from a
+/// thread of its own, until dropped: network tests without a pipeline.
+pub struct Feeder {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Feeder {
+    /// Starts feeding; stops when dropped (or after two minutes).
+    pub fn start(publisher: &endo_net::publisher::Publisher) -> Self {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = std::sync::Arc::clone(&stop);
+        let mut sink = publisher.frame_sink();
+        let thread = std::thread::spawn(move || {
+            let mut f = endo_core::frame::Frame::with_capacity(64, 48, 1, false);
+            f.pre.set_size(64, 48).expect("fits");
+            f.pose.state = endo_core::frame::TrackState::Tracking;
+            let mut seq = 0u64;
+            // Bounded: at most two minutes even if the test forgets to stop it.
+            let end = std::time::Instant::now() + Duration::from_secs(120);
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) && std::time::Instant::now() < end {
+                f.stamp.seq = seq;
+                f.stamp.t_capture = std::time::Instant::now();
+                f.pose.keyframe = seq.is_multiple_of(5);
+                f.pose.keyframe_id = (seq / 5) as u32;
+                sink(&f);
+                seq += 1;
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        });
+        Self { stop, thread: Some(thread) }
+    }
+}
+
+impl Drop for Feeder {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -3,7 +3,7 @@
 //! faults that need the binary (signals, exit codes, refusals at start) are in
 //! `firmware-app/tests/faults.rs`; RELIABILITY.md lists them all.
 
-use endo_core::frame::{Frame, TrackState};
+use endo_core::frame::Frame;
 use endo_graph::prelude::*;
 use endo_net::publisher::{PublishOptions, Publisher};
 use image::ImageEncoder;
@@ -195,43 +195,6 @@ fn a_recording_of_an_unknown_format_version_is_refused_by_name() {
     assert!(e.contains("recording.json") && e.contains("something else"), "{e}");
 }
 
-/// Feeds a publisher a tracked pose every 20 ms until dropped.
-struct Feeder {
-    stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl Feeder {
-    fn start(publisher: &Publisher) -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let flag = Arc::clone(&stop);
-        let mut sink = publisher.frame_sink();
-        let thread = std::thread::spawn(move || {
-            let mut f = Frame::with_capacity(32, 24, 1, false);
-            f.pose.state = TrackState::Tracking;
-            let end = Instant::now() + Duration::from_secs(180);
-            let mut seq = 0;
-            while !flag.load(Ordering::Relaxed) && Instant::now() < end {
-                f.stamp.seq = seq;
-                f.stamp.t_capture = Instant::now();
-                sink(&f);
-                seq += 1;
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        });
-        Self { stop, thread: Some(thread) }
-    }
-}
-
-impl Drop for Feeder {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
 fn zenoh(json5: &str) -> zenoh::Config {
     zenoh::Config::from_json5(json5).expect("zenoh config")
 }
@@ -278,7 +241,7 @@ fn router_down_at_boot_then_up_then_restarted_the_publisher_follows_and_counts_u
     opts.zenoh_source = "client test".into();
     // No router: the publisher starts anyway and says so.
     let publisher = Publisher::start(opts).expect("starts without its router");
-    let feed = Feeder::start(&publisher);
+    let feed = tests::Feeder::start(&publisher);
     assert!(tests::wait_for(Duration::from_secs(10), || publisher.network().starts_with("no router (")));
     assert!(publisher.status().contains("no router"), "{}", publisher.status());
     assert_eq!(publisher.report().poses_sent, 0);
@@ -330,7 +293,7 @@ fn with_nobody_subscribed_nothing_is_counted_as_sent() {
     let _serial = serial();
     let port = tests::free_port();
     let publisher = Publisher::start(tests::zenoh_peer_on(port, &[])).expect("starts");
-    let feed = Feeder::start(&publisher);
+    let feed = tests::Feeder::start(&publisher);
     assert!(tests::wait_for(Duration::from_secs(10), || publisher.report().unrouted > 20));
     let r = publisher.report();
     assert_eq!(r.poses_sent, 0, "{r:?}");

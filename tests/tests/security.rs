@@ -3,11 +3,8 @@
 //! decide who receives what. An authorised client receives; a client with a wrong or missing
 //! password or certificate receives nothing. All on loopback.
 
-use endo_core::frame::{Frame, TrackState};
 use endo_net::publisher::{PublishOptions, Publisher};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -16,47 +13,6 @@ static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// Feeds `publisher` a pose every 20 ms and a keyframe image every fifth frame until dropped.
-struct Feeder {
-    stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl Feeder {
-    fn start(publisher: &Publisher) -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let flag = Arc::clone(&stop);
-        let mut sink = publisher.frame_sink();
-        let thread = std::thread::spawn(move || {
-            let mut f = Frame::with_capacity(64, 48, 1, false);
-            f.pre.set_size(64, 48).expect("fits");
-            f.pose.state = TrackState::Tracking;
-            let mut seq = 0u64;
-            // Bounded: at most two minutes even if the test forgets to stop it.
-            let end = Instant::now() + Duration::from_secs(120);
-            while !flag.load(Ordering::Relaxed) && Instant::now() < end {
-                f.stamp.seq = seq;
-                f.stamp.t_capture = Instant::now();
-                f.pose.keyframe = seq.is_multiple_of(5);
-                f.pose.keyframe_id = (seq / 5) as u32;
-                sink(&f);
-                seq += 1;
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        });
-        Self { stop, thread: Some(thread) }
-    }
-}
-
-impl Drop for Feeder {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
 }
 
 /// What one client received in its window.
@@ -133,7 +89,7 @@ fn user_password_lets_the_right_user_in_and_nobody_else() {
              transport: {{ auth: {{ usrpwd: {{ user: "tower", password: "tower-secret", dictionary_file: {} }} }} }} }}"#,
         js(&users)
     ));
-    let _feed = Feeder::start(&appliance);
+    let _feed = tests::Feeder::start(&appliance);
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let auth = |user: &str, pass: &str| {
         format!(r#"transport: {{ auth: {{ usrpwd: {{ user: "{user}", password: "{pass}" }} }} }}"#)
@@ -220,7 +176,7 @@ fn tls_serves_clients_that_trust_the_tower_and_mutual_tls_only_those_with_a_cert
     // Server TLS only: a client that trusts the CA receives; one that does not, nothing.
     let port = tests::free_port();
     let appliance = tls_appliance(port, &good, false);
-    let feed = Feeder::start(&appliance);
+    let feed = tests::Feeder::start(&appliance);
     let r = client(&tls_client(port, &good.ca, None, None), WINDOW);
     assert!(r.opened && r.poses > 10, "a client trusting the hospital CA receives: {r:?}");
     let r = client(&tls_client(port, &rogue.ca, None, None), WINDOW);
@@ -231,7 +187,7 @@ fn tls_serves_clients_that_trust_the_tower_and_mutual_tls_only_those_with_a_cert
     // Mutual TLS: only a client certificate signed by the CA gets in.
     let port = tests::free_port();
     let appliance = tls_appliance(port, &good, true);
-    let feed = Feeder::start(&appliance);
+    let feed = tests::Feeder::start(&appliance);
     let r = client(&tls_client(port, &good.ca, Some(&good.viewer), None), WINDOW);
     assert!(r.opened && r.poses > 10 && r.images > 0, "a client with a hospital certificate receives: {r:?}");
     for (what, cert) in [("no certificate", None), ("a certificate of another CA", Some(&rogue.viewer))] {
@@ -264,7 +220,7 @@ fn the_shipped_access_list_gives_viewers_the_map_and_poses_but_never_keyframe_im
     let mut opts = PublishOptions::from_config(&cfg, 64 * 48 * 3).expect("defaults");
     opts.zenoh = z;
     let appliance = Publisher::start(opts).expect("starts with the shipped access list");
-    let _feed = Feeder::start(&appliance);
+    let _feed = tests::Feeder::start(&appliance);
     let login = |user: &str, pass: &str| tls_client(port, &pki.ca, Some(&pki.viewer), Some((user, pass)));
     let viewer = client(&login("viewer", "v-pass"), WINDOW);
     assert!(viewer.opened && viewer.poses > 10, "the viewer reads poses: {viewer:?}");

@@ -176,6 +176,18 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), NetError> {
 }
 
 impl State {
+    fn new(out: &Path, keyframes: bool) -> Self {
+        Self {
+            out: out.to_path_buf(),
+            keyframes,
+            devices: BTreeMap::new(),
+            report: SubscribeReport::default(),
+            mesh_h: Hist::new(),
+            pose_h: Hist::new(),
+            key_h: Hist::new(),
+        }
+    }
+
     fn invalid(&mut self, key: &str, why: &str) {
         self.report.invalid += 1;
         if self.report.invalid <= 20 {
@@ -184,7 +196,22 @@ impl State {
     }
 
     fn on_sample(&mut self, s: &Sample, origin: Origin) -> Result<(), NetError> {
-        let key = s.key_expr().as_str().to_string();
+        let attachment = s.attachment().map(|a| a.to_bytes());
+        let payload = s.payload().to_bytes();
+        let deleted = s.kind() == SampleKind::Delete;
+        self.on_message(s.key_expr().as_str(), &payload, attachment.as_deref(), deleted, origin)
+    }
+
+    /// One message as it came from the network: its key, payload and attachment.
+    fn on_message(
+        &mut self,
+        key: &str,
+        payload: &[u8],
+        attachment: Option<&[u8]>,
+        deleted: bool,
+        origin: Origin,
+    ) -> Result<(), NetError> {
+        let key = key.to_string();
         let parts: Vec<&str> = key.split('/').collect();
         let (device, rest) = match parts.as_slice() {
             ["endo", device, rest @ ..] if !rest.is_empty() => (device.to_string(), rest.to_vec()),
@@ -199,25 +226,24 @@ impl State {
             self.invalid(&key, "device name is not 1 to 64 letters, digits, `-` and `_`");
             return Ok(());
         }
-        let stamp = s.attachment().and_then(|a| WireStamp::from_bytes(&a.to_bytes()));
+        let stamp = attachment.and_then(WireStamp::from_bytes);
         let age_ns = stamp.map(|st| crate::unix_ns_now().saturating_sub(st.t_capture_unix_ns));
         let dir = self.out.join(&device);
         if !self.devices.contains_key(&device) {
             tracing::info!(device = %device, "subscribe: new device");
             self.devices.insert(device.clone(), Device::default());
         }
-        let payload = s.payload().to_bytes();
-        let r = Received { key: &key, device: &device, dir, payload: &payload, age_ns };
+        let r = Received { key: &key, device: &device, dir, payload, age_ns };
         match rest.as_slice() {
-            ["mesh", chunk] => self.on_mesh(&r, chunk, s.kind() == SampleKind::Delete, origin),
+            ["mesh", chunk] => self.on_mesh(&r, chunk, deleted, origin),
             ["pose"] => self.on_pose(&r),
             ["status"] => {
-                if serde_json::from_slice::<serde_json::Value>(&payload).is_err() {
+                if serde_json::from_slice::<serde_json::Value>(payload).is_err() {
                     self.invalid(&key, "status is not JSON");
                     return Ok(());
                 }
                 self.report.status += 1;
-                write_atomic(&r.dir.join("status.json"), &payload)
+                write_atomic(&r.dir.join("status.json"), payload)
             }
             ["keyframe", id, "image"] => {
                 if !payload.starts_with(&[0xFF, 0xD8]) || id.parse::<u32>().is_err() {
@@ -229,7 +255,7 @@ impl State {
                     self.key_h.record_ns(a);
                 }
                 if self.keyframes {
-                    write_atomic(&r.dir.join("keyframes").join(format!("{id}.jpg")), &payload)?;
+                    write_atomic(&r.dir.join("keyframes").join(format!("{id}.jpg")), payload)?;
                 }
                 Ok(())
             }
@@ -392,6 +418,35 @@ impl State {
     }
 }
 
+/// The subscriber's handling of messages without the network: what `run` does with each
+/// sample, for messages that come from elsewhere (a capture of the traffic, a fuzzer).
+pub struct Handler(State);
+
+impl Handler {
+    /// Writes into `out`, keyframe images included when `keyframes`.
+    pub fn new(out: &Path, keyframes: bool) -> Self {
+        Self(State::new(out, keyframes))
+    }
+
+    /// Handles one message as a live sample: its key expression, payload and attachment, and
+    /// whether it was a delete. Malformed messages are counted as invalid; only a failure to
+    /// write under `out` is an error.
+    pub fn handle(
+        &mut self,
+        key: &str,
+        payload: &[u8],
+        attachment: Option<&[u8]>,
+        deleted: bool,
+    ) -> Result<(), NetError> {
+        self.0.on_message(key, payload, attachment, deleted, Origin::Live)
+    }
+
+    /// Writes the merged map and the trajectory and returns what was received.
+    pub fn finish(self) -> Result<SubscribeReport, NetError> {
+        self.0.finish(Instant::now())
+    }
+}
+
 /// Runs the subscriber until `stop` is set, `seconds` pass, or (with `until_gone`) every device
 /// seen has gone; returns what it received. Fails when the session cannot open or an output file
 /// cannot be written.
@@ -449,15 +504,7 @@ async fn run_async(opts: SubscribeOptions, stop: Arc<AtomicBool>) -> Result<Subs
     let alive =
         session.liveliness().declare_subscriber(&alive_key).history(true).await.map_err(|e| declare(&alive_key, e))?;
     let (qtx, mut qrx) = tokio::sync::mpsc::channel::<Sample>(4096);
-    let mut state = State {
-        out: opts.out.clone(),
-        keyframes: opts.keyframes,
-        devices: BTreeMap::new(),
-        report: SubscribeReport::default(),
-        mesh_h: Hist::new(),
-        pose_h: Hist::new(),
-        key_h: Hist::new(),
-    };
+    let mut state = State::new(&opts.out, opts.keyframes);
     let deadline = opts.seconds.map(|s| started + Duration::from_secs_f64(s.max(0.0)));
     let mut seen: HashSet<String> = HashSet::new();
     let mut alive_now: HashSet<String> = HashSet::new();
@@ -550,5 +597,28 @@ impl std::fmt::Display for SubscribeReport {
             )?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_handler_keeps_hostile_keys_out_of_the_folder_and_takes_good_messages() {
+        let out = std::env::temp_dir().join(format!("endo-handler-{}", std::process::id()));
+        let mut h = Handler::new(&out.join("out"), true);
+        let pose =
+            br#"{"seq":1,"t_source_s":0.5,"state":"tracking","position_mm":[1,2,3],"orientation_xyzw":[0,0,0,1]}"#;
+        h.handle("endo/tower-1/pose", pose, None, false).expect("a pose");
+        h.handle("endo/../status", b"{}", None, false).expect("refused, not an error");
+        h.handle("endo/tower-1/mesh/1_2_3", b"glTF but not really", None, false).expect("refused");
+        h.handle("endo/tower-1/keyframe/7/image", b"not a jpeg", None, false).expect("refused");
+        h.handle("elsewhere", b"", Some(b"garbage"), false).expect("refused");
+        let r = h.finish().expect("finishes");
+        assert_eq!((r.poses, r.poses_with_position, r.invalid), (1, 1, 4), "{r:?}");
+        assert!(!out.join("status.json").exists(), "nothing written outside the output folder");
+        assert!(out.join("out/tower-1/trajectory.tum").is_file());
+        let _ = std::fs::remove_dir_all(&out);
     }
 }

@@ -95,8 +95,8 @@ pub fn yuyv_to_rgb(src: &[u8], width: u32, height: u32, stride: usize, dst: &mut
 /// Planar Y (`stride` bytes per row) followed by interleaved `U V` at half resolution.
 pub fn nv12_to_rgb(src: &[u8], width: u32, height: u32, stride: usize, dst: &mut RgbImage) -> Result<(), ConvertError> {
     const F: &str = "NV12";
-    if !width.is_multiple_of(2) || !height.is_multiple_of(2) {
-        return Err(err(F, format!("odd size {width}x{height}")));
+    if width == 0 || height == 0 || !width.is_multiple_of(2) || !height.is_multiple_of(2) {
+        return Err(err(F, format!("size {width}x{height} is not even and at least 2x2")));
     }
     let (w, h) = (width as usize, height as usize);
     let stride = stride.max(w);

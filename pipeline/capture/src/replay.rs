@@ -39,12 +39,19 @@ pub struct ReplaySource {
 
 /// Checks a recording's `recording.json`: its format and a version this build reads.
 fn check_metadata(file: &Path) -> Result<(), SourceError> {
+    let text = std::fs::read(file)
+        .map_err(|e| SourceError::Fatal { input: file.display().to_string(), reason: format!("cannot read: {e}") })?;
+    check_metadata_bytes(file, &text)
+}
+
+/// Checks the bytes of a recording's metadata (`file` names them in errors): JSON of at most
+/// 64 KiB, with this build's `format` and `version`.
+pub fn check_metadata_bytes(file: &Path, text: &[u8]) -> Result<(), SourceError> {
     let fatal = |reason: String| SourceError::Fatal { input: file.display().to_string(), reason };
-    let text = std::fs::read(file).map_err(|e| fatal(format!("cannot read: {e}")))?;
     if text.len() > 64 << 10 {
         return Err(fatal("larger than 64 KiB; not recording metadata".into()));
     }
-    let v: serde_json::Value = serde_json::from_slice(&text).map_err(|e| fatal(format!("not JSON: {e}")))?;
+    let v: serde_json::Value = serde_json::from_slice(text).map_err(|e| fatal(format!("not JSON: {e}")))?;
     let format = v.get("format").and_then(|f| f.as_str());
     if format != Some(crate::record::RECORDING_FORMAT) {
         return Err(fatal(format!("`format` is {format:?}, not {:?}", crate::record::RECORDING_FORMAT)));
@@ -62,6 +69,14 @@ fn check_metadata(file: &Path) -> Result<(), SourceError> {
 fn read_index(dir: &Path, index: &Path) -> Result<(Vec<PathBuf>, Vec<u64>), SourceError> {
     let fatal = |reason: String| SourceError::Fatal { input: index.display().to_string(), reason };
     let text = std::fs::read_to_string(index).map_err(|e| fatal(format!("cannot read: {e}")))?;
+    parse_index(dir, index, &text)
+}
+
+/// Parses the text of a recording's index (`index`, in `dir`): the frame files in recorded
+/// order with their capture times in ns. A torn last line is left out with a warning; any other
+/// malformed line, an unsafe file name or a time going backwards is an error naming the line.
+pub fn parse_index(dir: &Path, index: &Path, text: &str) -> Result<(Vec<PathBuf>, Vec<u64>), SourceError> {
+    let fatal = |reason: String| SourceError::Fatal { input: index.display().to_string(), reason };
     let (mut files, mut times) = (Vec::new(), Vec::new());
     // A recording cut off by a crash or a power loss may end in a line written in part (the
     // writer writes each line at once): that one line is left out, with a warning.

@@ -233,6 +233,8 @@ fn finish(mut root: json::Root, bin: Vec<u8>, children: Vec<json::Index<json::No
 /// is dense, of a known type, and lies inside its view with a stride of at least one element;
 /// every view lies inside the binary chunk.
 fn check_layout(root: &json::Root, blob_len: usize) -> Result<(), String> {
+    use json::accessor::{ComponentType as C, Type as T};
+    use json::mesh::Semantic;
     for (n, node) in root.nodes.iter().enumerate() {
         if node.mesh.is_some_and(|m| m.value() >= root.meshes.len()) {
             return Err(format!("node {n} refers to a mesh that does not exist"));
@@ -243,6 +245,30 @@ fn check_layout(root: &json::Root, blob_len: usize) -> Result<(), String> {
             let used = prim.attributes.values().chain(prim.indices.as_ref());
             for index in used {
                 check_accessor(root, index.value(), blob_len).map_err(|e| format!("mesh {m} primitive {p}: {e}"))?;
+            }
+            // The reader assumes the types the specification gives each attribute it reads
+            // (and an unknown one is `unreachable!` inside it): check them first.
+            let typed = |a: &json::Index<json::Accessor>, ok: &dyn Fn(C, T) -> bool, what: &str| {
+                let acc = &root.accessors[a.value()]; // exists: checked above
+                match (&acc.component_type, &acc.type_) {
+                    (Checked::Valid(c), Checked::Valid(t)) if ok(c.0, *t) => Ok(()),
+                    _ => Err(format!("mesh {m} primitive {p}: accessor {} is not a valid {what}", a.value())),
+                }
+            };
+            for (semantic, a) in &prim.attributes {
+                match semantic {
+                    Checked::Valid(Semantic::Positions) => typed(a, &|c, t| c == C::F32 && t == T::Vec3, "POSITION")?,
+                    Checked::Valid(Semantic::Normals) => typed(a, &|c, t| c == C::F32 && t == T::Vec3, "NORMAL")?,
+                    Checked::Valid(Semantic::Colors(_)) => typed(
+                        a,
+                        &|c, t| matches!(c, C::U8 | C::U16 | C::F32) && matches!(t, T::Vec3 | T::Vec4),
+                        "COLOR",
+                    )?,
+                    _ => {}
+                }
+            }
+            if let Some(a) = &prim.indices {
+                typed(a, &|c, t| matches!(c, C::U8 | C::U16 | C::U32) && t == T::Scalar, "index list")?;
             }
         }
     }
@@ -274,12 +300,13 @@ fn check_accessor(root: &json::Root, a: usize, blob_len: usize) -> Result<(), St
         return Err(format!("buffer view {v} lies outside the {blob_len}-byte binary chunk"));
     }
     let count = acc.count.0;
-    if count > 0 {
-        let last = (count - 1).checked_mul(stride).and_then(|x| x.checked_add(elem));
-        let end = last.and_then(|x| x.checked_add(acc.byte_offset.map_or(0, |o| o.0)));
-        if end.is_none_or(|e| e > view.byte_length.0) {
-            return Err(format!("accessor {a}: {count} elements do not fit buffer view {v}"));
-        }
+    if count == 0 {
+        return Err(format!("accessor {a} has no elements"));
+    }
+    let last = (count - 1).checked_mul(stride).and_then(|x| x.checked_add(elem));
+    let end = last.and_then(|x| x.checked_add(acc.byte_offset.map_or(0, |o| o.0)));
+    if end.is_none_or(|e| e > view.byte_length.0) {
+        return Err(format!("accessor {a}: {count} elements do not fit buffer view {v}"));
     }
     Ok(())
 }
@@ -291,6 +318,11 @@ fn check_accessor(root: &json::Root, a: usize, blob_len: usize) -> Result<(), St
 /// non-triangle primitives are errors: a decoded mesh is always safe to use.
 pub fn read_glb(bytes: &[u8]) -> Result<Vec<(ChunkMeta, Mesh)>, EncodeError> {
     let fail = |m: String| EncodeError::Glb(m);
+    // The gltf crate subtracts the header's size from the declared length unchecked.
+    let declared = bytes.get(8..12).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+    if bytes.get(..4) != Some(b"glTF".as_slice()) || declared.is_none_or(|n| n < 20 || n as usize > bytes.len()) {
+        return Err(fail(format!("not a GLB: no `glTF` header with a length of 20 to {} bytes", bytes.len())));
+    }
     // The gltf crate's validation and reader trust some indices and every stride (its
     // validation indexes the POSITION accessor unchecked): check those before either runs.
     let raw = gltf::Gltf::from_slice_without_validation(bytes).map_err(|e| fail(e.to_string()))?;

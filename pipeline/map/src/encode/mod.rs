@@ -15,7 +15,7 @@ mod glb;
 mod ply;
 
 pub use glb::{glb, read_glb};
-pub use ply::{read_ply, write_ply};
+pub use ply::{parse_ply, read_ply, write_ply};
 
 use crate::volume::{ChunkId, Mesh};
 

@@ -210,8 +210,14 @@ fn read_elements(elements: &[Element], body: &mut Body<'_>, mesh: &mut Mesh) -> 
 /// Used to compare meshes made by other tools.
 pub fn read_ply(path: &std::path::Path) -> Result<Mesh, EncodeError> {
     let file = path.display().to_string();
-    let fail = |reason: String| EncodeError::Ply { file: file.clone(), reason };
-    let data = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+    let data = std::fs::read(path)
+        .map_err(|e| EncodeError::Ply { file: file.clone(), reason: format!("cannot read: {e}") })?;
+    parse_ply(&file, &data)
+}
+
+/// Parses PLY bytes as [`read_ply`] reads a file; `file` names them in errors.
+pub fn parse_ply(file: &str, data: &[u8]) -> Result<Mesh, EncodeError> {
+    let fail = |reason: String| EncodeError::Ply { file: file.to_string(), reason };
     let end = data.windows(11).position(|w| w == b"end_header\n").ok_or_else(|| fail("no `end_header` line".into()))?;
     let header = std::str::from_utf8(&data[..end]).map_err(|_| fail("header is not text".into()))?;
     let bytes = &data[end + 11..];

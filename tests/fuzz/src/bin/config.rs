@@ -1,0 +1,4 @@
+//! Fuzz target `config`: see `endo_fuzz_targets::config`.
+fn main() {
+    afl::fuzz!(|data: &[u8]| endo_fuzz_targets::config(data));
+}

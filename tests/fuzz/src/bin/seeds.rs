@@ -1,0 +1,76 @@
+//! Writes the starting corpora of the fuzz targets (`seeds DIR`): small valid inputs of each
+//! format, made with the project's own writers. AFL++ grows the corpora from these.
+use endo_map::encode::{ChunkMeta, glb, write_ply};
+use endo_map::volume::{ChunkId, Mesh};
+use std::path::Path;
+
+fn put(dir: &Path, target: &str, name: &str, bytes: &[u8]) -> std::io::Result<()> {
+    let d = dir.join(target);
+    std::fs::create_dir_all(&d)?;
+    std::fs::write(d.join(name), bytes)
+}
+
+fn main() -> std::io::Result<()> {
+    let dir = std::env::args().nth(1).unwrap_or_else(|| "corpus".into());
+    let dir = Path::new(&dir);
+    let mesh = Mesh {
+        positions: vec![[0.0, 0.0, 50.0], [1.0, 0.0, 50.0], [0.0, 1.0, 50.0], [1.0, 1.0, 51.0]],
+        normals: vec![[0.0, 0.0, -1.0]; 4],
+        colours: vec![[200, 90, 80], [190, 80, 70], [180, 70, 60], [170, 60, 50]],
+        indices: vec![0, 1, 2, 2, 1, 3],
+    };
+    let meta = ChunkMeta { id: ChunkId([1, -2, 3]), version: 4, keyframe_id: 5, t_source_s: 1.5 };
+    let chunk = glb(&[(meta, &mesh)]).map_err(std::io::Error::other)?;
+    put(dir, "glb", "chunk.glb", &chunk)?;
+    let mut ply = Vec::new();
+    write_ply(&mesh, &mut ply)?;
+    put(dir, "ply", "binary.ply", &ply)?;
+    put(
+        dir,
+        "ply",
+        "ascii.ply",
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n\
+          element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
+    )?;
+    put(dir, "config", "small.toml", b"[source]\nfps = 30.0\nwidth = 320\n[pipeline]\npool_frames = 8\n")?;
+    put(
+        dir,
+        "config",
+        "tables.toml",
+        b"[odometry]\nanchor = \"region\"\nregion = [0, 0, 10, 10]\n[mesh]\nvoxel_mm = 1.0\n",
+    )?;
+    put(
+        dir,
+        "recording",
+        "index",
+        b"\x00# seq\tt_capture_ns\tfile\n0\t0\tframes/00000000.png\n1\t33000000\tframes/00000001.png\n",
+    )?;
+    put(
+        dir,
+        "recording",
+        "metadata",
+        b"\x01{\"format\": \"endo-edge recording\", \"version\": 1, \"source\": \"sim\", \"max_width\": 640}",
+    )?;
+    let mut yuyv = vec![0u8, 4, 2, 0];
+    yuyv.extend((0..32).map(|i| (i * 7) as u8));
+    put(dir, "convert", "yuyv-4x2", &yuyv)?;
+    let mut rgb = vec![2u8, 2, 2, 0];
+    rgb.extend((0..12).map(|i| (i * 19) as u8));
+    put(dir, "convert", "rgb-2x2", &rgb)?;
+    let mut key = b"endo/tower-1/mesh/1_-2_3".to_vec();
+    let mut msg = vec![0u8, key.len() as u8];
+    msg.append(&mut key);
+    let att = br#"{"seq":1,"t_capture_unix_ns":1,"t_source_s":0.5}"#;
+    msg.push(att.len() as u8);
+    msg.extend_from_slice(att);
+    msg.extend_from_slice(&chunk);
+    put(dir, "subscriber", "mesh", &msg)?;
+    let pose = br#"{"seq":1,"t_source_s":0.5,"state":"tracking","position_mm":[1,2,3],"orientation_xyzw":[0,0,0,1]}"#;
+    let key = b"endo/tower-1/pose";
+    let mut msg = vec![0u8, key.len() as u8];
+    msg.extend_from_slice(key);
+    msg.push(0);
+    msg.extend_from_slice(pose);
+    put(dir, "subscriber", "pose", &msg)?;
+    Ok(())
+}
