@@ -8,6 +8,10 @@ cd "$(dirname "$0")/.."
 # cc: the linker Rust uses on Linux. libclang-dev: bindgen builds the V4L2 kernel bindings.
 need=()
 command -v cc >/dev/null 2>&1 || need+=(gcc libc6-dev)
+# make: cargo-afl builds AFL++ from source for the fuzz targets (scripts/fuzz.sh, run by CI).
+command -v make >/dev/null 2>&1 || need+=(make)
+# dpkg-deb: the package check (scripts/check-package.sh); part of every Debian system.
+command -v dpkg-deb >/dev/null 2>&1 || need+=(dpkg)
 dpkg-query -W -f='${Status}' libclang-dev 2>/dev/null | grep -q "ok installed" || need+=(libclang-dev)
 # python3 with venv: the interop test runs a zenoh client nobody here wrote (the official Python
 # package, with trimesh), installed below into target/interop-venv.
