@@ -2,7 +2,8 @@
 # Builds the Debian package from the release binary already built (cargo deb, installed here
 # when missing) and checks it: its control data, that it holds the binary, the unit, the
 # configuration, the models and their manifest, and that the installed configuration passes
-# the installed binary's check-config. Run after `cargo build --release` (the tests build it).
+# the installed binary's check-config; then installs it in a throw-away root and starts the
+# service's command there (scripts/check-package-install.sh). Run after `cargo build --release` (the tests build it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! command -v cargo-deb >/dev/null 2>&1; then
@@ -33,4 +34,6 @@ sed "s|/usr/share/endo-edge|$root/usr/share/endo-edge|g" "$root/etc/endo-edge/en
 if command -v systemd-analyze >/dev/null 2>&1; then
     systemd-analyze verify "$root/lib/systemd/system/endo-edge.service" || echo "package: systemd-analyze reported the above (the binary path is not installed here)"
 fi
+# Installed and started in a throw-away root where this machine allows it (root, overlayfs).
+./scripts/check-package-install.sh "$deb"
 echo "package: ok ($(du -h "$deb" | cut -f1))"

@@ -2,14 +2,16 @@
 # Runs every fuzz target of tests/fuzz for SECONDS (default 30), JOBS at a time (default 1), and
 # fails when any crash is found. With --keep, each target's committed corpus
 # (tests/fuzz/corpus/<target>/, files named by content hash) is replaced by a sample of the
-# run's queue: the seeds and up to 150 entries that added coverage, spread over the run. Prints one line per target:
+# run's queue: the seeds and up to 150 entries that added coverage, spread over the run. TARGETS
+# (space-separated names) limits the run to those targets. Prints one line per target:
 # executions, corpus entries, crashes. Needs cargo-afl (installed here when missing).
 set -euo pipefail
 cd "$(dirname "$0")/../tests/fuzz"
 secs=${1:-30}
 jobs=${JOBS:-1}
 keep=${2:-}
-targets=(config ply glb recording convert subscriber)
+# TARGETS="glb igtl" runs only those.
+read -r -a targets <<<"${TARGETS:-config ply glb recording convert subscriber igtl}"
 if ! command -v cargo-afl >/dev/null 2>&1; then
     echo "fuzz: installing cargo-afl"
     cargo install cargo-afl --locked --version 0.18.2 -q
@@ -63,7 +65,7 @@ for t in "${targets[@]}"; do
         [ "$step" -ge 1 ] || step=1
         rm -rf "corpus/$t"
         mkdir -p "corpus/$t"
-        { find "$q" -maxdepth 1 -name 'id:*orig:*'; find "$q" -maxdepth 1 -name 'id:*+cov*' | sort | awk -v s="$step" 'NR % s == 1' | head -n 150; } |
+        { find "$q" -maxdepth 1 -name 'id:*orig:*'; find "$q" -maxdepth 1 -name 'id:*+cov*' | sort | awk -v s="$step" '(NR - 1) % s == 0' | head -n 150; } |
             while read -r f; do
                 [ "$(stat -c %s "$f")" -le 65536 ] && cp "$f" "corpus/$t/$(sha1sum "$f" | cut -c1-16)"
             done

@@ -13,6 +13,10 @@ command -v make >/dev/null 2>&1 || need+=(make)
 # dpkg-deb: the package check (scripts/check-package.sh); part of every Debian system.
 command -v dpkg-deb >/dev/null 2>&1 || need+=(dpkg)
 dpkg-query -W -f='${Status}' libclang-dev 2>/dev/null | grep -q "ok installed" || need+=(libclang-dev)
+# The OpenIGTLink interop test (tests/tests/igtl.rs) compiles a client against the reference
+# library 3D Slicer builds on: libopenigtlink-dev, and a C++ compiler.
+dpkg-query -W -f='${Status}' libopenigtlink-dev 2>/dev/null | grep -q "ok installed" || need+=(libopenigtlink-dev)
+command -v c++ >/dev/null 2>&1 || need+=(g++)
 # python3 with venv: the interop test runs a zenoh client nobody here wrote (the official Python
 # package, with trimesh), installed below into target/interop-venv.
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need+=(python3 python3-venv)

@@ -3,8 +3,10 @@
 # (default 1800) with two subscribers: one that connects, stays 10 s and leaves, again and
 # again, and one that connects and is then frozen (SIGSTOP) for the whole run. The appliance's
 # RSS is sampled every 10 s. Writes target/soak/{rss.csv,rss.svg,summary.json,run.log} and fails
-# when the RSS drifts by 2 MiB or more over the second half, when anything panicked, or when
-# the run lost frames (dropped or late) in the second half.
+# when the RSS drifts by 2 MiB or more over the second half, when anything panicked, when the
+# run exits non-zero, or when the frame rate is not steady over the second half (a 10 s window
+# below 80% of that half's median). The rate itself depends on the machine and is reported, not
+# judged: BENCHMARKS.md holds it.
 # Run after `cargo build --release`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -109,7 +111,17 @@ if rows:
 </svg>
 """
     open(f"{out}/rss.svg", "w").write(svg)
+fps_sorted = sorted(fps)
+median = fps_sorted[len(fps_sorted) // 2] if fps_sorted else 0.0
+summary["fps_second_half_median"] = round(median, 2)
+steady = bool(fps) and min(fps) >= 0.8 * median
+summary["steady"] = steady
+json.dump(summary, open(f"{out}/summary.json", "w"), indent=2)
 print("soak:", json.dumps(summary))
-ok = status == 0 and summary["panics"] == 0 and drift_mib < 2.0
+ok = status == 0 and summary["panics"] == 0 and drift_mib < 2.0 and steady
+for why, bad in (("exit status", status != 0), ("panics", summary["panics"] > 0),
+                 ("RSS drift >= 2 MiB", not drift_mib < 2.0), ("frame rate not steady", not steady)):
+    if bad:
+        print(f"soak: FAILED: {why}", file=sys.stderr)
 sys.exit(0 if ok else 1)
 EOF

@@ -83,6 +83,14 @@ pub fn estimate(cfg: &Config) -> Estimate {
             bytes: cfg.mesh.max_blocks as u64 * BLOCK_BYTES,
         });
     }
+    if cfg.igtl.enabled && cfg.igtl.images {
+        // The hand-over slot, the encoder's buffer and the newest encoded message.
+        parts.push(Part {
+            what: "OpenIGTLink images",
+            keys: "igtl.images, source.width, source.height, enhancer.scale",
+            bytes: 3 * px * 3 * scale * scale,
+        });
+    }
     let model = |path: &std::path::Path| std::fs::metadata(path).map_or(0, |m| m.len().saturating_mul(4));
     if cfg.odometry.enabled && cfg.depth.kind == DepthKind::Model {
         parts.push(Part { what: "depth model", keys: "depth.model", bytes: model(&cfg.depth.model) });

@@ -207,5 +207,13 @@ fn map_and_publish(cfg: &Config, p: &mut Problems) {
     p.range("publish.pose_queue", pb.pose_queue, 1, MAX_PUBLISH_QUEUE);
     p.range("publish.jpeg_quality", pb.jpeg_quality, 1, 100);
     p.range("publish.status_interval_s", pb.status_interval_s, 0.1, 60.0);
+    let ig = &cfg.igtl;
+    if let Err(e) = ig.listen.parse::<std::net::SocketAddr>() {
+        p.push("igtl.listen", &ig.listen, format!("an address and port such as 127.0.0.1:18944 ({e})"));
+    }
+    p.range("igtl.max_clients", ig.max_clients, 1, 64);
+    p.range("igtl.queue", ig.queue, 16, 65_536);
+    p.range("igtl.client_timeout_s", ig.client_timeout_s, 0.5, 600.0);
+    p.range("igtl.image_distance_mm", ig.image_distance_mm, 1.0, 1000.0);
     p.range("limits.max_memory_mib", cfg.limits.max_memory_mib, 0, 1 << 24);
 }

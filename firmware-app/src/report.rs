@@ -27,15 +27,26 @@ pub fn tracking_json(t: &TrackerCounters) -> serde_json::Value {
     })
 }
 
+/// What the status message reports besides the pipeline: each part that runs.
+pub struct StatusParts<'a> {
+    /// The tracker's counters, when odometry runs.
+    pub tracking: Option<&'a TrackerCounters>,
+    /// The zenoh publisher, when it runs.
+    pub publisher: Option<&'a Publisher>,
+    /// The mapper's counters, when the map is built.
+    pub map: Option<&'a MapCounters>,
+    /// The OpenIGTLink server's figures, when it runs.
+    pub igtl: Option<&'a endo_igtl::IgtlReport>,
+}
+
 /// The status message published once a period on `endo/<device>/status`
-/// (`docs/zenoh-protocol.md`).
+/// (`docs/zenoh-protocol.md`) and as the text of the OpenIGTLink `STATUS`.
 pub fn status_json(
     device: &str,
     r: &PipelineReport,
     fps: f64,
-    tracking: Option<&TrackerCounters>,
-    publisher: &Publisher,
-    map: Option<&MapCounters>,
+    state: &str,
+    parts: &StatusParts<'_>,
 ) -> serde_json::Value {
     let last = r.stages.last();
     let stages: serde_json::Map<String, serde_json::Value> = r
@@ -66,15 +77,16 @@ pub fn status_json(
         },
         "drops": { "total": r.dropped_total, "rings": drops },
         "tracking": {
-            "state": publisher.tracking_state(),
-            "counters": tracking.map(tracking_json),
+            "state": state,
+            "counters": parts.tracking.map(tracking_json),
         },
-        "map": map.map(|m| serde_json::json!({
+        "map": parts.map.map(|m| serde_json::json!({
             "fused": get(&m.fused), "skipped": get(&m.skipped), "chunks": get(&m.chunks),
             "vertices": get(&m.vertices), "blocks": get(&m.blocks),
         })),
-        "publish": publisher.report(),
-        "network": { "peers": publisher.peers(), "routers": publisher.routers(), "state": publisher.network() },
+        "publish": parts.publisher.map(|p| p.report()),
+        "network": parts.publisher.map(|p| serde_json::json!({ "peers": p.peers(), "routers": p.routers(), "state": p.network() })),
+        "igtl": parts.igtl,
     })
 }
 
@@ -84,6 +96,7 @@ pub fn stats_json(
     tracking: Option<&TrackerCounters>,
     map: Option<&MapState>,
     publish: Option<&PublishReport>,
+    igtl: Option<&endo_igtl::IgtlReport>,
 ) -> serde_json::Result<serde_json::Value> {
     let mut value = serde_json::to_value(report)?;
     if let Some(obj) = value.as_object_mut() {
@@ -95,6 +108,9 @@ pub fn stats_json(
         }
         if let Some(p) = publish {
             obj.insert("publish".into(), serde_json::to_value(p)?);
+        }
+        if let Some(i) = igtl {
+            obj.insert("igtl".into(), serde_json::to_value(i)?);
         }
     }
     Ok(value)

@@ -446,3 +446,65 @@ fn sr_eval_prints_psnr_and_ssim_per_image_and_as_json() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("upscales x2"));
 }
+
+#[test]
+fn run_serves_openigtlink_and_refuses_it_beyond_loopback_without_consent() {
+    use endo_igtl::codec::{self, Header, Status};
+    use std::io::Read;
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let stats = tmp.path().join("stats.json");
+    let port = free_port();
+    let mut child = bin()
+        .args(["run", "--seconds", "4", "--igtl-listen", &format!("127.0.0.1:{port}"), "--config"])
+        .arg(&cfg)
+        .arg("--stats-json")
+        .arg(&stats)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("runs");
+    let t0 = Instant::now();
+    let mut stream = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(s) => break s,
+            Err(_) if t0.elapsed() < Duration::from_secs(30) => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("the OpenIGTLink port never opened: {e}"),
+        }
+    };
+    stream.set_read_timeout(Some(Duration::from_secs(20))).expect("timeout");
+    let (mut transforms, mut last_status) = (0, None);
+    loop {
+        let mut head = [0u8; codec::HEADER_SIZE];
+        if stream.read_exact(&mut head).is_err() {
+            break;
+        }
+        let h = Header::parse(&head).expect("a header");
+        let mut body = vec![0u8; h.body_size as usize];
+        stream.read_exact(&mut body).expect("the body");
+        h.check_body(&body).expect("its CRC");
+        match h.type_name.as_str() {
+            "TRANSFORM" => transforms += 1,
+            "STATUS" => last_status = Some(Status::decode(&body).expect("status")),
+            _ => {}
+        }
+    }
+    let out = child.wait_with_output().expect("ends");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains(&format!("OpenIGTLink: listening on 127.0.0.1:{port}")), "{stdout}");
+    assert!(transforms >= 30, "poses at the frame rate: {transforms}");
+    let last = last_status.expect("status messages");
+    assert_eq!(last.code, codec::status_code::SHUTTING_DOWN, "{last:?}");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    assert!(json["igtl"]["accepted"].as_u64().is_some_and(|n| n >= 1), "{}", json["igtl"]);
+
+    let out = bin()
+        .args(["run", "--frames", "1", "--igtl-listen", "0.0.0.0:0", "--config"])
+        .arg(&cfg)
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("igtl.listen = 0.0.0.0:0") && err.contains("igtl.allow_plaintext = true"), "{err}");
+}

@@ -49,10 +49,58 @@ pub struct Config {
     pub stats: StatsConfig,
     /// `[publish]`: meshes, poses, status and keyframe images over zenoh.
     pub publish: PublishConfig,
+    /// `[igtl]`: the OpenIGTLink server (3D Slicer, PLUS, navigation systems).
+    pub igtl: IgtlConfig,
     /// `[models]`: which model files the appliance loads.
     pub models: ModelsConfig,
     /// `[limits]`: resources the configuration may claim.
     pub limits: LimitsConfig,
+}
+
+/// `[igtl]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IgtlConfig {
+    /// Serve OpenIGTLink while `endo-edge run` runs: the camera pose as `TRANSFORM`, the map's
+    /// chunks as `POLYDATA`, keyframes as `IMAGE`, health as `STATUS`
+    /// (`docs/or-integration.md`). Default false.
+    pub enabled: bool,
+    /// Address and port to listen on. OpenIGTLink has no encryption: an address other than
+    /// loopback needs `allow_plaintext = true`. Port 0 picks a free one (logged). Default
+    /// `"127.0.0.1:18944"`, the port 3D Slicer's OpenIGTLinkIF connects to.
+    pub listen: String,
+    /// Most clients connected at once, 1 to 64; one more is refused and logged. Default 8.
+    pub max_clients: usize,
+    /// Chunk versions waiting per client, 16 to 65,536 (a newer version replaces a waiting
+    /// one; beyond this the client is sent the whole map again once it catches up, counted
+    /// as dropped). Default 4096.
+    pub queue: usize,
+    /// Seconds a client may read nothing while messages wait before it is disconnected (and
+    /// logged), 0.5 to 600. Default 5.
+    pub client_timeout_s: f64,
+    /// Send each keyframe's image as `IMAGE`. Default true.
+    pub images: bool,
+    /// Distance in millimetres in front of the camera at which keyframe images are placed,
+    /// 1 to 1000. Default 50.
+    pub image_distance_mm: f64,
+    /// Allow `listen` beyond loopback (anyone on that network could then read the video and
+    /// the map); it starts with a warning. Default false.
+    pub allow_plaintext: bool,
+}
+
+impl Default for IgtlConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            listen: "127.0.0.1:18944".into(),
+            max_clients: 8,
+            queue: 4096,
+            client_timeout_s: 5.0,
+            images: true,
+            image_distance_mm: 50.0,
+            allow_plaintext: false,
+        }
+    }
 }
 
 /// `[models]`

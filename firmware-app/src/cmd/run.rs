@@ -6,7 +6,10 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use config::{Config, SourceKind};
 use endo_core::runner::RunningPipeline;
+use endo_core::runner::Sink;
 use endo_graph::prelude::*;
+use endo_igtl::{IgtlOptions, IgtlServer};
+use endo_map::ChunkSink;
 use endo_map::MapCounters;
 use endo_net::publisher::{PublishOptions, Publisher};
 use std::path::PathBuf;
@@ -48,6 +51,10 @@ pub struct RunArgs {
     /// `publish.allow_plaintext = true`).
     #[arg(long)]
     zenoh_listen: Option<String>,
+    /// Serve OpenIGTLink on this address (for example `127.0.0.1:18944`, the port 3D Slicer
+    /// connects to; port 0 picks a free one): enables `[igtl]` and overrides `igtl.listen`.
+    #[arg(long)]
+    igtl_listen: Option<String>,
 }
 
 /// The configuration file with the command line's overrides.
@@ -65,6 +72,10 @@ fn configure(args: &RunArgs) -> Result<Config> {
     }
     if args.no_publish {
         cfg.publish.enabled = false;
+    }
+    if let Some(listen) = &args.igtl_listen {
+        cfg.igtl.enabled = true;
+        cfg.igtl.listen = listen.clone();
     }
     if let Some(s) = args.seconds
         && !(s > 0.0 && s <= super::MAX_SECONDS)
@@ -120,6 +131,23 @@ fn start_publisher(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Re
     Ok(Some(Publisher::start(opts)?))
 }
 
+/// The OpenIGTLink server when `igtl.enabled`, sized for the source's largest image.
+fn start_igtl(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Result<Option<IgtlServer>> {
+    if !cfg.igtl.enabled {
+        return Ok(None);
+    }
+    let (w, h) = source.max_frame_size();
+    let scale = if cfg.enhancer.kind == config::EnhancerKind::None { 1 } else { cfg.enhancer.scale as usize };
+    let opts = IgtlOptions::from_config(cfg).with_context(|| args.config.display().to_string())?;
+    let server = IgtlServer::start(opts, w as usize * h as usize * scale * scale * 3)
+        .with_context(|| args.config.display().to_string())?;
+    println!(
+        "OpenIGTLink: listening on {} (3D Slicer: OpenIGTLinkIF, client, that host and port)",
+        server.local_addr()
+    );
+    Ok(Some(server))
+}
+
 /// A source, and the counters of its recording when one is made.
 type Recorded = (Box<dyn FrameSource>, Option<Arc<RecordCounters>>);
 
@@ -144,10 +172,10 @@ fn with_recording(cfg: &Config, source: Box<dyn FrameSource>) -> Result<Recorded
 /// Runs the pipeline until stopped, then prints and writes what it did.
 pub fn run(args: RunArgs) -> Result<ExitCode> {
     let cfg = configure(&args)?;
-    endo_graph::check_models_listed(&cfg)?;
     let stop = super::stop_on_signal()?;
     let source = make_source(&cfg)?;
     let publisher = start_publisher(&cfg, &args, source.as_ref())?;
+    let igtl = start_igtl(&cfg, &args, source.as_ref())?;
     let (source, recording) = with_recording(&cfg, source)?;
     tracing::info!(config = %args.config.display(), source = source.name(), lockstep = cfg.pipeline.lockstep, "starting");
     let standard = endo_graph::standard_pipeline(&cfg, source)?;
@@ -155,11 +183,25 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     let mapping = standard.mapping;
     let map_counters = mapping.as_ref().map(|m| m.counters());
     let mut builder = standard.builder;
+    // Every network edge gets the same chunks and frames, from the mapper's and the last
+    // stage's threads; none of them blocks.
+    let mut chunk_sinks: Vec<ChunkSink> = Vec::new();
+    let mut frame_sinks: Vec<Sink> = Vec::new();
     if let Some(p) = &publisher {
-        if let Some(m) = &mapping {
-            m.set_sink(p.chunk_sink());
-        }
-        builder = builder.sink(p.frame_sink());
+        chunk_sinks.push(p.chunk_sink());
+        frame_sinks.push(p.frame_sink());
+    }
+    if let Some(i) = &igtl {
+        chunk_sinks.push(i.chunk_sink());
+        frame_sinks.push(i.frame_sink());
+    }
+    if let Some(m) = &mapping
+        && !chunk_sinks.is_empty()
+    {
+        m.set_sink(Box::new(move |u: &endo_map::ChunkUpdate<'_>| chunk_sinks.iter_mut().for_each(|s| s(u))));
+    }
+    if !frame_sinks.is_empty() {
+        builder = builder.sink(Box::new(move |f: &endo_core::frame::Frame| frame_sinks.iter_mut().for_each(|s| s(f))));
     }
     let running = builder.max_frames(args.frames).stop_flag(Arc::clone(&stop)).start()?;
     let live = Live {
@@ -167,6 +209,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         tracking: tracking.as_deref(),
         map: map_counters.as_deref(),
         publisher: publisher.as_ref(),
+        igtl: igtl.as_ref(),
         recording: recording.as_deref(),
     };
     let mut service = crate::service::Service::from_env();
@@ -179,6 +222,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     // less time, so that the whole stop stays within its 2 s.
     let grace = if super::signalled() { Duration::from_millis(700) } else { Duration::from_secs(3) };
     let publish_report = publisher.map(|p| p.finish(grace));
+    let igtl_report = igtl.map(|i| i.finish(grace / 3));
     print!("{report}");
     if let Some(t) = &tracking {
         println!("tracking: {t}");
@@ -189,6 +233,9 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     if let Some(r) = &publish_report {
         println!("publish: {r}");
     }
+    if let Some(r) = &igtl_report {
+        println!("{r}");
+    }
     if let Some(r) = &recording {
         println!("record: {r}");
     }
@@ -197,7 +244,13 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         tracing::info!(file = %path.display(), chunks = m.chunks.len(), "mesh written");
     }
     if let Some(path) = &args.stats_json {
-        let value = report::stats_json(&report, tracking.as_deref(), map_state.as_ref(), publish_report.as_ref())?;
+        let value = report::stats_json(
+            &report,
+            tracking.as_deref(),
+            map_state.as_ref(),
+            publish_report.as_ref(),
+            igtl_report.as_ref(),
+        )?;
         let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
         tracing::info!(file = %path.display(), "statistics written");
@@ -227,6 +280,7 @@ struct Live<'a> {
     tracking: Option<&'a TrackerCounters>,
     map: Option<&'a MapCounters>,
     publisher: Option<&'a Publisher>,
+    igtl: Option<&'a IgtlServer>,
     recording: Option<&'a RecordCounters>,
 }
 
@@ -257,16 +311,30 @@ impl Live<'_> {
                 service.tick(crate::service::progress(&running.monitor().report()), &last_line);
                 next_tick += Duration::from_millis(500);
             }
-            if let Some(p) = self.publisher
-                && Instant::now() >= next_publish
-            {
+            if (self.publisher.is_some() || self.igtl.is_some()) && Instant::now() >= next_publish {
                 let now = Instant::now();
                 let done = running.monitor().completed();
                 let elapsed = now.duration_since(publish_prev.0).as_secs_f64().max(1e-9);
                 let fps = (done - publish_prev.1.min(done)) as f64 / elapsed;
                 publish_prev = (now, done);
                 let report = running.monitor().report();
-                p.publish_status(&report::status_json(&self.cfg.device.name, &report, fps, self.tracking, p, self.map));
+                let state = self
+                    .igtl
+                    .map_or_else(|| self.publisher.map_or("not-run", |p| p.tracking_state()), |i| i.tracking_state());
+                let igtl = self.igtl.map(|i| i.report());
+                let parts = report::StatusParts {
+                    tracking: self.tracking,
+                    publisher: self.publisher,
+                    map: self.map,
+                    igtl: igtl.as_ref(),
+                };
+                let status = report::status_json(&self.cfg.device.name, &report, fps, state, &parts);
+                if let Some(p) = self.publisher {
+                    p.publish_status(&status);
+                }
+                if let Some(i) = self.igtl {
+                    i.publish_status(state, &status);
+                }
                 next_publish += publish_interval;
             }
         }
@@ -282,6 +350,9 @@ impl Live<'_> {
         }
         if let Some(p) = self.publisher {
             line.push_str(&format!(" | {}", p.status()));
+        }
+        if let Some(i) = self.igtl {
+            line.push_str(&format!(" | {}", i.report()));
         }
         if let Some(r) = self.recording {
             line.push_str(&format!(" | {r}"));

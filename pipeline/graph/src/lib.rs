@@ -33,7 +33,7 @@ use config::{DepthKind, EnhanceSelect, EnhancerKind, IntrinsicsSource};
 use endo_core::runner::{PipelineBuilder, PipelineError};
 use endo_core::source::FrameSource;
 use endo_odometry::{DepthError, DepthProvider};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// The types most users of the assembled pipeline need, from every crate of the data flow.
@@ -87,43 +87,19 @@ pub enum GraphError {
         /// The file.
         file: PathBuf,
     },
-    /// A model file's manifest check failed (unreadable, or a checksum that differs).
-    #[error("{key}: {source}")]
-    ModelCheck {
-        /// The configuration key that names it.
-        key: &'static str,
-        /// Why.
-        #[source]
-        source: models::ModelError,
-    },
 }
 
-/// The model files `cfg` will load, with their keys.
-pub fn configured_models(cfg: &config::Config) -> Vec<(&'static str, &std::path::Path)> {
-    let mut out = Vec::new();
-    if cfg.odometry.enabled && cfg.depth.kind == config::DepthKind::Model {
-        out.push(("depth.model", cfg.depth.model.as_path()));
-    }
-    if cfg.enhancer.kind == EnhancerKind::OmdfSr {
-        out.push(("enhancer.model", cfg.enhancer.model.as_path()));
-    }
-    out
-}
-
-/// Refuses the model files of `cfg` that no manifest lists, unless `models.allow_unlisted`
-/// (then each is loaded with a warning). A listed file whose checksum differs is refused
-/// either way.
-pub fn check_models_listed(cfg: &config::Config) -> Result<(), GraphError> {
-    for (key, file) in configured_models(cfg) {
-        let bytes = std::fs::read(file).map_err(|source| GraphError::ModelCheck {
-            key,
-            source: models::ModelError::Read { file: file.to_path_buf(), source },
-        })?;
-        let verified = models::manifest::verify(file, &bytes)
-            .map_err(|e| GraphError::ModelCheck { key, source: models::ModelError::Manifest(e) })?;
-        if verified == models::manifest::Verified::Unlisted && !cfg.models.allow_unlisted {
-            return Err(GraphError::UnlistedModel { key, file: file.to_path_buf() });
-        }
+/// Refuses a model that no manifest lists, unless `models.allow_unlisted` (the loader has
+/// already warned). A listed file whose checksum differs never loads at all. The check uses the
+/// loader's own verification, so each file is read and hashed once at start.
+fn check_listed(
+    cfg: &config::Config,
+    key: &'static str,
+    file: &Path,
+    v: &models::manifest::Verified,
+) -> Result<(), GraphError> {
+    if *v == models::manifest::Verified::Unlisted && !cfg.models.allow_unlisted {
+        return Err(GraphError::UnlistedModel { key, file: file.to_path_buf() });
     }
     Ok(())
 }
@@ -199,7 +175,9 @@ fn depth_stage(
     let rings = &cfg.pipeline.rings;
     let depth: Box<dyn DepthProvider> = match cfg.depth.kind {
         DepthKind::Model => {
-            let stage = endo_odometry::DepthStage::new(endo_odometry::ModelDepth::new(&cfg.depth)?);
+            let model = endo_odometry::ModelDepth::new(&cfg.depth)?;
+            check_listed(cfg, "depth.model", &cfg.depth.model, model.verified())?;
+            let stage = endo_odometry::DepthStage::new(model);
             b = b.depth_pixels(stage.map_pixels()).stage(
                 "depth",
                 rings.depth.capacity,
@@ -225,6 +203,7 @@ fn enhance_stage(cfg: &config::Config, b: PipelineBuilder, px: usize) -> Result<
         }
         EnhancerKind::OmdfSr => {
             let net = models::SrNet::load(&e.model).map_err(GraphError::SrModel)?;
+            check_listed(cfg, "enhancer.model", &e.model, net.verified())?;
             if net.scale() != e.scale {
                 return Err(GraphError::SrScale {
                     file: e.model.clone(),

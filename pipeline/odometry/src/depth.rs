@@ -156,6 +156,11 @@ impl ModelDepth {
         })
     }
 
+    /// How the network's file was checked against the model manifest.
+    pub fn verified(&self) -> &models::manifest::Verified {
+        self.net.verified()
+    }
+
     /// The depth map of the last frame, millimetres, at [`ModelDepth::size`].
     pub fn map(&self) -> &[f32] {
         &self.map

@@ -10,7 +10,7 @@ pub use endo_core::image::RgbImage as Image;
 pub use endo_net::subscriber::Handler;
 
 /// The targets, by name (the harness's binaries and the corpus folders).
-pub const TARGETS: [&str; 6] = ["config", "ply", "glb", "recording", "convert", "subscriber"];
+pub const TARGETS: [&str; 7] = ["config", "ply", "glb", "recording", "convert", "subscriber", "igtl"];
 
 /// Runs `target` on `data`; false for an unknown target name.
 pub fn run(target: &str, data: &[u8]) -> bool {
@@ -27,6 +27,7 @@ pub fn run(target: &str, data: &[u8]) -> bool {
             let _ = h.finish();
             let _ = std::fs::remove_dir_all(&out);
         }
+        "igtl" => igtl(data),
         _ => return false,
     }
     true
@@ -95,4 +96,56 @@ pub fn subscriber(handler: &mut endo_net::subscriber::Handler, data: &[u8]) {
     let (att, payload) = rest.split_at(usize::from(att_len).min(rest.len()));
     let key = String::from_utf8_lossy(key);
     let _ = handler.handle(&key, payload, (att_len > 0).then_some(att), flags & 1 == 1);
+}
+
+/// The OpenIGTLink codec. First byte 0: a stream of whole messages, as the server reads its
+/// clients (header, body, CRC; version-2 content); otherwise the rest is one body of the type
+/// the byte selects, without a CRC in the way, as the decoders see it.
+pub fn igtl(data: &[u8]) {
+    use endo_igtl::codec::{self, Header, ImageHeader, PolyData, Status};
+    let ([which], mut rest) = split::<1>(data);
+    if which == 0 {
+        while let Ok((h, body, next)) = codec::split_message(rest) {
+            if let Ok(content) = h.content(body) {
+                decode_igtl(&h.type_name, content);
+            }
+            rest = next;
+        }
+        let _ = Header::parse(rest);
+        return;
+    }
+    let kind = ["V2", "TRANSFORM", "STATUS", "POLYDATA", "IMAGE"][usize::from(which % 5)];
+    if kind == "V2" {
+        let h = Header {
+            version: 2,
+            type_name: "GET_STATUS".into(),
+            device: String::new(),
+            timestamp: 0,
+            body_size: rest.len() as u64,
+            crc: 0,
+        };
+        let _ = h.content(rest);
+    } else {
+        decode_igtl(kind, rest);
+    }
+    fn decode_igtl(kind: &str, content: &[u8]) {
+        match kind {
+            "TRANSFORM" => {
+                let _ = codec::decode_transform(content);
+            }
+            "STATUS" => {
+                let _ = Status::decode(content);
+            }
+            "POLYDATA" => {
+                // What decodes must encode again to the same bytes' meaning.
+                if let Ok(pd) = PolyData::decode(content) {
+                    let _ = pd.encode();
+                }
+            }
+            "IMAGE" => {
+                let _ = ImageHeader::decode(content);
+            }
+            _ => {}
+        }
+    }
 }

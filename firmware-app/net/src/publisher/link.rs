@@ -3,7 +3,7 @@
 //! Once open, zenoh itself reconnects after a router restart; [`Link`] says which state the
 //! session is in for the status line.
 
-use super::tasks::{image_task, mesh_task, pose_task, query_task};
+use super::tasks::{image_task, mesh_task, pose_task, query_task, status_task};
 use super::*;
 use std::sync::OnceLock;
 
@@ -52,6 +52,7 @@ async fn open_declared(shared: &Arc<Shared>, zcfg: zenoh::Config, source: &str) 
     let mut senders = vec![
         tokio::spawn(mesh_task(Arc::clone(shared), session.clone())),
         tokio::spawn(pose_task(Arc::clone(shared), session.clone())),
+        tokio::spawn(status_task(Arc::clone(shared), session.clone())),
     ];
     if shared.images {
         senders.push(tokio::spawn(image_task(Arc::clone(shared), session.clone())));

@@ -19,7 +19,6 @@ mod report;
 mod tasks;
 
 use link::Link;
-use tasks::count;
 
 pub use report::PublishReport;
 
@@ -165,6 +164,9 @@ struct Shared {
     image_ready: tokio::sync::Notify,
     jpeg_quality: u8,
     state: AtomicU8,
+    /// The newest status message not sent yet (a newer one replaces it).
+    status: Mutex<Option<(Vec<u8>, WireStamp)>>,
+    status_ready: tokio::sync::Notify,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -361,6 +363,8 @@ impl Publisher {
             image_ready: tokio::sync::Notify::new(),
             jpeg_quality: opts.jpeg_quality.clamp(1, 100),
             state: AtomicU8::new(0),
+            status: Mutex::new(None),
+            status_ready: tokio::sync::Notify::new(),
         });
         let client = link::is_client(&opts.zenoh);
         let link = Arc::new(Link { client, ..Link::default() });
@@ -409,24 +413,14 @@ impl Publisher {
         let seq = self.status_seq.fetch_add(1, Relaxed);
         let stamp = WireStamp { seq, t_capture_unix_ns: crate::unix_ns_now(), t_source_s: 0.0 };
         let payload = serde_json::to_vec(status).unwrap_or_default();
-        let Some(session) = self.link.session().cloned() else {
+        if self.link.session().is_none() {
             self.shared.counters.unrouted.fetch_add(1, Relaxed);
             return;
-        };
-        let shared = Arc::clone(&self.shared);
-        self.runtime.spawn(async move {
-            let key = shared.keys.status();
-            let publisher = match session.declare_publisher(key).congestion_control(CongestionControl::Drop).await {
-                Ok(p) => p,
-                Err(e) => return count::<(), _>(&shared, Err(e), &shared.counters.status_sent),
-            };
-            if !tasks::matched(&publisher).await {
-                shared.counters.unrouted.fetch_add(1, Relaxed);
-                return;
-            }
-            let r = publisher.put(payload).attachment(stamp.to_bytes()).await;
-            count(&shared, r, &shared.counters.status_sent);
-        });
+        }
+        // One publisher, declared when the session opened, sends it (see `status_task`); a
+        // message still waiting is replaced by the newer one.
+        *lock(&self.shared.status) = Some((payload, stamp));
+        self.shared.status_ready.notify_one();
     }
 
     /// zenoh peers connected to this session now (subscribers, or the router in client mode
@@ -470,6 +464,7 @@ impl Publisher {
         self.shared.mesh_ready.notify_one();
         self.shared.pose_ready.notify_one();
         self.shared.image_ready.notify_one();
+        self.shared.status_ready.notify_one();
         if let Some(c) = lock(&self.link.connector).take() {
             c.abort();
         }

@@ -120,6 +120,32 @@ pub(super) async fn pose_task(shared: Arc<Shared>, session: zenoh::Session) {
     }
 }
 
+pub(super) async fn status_task(shared: Arc<Shared>, session: zenoh::Session) {
+    let key = shared.keys.status();
+    let publisher = match session.declare_publisher(key.clone()).congestion_control(CongestionControl::Drop).await {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!("publisher: cannot declare {key}: {e}; status messages are not published");
+            return;
+        }
+    };
+    loop {
+        let next = lock(&shared.status).take();
+        let Some((payload, stamp)) = next else {
+            if shared.closing.load(Relaxed) {
+                break;
+            }
+            shared.status_ready.notified().await;
+            continue;
+        };
+        if unrouted(Some(&publisher), &shared.counters.unrouted).await {
+            continue;
+        }
+        let r = publisher.put(payload).attachment(stamp.to_bytes()).await;
+        count(&shared, r, &shared.counters.status_sent);
+    }
+}
+
 pub(super) async fn image_task(shared: Arc<Shared>, session: zenoh::Session) {
     let probe = probe(&session, format!("{}/keyframe/**", shared.keys.root)).await;
     // The encoder's own buffer, swapped with the mailbox's: no copy and no allocation per image.

@@ -72,5 +72,28 @@ fn main() -> std::io::Result<()> {
     msg.push(0);
     msg.extend_from_slice(pose);
     put(dir, "subscriber", "pose", &msg)?;
+    // OpenIGTLink: a stream of the messages the server sends and reads (mode byte 0), and
+    // bodies alone (mode bytes 1 to 4).
+    use endo_igtl::codec;
+    let io = std::io::Error::other;
+    let mut stream = vec![0u8];
+    let mut transform = [0u8; codec::TRANSFORM_MESSAGE];
+    codec::transform_message(&mut transform, "endo-camera", 7, &[1., 0., 0., 0., 1., 0., 0., 0., 1., 4., 5., 6.]).map_err(io)?;
+    stream.extend_from_slice(&transform);
+    let colours = codec::Attribute { kind: codec::ATTR_POINT_SCALAR, components: 3, name: "RGB".into(), data: vec![0.5; 12] };
+    let poly = codec::polydata_body(&mesh.positions, &mesh.indices, &[colours]).map_err(io)?;
+    stream.extend(codec::message("POLYDATA", "chunk_1_-2_3", 7, &poly).map_err(io)?);
+    let status = codec::Status { code: 1, subcode: 0, error_name: "tracking".into(), message: "{}".into() }.encode().map_err(io)?;
+    stream.extend(codec::message("STATUS", "endo-edge", 7, &status).map_err(io)?);
+    let image = codec::ImageHeader { components: 3, scalar_type: codec::SCALAR_UINT8, size: [2, 2, 1], matrix: [[1., 0., 0.], [0., 1., 0.], [0., 0., 1.], [0., 0., 50.]] };
+    let image = image.encode(&[9u8; 12]).map_err(io)?;
+    stream.extend(codec::message("IMAGE", "endo-keyframe", 7, &image).map_err(io)?);
+    stream.extend(codec::message("GET_POLYDATA", "", 0, &[]).map_err(io)?);
+    put(dir, "igtl", "stream", &stream)?;
+    for (mode, body) in [(1u8, transform[codec::HEADER_SIZE..].to_vec()), (2, status), (3, poly), (4, image)] {
+        let mut b = vec![mode];
+        b.extend(body);
+        put(dir, "igtl", &format!("body-{mode}"), &b)?;
+    }
     Ok(())
 }
