@@ -455,7 +455,7 @@ fn run_serves_openigtlink_and_refuses_it_beyond_loopback_without_consent() {
     let cfg = small_config(tmp.path(), "");
     let stats = tmp.path().join("stats.json");
     let port = free_port();
-    let mut child = bin()
+    let child = bin()
         .args(["run", "--seconds", "4", "--igtl-listen", &format!("127.0.0.1:{port}"), "--config"])
         .arg(&cfg)
         .arg("--stats-json")

@@ -380,13 +380,7 @@ impl Shared {
     }
 
     fn on_frame(&self, f: &Frame) {
-        let state = match f.pose.state {
-            TrackState::NotRun => 0,
-            TrackState::Initialised => 1,
-            TrackState::Tracking => 2,
-            TrackState::Lost => 3,
-        };
-        self.state.store(state, Relaxed);
+        self.state.store(f.pose.state.code(), Relaxed);
         if !f.pose.has_pose() {
             return;
         }
@@ -599,12 +593,7 @@ impl IgtlServer {
     /// The tracking state of the last frame seen: `not-run`, `initialised`, `tracking` or
     /// `lost`.
     pub fn tracking_state(&self) -> &'static str {
-        match self.shared.state.load(Relaxed) {
-            1 => "initialised",
-            2 => "tracking",
-            3 => "lost",
-            _ => "not-run",
-        }
+        TrackState::from_code(self.shared.state.load(Relaxed)).name()
     }
 
     /// The figures as of now.

@@ -118,6 +118,38 @@ pub enum TrackState {
     Lost,
 }
 
+impl TrackState {
+    /// Its name in payloads and status lines: `not-run`, `initialised`, `tracking`, `lost`.
+    pub fn name(self) -> &'static str {
+        match self {
+            TrackState::NotRun => "not-run",
+            TrackState::Initialised => "initialised",
+            TrackState::Tracking => "tracking",
+            TrackState::Lost => "lost",
+        }
+    }
+
+    /// A one-byte code, to keep the latest state in an atomic ([`TrackState::from_code`]).
+    pub fn code(self) -> u8 {
+        match self {
+            TrackState::NotRun => 0,
+            TrackState::Initialised => 1,
+            TrackState::Tracking => 2,
+            TrackState::Lost => 3,
+        }
+    }
+
+    /// The state of a [`TrackState::code`]; `NotRun` for any other byte.
+    pub fn from_code(code: u8) -> Self {
+        match code {
+            1 => TrackState::Initialised,
+            2 => TrackState::Tracking,
+            3 => TrackState::Lost,
+            _ => TrackState::NotRun,
+        }
+    }
+}
+
 /// The tracker's result for one frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseEstimate {
@@ -243,5 +275,21 @@ impl Frame {
         self.truth.valid = false;
         self.pose = PoseEstimate::default();
         self.depth.valid = false;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TrackState;
+
+    #[test]
+    fn track_state_codes_and_names_round_trip() {
+        let all = [TrackState::NotRun, TrackState::Initialised, TrackState::Tracking, TrackState::Lost];
+        for s in all {
+            assert_eq!(TrackState::from_code(s.code()), s);
+        }
+        let names: Vec<&str> = all.iter().map(|s| s.name()).collect();
+        assert_eq!(names, ["not-run", "initialised", "tracking", "lost"]);
+        assert_eq!(TrackState::from_code(200), TrackState::NotRun);
     }
 }

@@ -174,23 +174,9 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-fn state_code(s: TrackState) -> u8 {
-    match s {
-        TrackState::NotRun => 0,
-        TrackState::Initialised => 1,
-        TrackState::Tracking => 2,
-        TrackState::Lost => 3,
-    }
-}
-
 /// The name of a tracking state in payloads.
 pub fn state_name(s: TrackState) -> &'static str {
-    match s {
-        TrackState::NotRun => "not-run",
-        TrackState::Initialised => "initialised",
-        TrackState::Tracking => "tracking",
-        TrackState::Lost => "lost",
-    }
+    s.name()
 }
 
 impl Shared {
@@ -227,7 +213,7 @@ impl Shared {
     }
 
     fn on_frame(&self, f: &Frame) {
-        self.state.store(state_code(f.pose.state), Relaxed);
+        self.state.store(f.pose.state.code(), Relaxed);
         self.counters.poses.fetch_add(1, Relaxed);
         let sample = PoseSample { stamp: f.stamp, pose: f.pose };
         if self.poses.force_push(sample).is_some() {
@@ -399,12 +385,7 @@ impl Publisher {
 
     /// The tracking state of the last frame seen.
     pub fn tracking_state(&self) -> &'static str {
-        match self.shared.state.load(Relaxed) {
-            1 => "initialised",
-            2 => "tracking",
-            3 => "lost",
-            _ => "not-run",
-        }
+        TrackState::from_code(self.shared.state.load(Relaxed)).name()
     }
 
     /// Sends a status message (JSON) on `endo/<device>/status`, without waiting; counted as
