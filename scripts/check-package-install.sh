@@ -6,7 +6,8 @@
 # as an unprivileged user from its WorkingDirectory and tells systemd READY=1 then WATCHDOG=1 on
 # NOTIFY_SOCKET, stops within 2 s of SIGTERM with exit 0, and that removing the package keeps
 # the edited conffile while purging removes it. systemd itself does not run in a chroot, so the
-# unit's sandboxing is checked by `systemd-analyze verify` in check-package.sh, not here.
+# unit's sandbox is checked statically here instead: `systemd-analyze verify` (with the binary
+# installed, so its ExecStart resolves) and `systemd-analyze security --offline`.
 # Needs root (mount namespaces, overlayfs, chroot); prints why and exits 0 when it cannot.
 # Usage: scripts/check-package-install.sh PACKAGE.deb
 set -euo pipefail
@@ -35,6 +36,12 @@ inroot() { chroot "$r" "$@"; }
 inroot dpkg --purge endo-edge >/dev/null 2>&1 || true
 inroot dpkg -i /tmp/endo-edge.deb
 inroot dpkg -s endo-edge | grep -q "^Status: install ok installed"
+if inroot sh -c 'command -v systemd-analyze' >/dev/null 2>&1; then
+    # With the binary installed the unit verifies completely (outside, its ExecStart is missing).
+    inroot systemd-analyze verify /lib/systemd/system/endo-edge.service
+    echo "package install: systemd-analyze verify: clean"
+    inroot systemd-analyze security --offline=yes /lib/systemd/system/endo-edge.service 2>&1 | grep -m1 "Overall exposure" || true
+fi
 unit=$r/lib/systemd/system/endo-edge.service
 pre=$(sed -n 's/^ExecStartPre=//p' "$unit")
 start=$(sed -n 's/^ExecStart=//p' "$unit")
