@@ -4,10 +4,13 @@
 # `endo-edge subscribe`) and serving OpenIGTLink (received by the reference-library client of
 # tests/interop/igtl_client.cxx). Two runs in one command:
 #   A. one OpenIGTLink client;
-#   B. four OpenIGTLink clients, one of which connects and never reads (frozen).
+#   B. four OpenIGTLink clients, one of which connects and never reads (frozen);
+#   C. ROS 2 over rmw_zenoh on (`--ros2-domain 0`), received by tests/interop/ros2_client.py
+#      (eclipse-zenoh + rosbags, decoding every message), beside the zenoh subscriber.
 # Prints, per run: the pipeline's frame rate, the zenoh pose latency (capture -> subscriber)
 # beside the OpenIGTLink TRANSFORM latency (capture -> client) and the POLYDATA latency (keyframe
-# capture -> client), and what the server counted. Needs ./scripts/setup.sh (libopenigtlink-dev).
+# capture -> client), or the ROS 2 PoseStamped and Marker latencies, and what the server counted.
+# Needs ./scripts/setup.sh (libopenigtlink-dev, the interop venv).
 # Usage: scripts/bench-or.sh [S]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -62,8 +65,25 @@ run() {
     wait "$sub"
 }
 
+run_ros2() {
+    local zp
+    zp=$(free_port)
+    RUST_LOG=warn "$bin" subscribe --connect "tcp/127.0.0.1:$zp" --until-gone --seconds $((seconds + 60)) \
+        --json --no-keyframes --out "$tmp/C-received" >"$tmp/C-sub.txt" &
+    local sub=$!
+    target/interop-venv/bin/python tests/interop/ros2_client.py --connect "tcp/127.0.0.1:$zp" --until-gone \
+        --timeout $((seconds + 60)) >"$tmp/C-ros2.json" &
+    local ros=$!
+    sleep 1
+    RUST_LOG=warn "$bin" run --config config/sim.toml --seconds "$seconds" --zenoh-listen "tcp/127.0.0.1:$zp" \
+        --ros2-domain 0 --stats-json "$tmp/C-stats.json" >"$tmp/C-run.txt"
+    wait "$ros"
+    wait "$sub"
+}
+
 run A 1 0
 run B 3 1
+run_ros2
 python3 - "$tmp" <<'PY'
 import glob, json, statistics, sys
 tmp = sys.argv[1]
@@ -82,4 +102,19 @@ for name, label in (("A", "1 OpenIGTLink client"), ("B", "4 OpenIGTLink clients,
     p99 = [c["transform_latency_ms_p99"] for c in clients]
     print(f"  TRANSFORM p99 minus zenoh pose p99: {statistics.median(p99) - zl['p99_ms']:+.2f} ms (median over clients)")
     print(f"  server: {ig.get('accepted')} accepted, {ig.get('timed_out')} timed out, {ig.get('refused')} refused, map chunks {stats['map']['chunks']}")
+stats = json.load(open(f"{tmp}/C-stats.json"))
+sub = json.loads(open(f"{tmp}/C-sub.txt").read().strip().splitlines()[-1])
+ros = json.loads(open(f"{tmp}/C-ros2.json").read().strip().splitlines()[-1])
+fps = stats["completed"] / stats["duration_s"]
+print(f"run C: ROS 2 over rmw_zenoh on: {stats['completed']} frames, {fps:.2f} fps, {stats['dropped_total']} dropped")
+zl = sub["pose_latency"]
+print(f"  zenoh pose, capture -> subscriber        p50 {zl['p50_ms']:7.2f} ms  p99 {zl['p99_ms']:7.2f} ms  ({zl['count']} samples)")
+for name, key in (("PoseStamped", "pose_latency"), ("Marker (keyframe capture)", "marker_latency")):
+    l = ros[key]
+    if l["count"]:
+        print(f"  ROS 2 {name:26s}  p50 {l['p50_ms']:7.2f} ms  p99 {l['p99_ms']:7.2f} ms  ({l['count']} received)")
+print(f"  ROS 2 PoseStamped p99 minus zenoh pose p99: {ros['pose_latency']['p99_ms'] - zl['p99_ms']:+.2f} ms")
+bad = {t: {k: v[k] for k in ("bad_hash", "bad_payload", "bad_attachment")} for t, v in ros["topics"].items()}
+print(f"  decoded by rosbags: {sum(v['count'] for v in ros['topics'].values())} messages, errors {len(ros['errors'])}, {bad}")
+print(f"  publisher: {stats['publish'].get('ros2')}")
 PY

@@ -120,6 +120,27 @@ mod tests {
     }
 
     #[test]
+    fn ros2_names_domain_and_distribution_are_checked() {
+        let ok =
+            Config::from_toml_str("t.toml", "[ros2]\nenabled = true\nnamespace = \"/\"\ndistribution = \"kilted\"\n");
+        assert!(ok.is_ok(), "{ok:?}");
+        assert!(Config::from_toml_str("t.toml", "[ros2]\nnamespace = \"/or_1/endo\"\n").is_ok());
+        for ns in ["endo", "/endo/", "//endo", "/1endo", "/en-do"] {
+            let e = err(&format!("[ros2]\nnamespace = \"{ns}\"\n"));
+            assert!(e.contains("ros2.namespace"), "{e}");
+        }
+        for node in ["", "endo-edge", "9node", "a/b"] {
+            let e = err(&format!("[ros2]\nnode = \"{node}\"\n"));
+            assert!(e.contains("ros2.node"), "{e}");
+        }
+        assert!(err("[ros2]\ndomain_id = 233\n").contains("ros2.domain_id"));
+        let e = err("[ros2]\ndistribution = \"humble\"\n");
+        assert!(e.contains("ros2.distribution") && e.contains("no type hashes"), "{e}");
+        let e = err("[publish]\nenabled = false\n[ros2]\nenabled = true\n");
+        assert!(e.contains("ros2.enabled"), "{e}");
+    }
+
+    #[test]
     fn unknown_table_is_named() {
         let e = err("[sourse]\nfps = 30\n");
         assert!(e.contains("`sourse`"), "{e}");

@@ -215,5 +215,43 @@ fn map_and_publish(cfg: &Config, p: &mut Problems) {
     p.range("igtl.queue", ig.queue, 16, 65_536);
     p.range("igtl.client_timeout_s", ig.client_timeout_s, 0.5, 600.0);
     p.range("igtl.image_distance_mm", ig.image_distance_mm, 1.0, 1000.0);
+    let r2 = &cfg.ros2;
+    p.range("ros2.domain_id", r2.domain_id, 0, 232);
+    p.range("ros2.pose_queue", r2.pose_queue, 1, MAX_PUBLISH_QUEUE);
+    match r2.distribution.as_str() {
+        "jazzy" | "kilted" => {}
+        "humble" => p.push(
+            "ros2.distribution",
+            &r2.distribution,
+            "jazzy or kilted (Humble's rmw_zenoh has no type hashes and an older visualization_msgs/Marker; \
+             see docs/or-integration.md)",
+        ),
+        _ => p.push("ros2.distribution", &r2.distribution, "jazzy or kilted"),
+    }
+    if !ros_name(&r2.node) {
+        p.push("ros2.node", &r2.node, "a ROS node name: letters, digits and _, not starting with a digit");
+    }
+    let ns_ok = r2.namespace == "/" || r2.namespace.strip_prefix('/').is_some_and(|rest| rest.split('/').all(ros_name));
+    if !ns_ok {
+        p.push(
+            "ros2.namespace",
+            &r2.namespace,
+            "/ or /name/name...: each name letters, digits and _, not starting with a digit",
+        );
+    }
+    if r2.enabled && !cfg.publish.enabled {
+        p.push(
+            "ros2.enabled",
+            &r2.enabled,
+            "false, or set publish.enabled = true (ROS 2 goes out on its zenoh session)",
+        );
+    }
     p.range("limits.max_memory_mib", cfg.limits.max_memory_mib, 0, 1 << 24);
+}
+
+/// A ROS name token: letters, digits and `_`, not starting with a digit.
+fn ros_name(s: &str) -> bool {
+    let mut c = s.chars();
+    matches!(c.next(), Some(f) if f.is_ascii_alphabetic() || f == '_')
+        && c.all(|ch| ch.is_ascii_alphanumeric() || ch == '_')
 }

@@ -508,3 +508,35 @@ fn run_serves_openigtlink_and_refuses_it_beyond_loopback_without_consent() {
     assert!(!out.status.success());
     assert!(err.contains("igtl.listen = 0.0.0.0:0") && err.contains("igtl.allow_plaintext = true"), "{err}");
 }
+
+#[test]
+fn run_publishes_ros2_when_asked_and_refuses_what_cannot_work() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let stats = tmp.path().join("stats.json");
+    let out = bin()
+        .env("RUST_LOG", "info")
+        .args(["run", "--frames", "20", "--lockstep", "--ros2-domain", "3", "--config"])
+        .arg(&cfg)
+        .arg("--stats-json")
+        .arg(&stats)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let log = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("ROS 2 over rmw_zenoh: publishing /endo/pose, /tf"), "{log}");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let r2 = &json["publish"]["ros2"];
+    assert_eq!((r2["node"].as_str(), r2["domain_id"].as_u64()), (Some("/endo/endo_edge"), Some(3)), "{r2}");
+    // Nobody subscribes: every pose is counted as unrouted, none lost silently.
+    assert!(r2["unrouted"].as_u64().is_some_and(|n| n >= 20), "{r2}");
+
+    for (args, want) in [
+        (&["--ros2-domain", "233"][..], "--ros2-domain 233: a ROS domain id is 0 to 232"),
+        (&["--ros2-domain", "0", "--no-publish"][..], "it needs publishing"),
+    ] {
+        let out = bin().args(["run", "--frames", "1"]).args(args).arg("--config").arg(&cfg).output().expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(want), "{args:?}: {err}");
+    }
+}

@@ -18,6 +18,8 @@ import time
 import trimesh
 import zenoh
 
+from peer import peer_config
+
 
 def load_glb(data: bytes):
     """Vertices and faces of a GLB, or raises."""
@@ -35,11 +37,7 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds")
     args = ap.parse_args()
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf = peer_config(args.connect)
 
     lock = threading.Lock()
     live = {}

@@ -68,6 +68,36 @@ pub fn zenoh_peer_on(port: u16, extra: &[(&str, &str)]) -> endo_net::publisher::
     opts
 }
 
+/// Runs `frames` frames of the standard pipeline with `publisher`'s sinks installed; returns
+/// the map once the mapper has stopped and its last chunks are handed over.
+pub fn run_with_publisher(
+    cfg: &config::Config,
+    publisher: &endo_net::publisher::Publisher,
+    frames: u64,
+) -> endo_map::MapState {
+    let std = endo_graph::standard_pipeline(cfg, sim_source(cfg)).expect("standard pipeline");
+    let mapper = std.mapping.expect("the map runs by default");
+    mapper.set_sink(publisher.chunk_sink());
+    let report = std.builder.max_frames(Some(frames)).sink(publisher.frame_sink()).start().expect("starts").join();
+    assert_eq!(report.completed, frames, "lockstep processes every frame");
+    mapper.join().expect("the mapper stops cleanly")
+}
+
+/// The interop clients' interpreter: `ENDO_EDGE_INTEROP_PYTHON`, or the virtual environment
+/// that `scripts/setup.sh` makes in `target/interop-venv`; fails the test with what to run when
+/// it is missing.
+pub fn interop_python() -> PathBuf {
+    let python = std::env::var_os("ENDO_EDGE_INTEROP_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/interop-venv/bin/python"));
+    assert!(
+        python.exists(),
+        "{}: missing; ./scripts/setup.sh installs the interop clients (tests/interop/requirements.txt)",
+        python.display()
+    );
+    python
+}
+
 /// Polls `cond` every 20 ms for at most `limit`; true when it held.
 pub fn wait_for(limit: Duration, mut cond: impl FnMut() -> bool) -> bool {
     let end = std::time::Instant::now() + limit;

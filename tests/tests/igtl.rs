@@ -10,12 +10,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-fn interop_python() -> PathBuf {
-    std::env::var_os("ENDO_EDGE_INTEROP_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/interop-venv/bin/python"))
-}
-
 /// Compiles the reference-library client into `target/interop-igtl/` (again when its source
 /// is newer).
 fn reference_client() -> PathBuf {
@@ -87,8 +81,7 @@ fn json_of(child: Child, who: &str) -> serde_json::Value {
 #[test]
 fn the_reference_library_and_pyigtl_decode_every_message_of_a_run() {
     let client = reference_client();
-    let python = interop_python();
-    assert!(python.exists(), "{}: missing; ./scripts/setup.sh installs the interop clients", python.display());
+    let python = tests::interop_python();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("interop/igtl_pyigtl.py");
     let cfg = config();
     let server = IgtlServer::start(options(), 320 * 240 * 3 * 4).expect("starts");

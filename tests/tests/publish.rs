@@ -28,15 +28,8 @@ fn lockstep_config() -> Config {
     cfg
 }
 
-/// Runs `frames` frames of the standard pipeline with the publisher's sinks installed; returns
-/// the map once the mapper has stopped and its last chunks are handed over.
 fn run_pipeline(cfg: &Config, publisher: &Publisher, frames: u64) -> MapState {
-    let std = endo_graph::standard_pipeline(cfg, tests::sim_source(cfg)).expect("standard pipeline");
-    let mapper = std.mapping.expect("the map runs by default");
-    mapper.set_sink(publisher.chunk_sink());
-    let report = std.builder.max_frames(Some(frames)).sink(publisher.frame_sink()).start().expect("starts").join();
-    assert_eq!(report.completed, frames, "lockstep processes every frame");
-    mapper.join().expect("the mapper stops cleanly")
+    tests::run_with_publisher(cfg, publisher, frames)
 }
 
 fn subscribe_in_thread(port: u16, out: &Path) -> std::thread::JoinHandle<SubscribeReport> {
@@ -277,23 +270,10 @@ fn a_malformed_zenoh_config_or_a_taken_port_is_a_clear_start_up_error() {
     assert!(e.starts_with("cannot open the zenoh session"), "{e}");
 }
 
-/// The interop client's interpreter: `ENDO_EDGE_INTEROP_PYTHON`, or the virtual environment that
-/// `scripts/setup.sh` makes in `target/interop-venv`.
-fn interop_python() -> PathBuf {
-    std::env::var_os("ENDO_EDGE_INTEROP_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/interop-venv/bin/python"))
-}
-
 #[test]
 fn the_official_python_zenoh_client_loads_every_mesh() {
     let _serial = serial();
-    let python = interop_python();
-    assert!(
-        python.exists(),
-        "{}: missing; ./scripts/setup.sh installs the interop client (tests/interop/requirements.txt)",
-        python.display()
-    );
+    let python = tests::interop_python();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("interop/zenoh_client.py");
     let port = tests::free_port();
     let cfg = lockstep_config();

@@ -51,6 +51,8 @@ pub struct Config {
     pub publish: PublishConfig,
     /// `[igtl]`: the OpenIGTLink server (3D Slicer, PLUS, navigation systems).
     pub igtl: IgtlConfig,
+    /// `[ros2]`: ROS 2 topics over rmw_zenoh on the publisher's zenoh session.
+    pub ros2: Ros2Config,
     /// `[models]`: which model files the appliance loads.
     pub models: ModelsConfig,
     /// `[limits]`: resources the configuration may claim.
@@ -99,6 +101,42 @@ impl Default for IgtlConfig {
             images: true,
             image_distance_mm: 50.0,
             allow_plaintext: false,
+        }
+    }
+}
+
+/// `[ros2]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Ros2Config {
+    /// Publish ROS 2 topics through the zenoh publisher's session as rmw_zenoh does, so that
+    /// `ros2 topic echo` and RViz2 on an `rmw_zenoh_cpp` machine see them: `pose`, `/tf`,
+    /// `keyframe/image/compressed`, `mesh` and `status` (`docs/or-integration.md`). Needs
+    /// `[publish]`. Default false.
+    pub enabled: bool,
+    /// ROS domain id, 0 to 232 (`ROS_DOMAIN_ID`). Default 0.
+    pub domain_id: u32,
+    /// The node's namespace; relative topic names are resolved in it. Default `"/endo"`.
+    pub namespace: String,
+    /// The node's name. Default `"endo_edge"`.
+    pub node: String,
+    /// The ROS 2 distribution whose message definitions and type hashes are used: `"jazzy"`
+    /// or `"kilted"` (identical for these messages). Default `"jazzy"`.
+    pub distribution: String,
+    /// Poses (and transforms) waiting to be sent, at most; the oldest is dropped (counted).
+    /// Default 64.
+    pub pose_queue: usize,
+}
+
+impl Default for Ros2Config {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            domain_id: 0,
+            namespace: "/endo".into(),
+            node: "endo_edge".into(),
+            distribution: "jazzy".into(),
+            pose_queue: 64,
         }
     }
 }

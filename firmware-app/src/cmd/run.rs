@@ -55,6 +55,10 @@ pub struct RunArgs {
     /// connects to; port 0 picks a free one): enables `[igtl]` and overrides `igtl.listen`.
     #[arg(long)]
     igtl_listen: Option<String>,
+    /// Publish the ROS 2 topics over rmw_zenoh in this ROS domain (0 to 232, as
+    /// `ROS_DOMAIN_ID`) on the zenoh session: enables `[ros2]` and overrides `ros2.domain_id`.
+    #[arg(long)]
+    ros2_domain: Option<u32>,
 }
 
 /// The configuration file with the command line's overrides.
@@ -76,6 +80,16 @@ fn configure(args: &RunArgs) -> Result<Config> {
     if let Some(listen) = &args.igtl_listen {
         cfg.igtl.enabled = true;
         cfg.igtl.listen = listen.clone();
+    }
+    if let Some(d) = args.ros2_domain {
+        if d > 232 {
+            bail!("--ros2-domain {d}: a ROS domain id is 0 to 232");
+        }
+        cfg.ros2.enabled = true;
+        cfg.ros2.domain_id = d;
+    }
+    if cfg.ros2.enabled && !cfg.publish.enabled {
+        bail!("ROS 2 ([ros2] or --ros2-domain) goes out on the zenoh session: it needs publishing (drop --no-publish)");
     }
     if let Some(s) = args.seconds
         && !(s > 0.0 && s <= super::MAX_SECONDS)

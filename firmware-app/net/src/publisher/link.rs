@@ -16,6 +16,8 @@ pub(super) struct Declared {
     pub(super) token: zenoh::liveliness::LivelinessToken,
     pub(super) senders: Vec<tokio::task::JoinHandle<()>>,
     pub(super) query_task: tokio::task::JoinHandle<()>,
+    /// The ROS 2 node's and publishers' liveliness tokens.
+    pub(super) ros2_tokens: Vec<zenoh::liveliness::LivelinessToken>,
 }
 
 /// The session once open, and how the attempts to open it went.
@@ -57,8 +59,10 @@ async fn open_declared(shared: &Arc<Shared>, zcfg: zenoh::Config, source: &str) 
     if shared.images {
         senders.push(tokio::spawn(image_task(Arc::clone(shared), session.clone())));
     }
+    let (ros2_tokens, ros2_tasks) = super::ros2::start(shared, &session).await?;
+    senders.extend(ros2_tasks);
     let query_task = tokio::spawn(query_task(Arc::clone(shared), queryable));
-    Ok(Opened { session, declared: Declared { token, senders, query_task } })
+    Ok(Opened { session, declared: Declared { token, senders, query_task, ros2_tokens } })
 }
 
 /// An open session with its declarations, before it is installed in the [`Link`].

@@ -16,11 +16,13 @@
 
 mod link;
 mod report;
+pub mod ros2;
 mod tasks;
 
 use link::Link;
 
 pub use report::PublishReport;
+pub use ros2::{Ros2Options, Ros2Report};
 
 use crate::queue::{ChunkStore, MeshQueue, Pending, Pushed};
 use crate::{Keys, NetError, WireStamp};
@@ -29,6 +31,7 @@ use endo_core::frame::{Frame, PoseEstimate, Stamp, TrackState};
 use endo_core::runner::Sink;
 use endo_map::encode::{ChunkMeta, glb};
 use endo_map::{ChunkSink, ChunkUpdate};
+use ros2::Ros2Shared;
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering::Relaxed};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -60,6 +63,8 @@ pub struct PublishOptions {
     pub image_capacity: usize,
     /// Allow listening beyond loopback without TLS (`publish.allow_plaintext`).
     pub allow_plaintext: bool,
+    /// ROS 2 topics over rmw_zenoh on the same session (`[ros2]`), when enabled.
+    pub ros2: Option<Ros2Options>,
 }
 
 impl PublishOptions {
@@ -86,6 +91,7 @@ impl PublishOptions {
             jpeg_quality: p.jpeg_quality,
             image_capacity,
             allow_plaintext: p.allow_plaintext,
+            ros2: Ros2Options::from_config(cfg),
         })
     }
 }
@@ -135,7 +141,7 @@ pub struct PublishCounters {
 }
 
 #[derive(Debug, Clone, Copy)]
-struct PoseSample {
+pub(crate) struct PoseSample {
     stamp: Stamp,
     pose: PoseEstimate,
 }
@@ -167,6 +173,8 @@ struct Shared {
     /// The newest status message not sent yet (a newer one replaces it).
     status: Mutex<Option<(Vec<u8>, WireStamp)>>,
     status_ready: tokio::sync::Notify,
+    /// The ROS 2 side, when `[ros2]` is on.
+    ros2: Option<Arc<Ros2Shared>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -197,18 +205,13 @@ impl Shared {
                 }
             }
         };
+        if let Some(r2) = &self.ros2 {
+            r2.on_chunk(u, stamp);
+        }
         let payload = payload.map(|b| (b.len(), ZBytes::from(b)));
         lock(&self.store).update(u.id, payload.clone().map(|(len, z)| (z, len)), stamp);
         let pushed = lock(&self.mesh).push(Pending { id: u.id, payload: payload.map(|(_, z)| z), stamp });
-        match pushed {
-            Pushed::Queued => {}
-            Pushed::Superseded => {
-                self.counters.mesh_superseded.fetch_add(1, Relaxed);
-            }
-            Pushed::DroppedOldest(_) => {
-                self.counters.mesh_dropped.fetch_add(1, Relaxed);
-            }
-        }
+        tasks::count_pushed(pushed, &self.counters.mesh_superseded, &self.counters.mesh_dropped);
         self.mesh_ready.notify_one();
     }
 
@@ -216,6 +219,9 @@ impl Shared {
         self.state.store(f.pose.state.code(), Relaxed);
         self.counters.poses.fetch_add(1, Relaxed);
         let sample = PoseSample { stamp: f.stamp, pose: f.pose };
+        if let Some(r2) = &self.ros2 {
+            r2.on_pose(sample);
+        }
         if self.poses.force_push(sample).is_some() {
             self.counters.poses_dropped.fetch_add(1, Relaxed);
         }
@@ -277,6 +283,7 @@ impl Shared {
             send_errors: c.send_errors.load(Relaxed),
             mesh_unrouted: c.mesh_unrouted.load(Relaxed),
             unrouted: c.unrouted.load(Relaxed),
+            ros2: self.ros2.as_ref().map(|r| r.report()),
         }
     }
 }
@@ -351,6 +358,7 @@ impl Publisher {
             state: AtomicU8::new(0),
             status: Mutex::new(None),
             status_ready: tokio::sync::Notify::new(),
+            ros2: opts.ros2.clone().map(|o| Arc::new(Ros2Shared::new(o, opts.mesh_queue))),
         });
         let client = link::is_client(&opts.zenoh);
         let link = Arc::new(Link { client, ..Link::default() });
@@ -394,6 +402,9 @@ impl Publisher {
         let seq = self.status_seq.fetch_add(1, Relaxed);
         let stamp = WireStamp { seq, t_capture_unix_ns: crate::unix_ns_now(), t_source_s: 0.0 };
         let payload = serde_json::to_vec(status).unwrap_or_default();
+        if let (Some(r2), Some(_)) = (&self.shared.ros2, self.link.session()) {
+            r2.on_status(stamp.t_capture_unix_ns, status);
+        }
         if self.link.session().is_none() {
             self.shared.counters.unrouted.fetch_add(1, Relaxed);
             return;
@@ -446,6 +457,9 @@ impl Publisher {
         self.shared.pose_ready.notify_one();
         self.shared.image_ready.notify_one();
         self.shared.status_ready.notify_one();
+        if let Some(r2) = &self.shared.ros2 {
+            r2.wake_all();
+        }
         if let Some(c) = lock(&self.link.connector).take() {
             c.abort();
         }
@@ -462,6 +476,9 @@ impl Publisher {
                     tracing::warn!("publisher: gave up sending the rest after {grace:?}");
                 }
                 let _ = tokio::time::timeout(grace, d.token.undeclare()).await;
+                for t in d.ros2_tokens {
+                    let _ = tokio::time::timeout(grace, t.undeclare()).await;
+                }
                 d.query_task.abort();
             }
             if let Some(s) = session {

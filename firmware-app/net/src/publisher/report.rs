@@ -49,6 +49,8 @@ pub struct PublishReport {
     /// Poses, images and status messages not sent because no subscriber matched (or no
     /// session was open).
     pub unrouted: u64,
+    /// The ROS 2 side, when `[ros2]` is on.
+    pub ros2: Option<super::Ros2Report>,
 }
 
 /// The run's totals, one line, as `endo-edge run` prints them at exit.
@@ -77,7 +79,24 @@ impl std::fmt::Display for PublishReport {
             self.query_replies,
             self.send_errors,
             self.unrouted
-        )
+        )?;
+        if let Some(r) = &self.ros2 {
+            write!(
+                f,
+                "; ROS 2 {}: {} poses, {} tf, {} markers ({} superseded, {} dropped), {} images, {} status, {} unrouted, {} send errors",
+                r.node,
+                r.poses_sent,
+                r.tf_sent,
+                r.markers_sent,
+                r.markers_superseded,
+                r.markers_dropped,
+                r.images_sent,
+                r.status_sent,
+                r.unrouted,
+                r.send_errors
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -99,7 +118,15 @@ impl PublishReport {
                     r.poses_dropped,
                     r.keyframes_sent,
                     r.mesh_unrouted + r.unrouted
-                )
+                )?;
+                if let Some(r2) = &r.ros2 {
+                    write!(
+                        f,
+                        " | ros2 {} poses, {} markers, {} images",
+                        r2.poses_sent, r2.markers_sent, r2.images_sent
+                    )?;
+                }
+                Ok(())
             }
         }
         Status(self)

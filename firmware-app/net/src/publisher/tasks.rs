@@ -17,6 +17,37 @@ pub(super) fn count<T, E: std::fmt::Display>(shared: &Shared, r: Result<T, E>, o
     }
 }
 
+/// The next item that `take` gives, waiting on `ready` while there is none; `None` once the
+/// publisher is closing and nothing is left.
+pub(super) async fn next<T>(
+    closing: &AtomicBool,
+    ready: &tokio::sync::Notify,
+    mut take: impl FnMut() -> Option<T>,
+) -> Option<T> {
+    loop {
+        if let Some(x) = take() {
+            return Some(x);
+        }
+        if closing.load(Relaxed) {
+            return None;
+        }
+        ready.notified().await;
+    }
+}
+
+/// What [`MeshQueue::push`] did, counted.
+pub(super) fn count_pushed(p: Pushed, superseded: &AtomicU64, dropped: &AtomicU64) {
+    match p {
+        Pushed::Queued => {}
+        Pushed::Superseded => {
+            superseded.fetch_add(1, Relaxed);
+        }
+        Pushed::DroppedOldest(_) => {
+            dropped.fetch_add(1, Relaxed);
+        }
+    }
+}
+
 /// True when a subscriber somewhere matches `publisher`'s key expression (an error counts as
 /// a match, so that the send is tried and its error counted).
 pub(super) async fn matched(publisher: &zenoh::pubsub::Publisher<'_>) -> bool {
@@ -47,15 +78,7 @@ async fn unrouted(probe: Option<&zenoh::pubsub::Publisher<'_>>, counter: &Atomic
 
 pub(super) async fn mesh_task(shared: Arc<Shared>, session: zenoh::Session) {
     let probe = probe(&session, shared.keys.mesh_all()).await;
-    loop {
-        let next = lock(&shared.mesh).pop();
-        let Some(p) = next else {
-            if shared.closing.load(Relaxed) {
-                break;
-            }
-            shared.mesh_ready.notified().await;
-            continue;
-        };
+    while let Some(p) = next(&shared.closing, &shared.mesh_ready, || lock(&shared.mesh).pop()).await {
         if unrouted(probe.as_ref(), &shared.counters.mesh_unrouted).await {
             continue;
         }
@@ -102,14 +125,7 @@ pub(super) async fn pose_task(shared: Arc<Shared>, session: zenoh::Session) {
             return;
         }
     };
-    loop {
-        let Some(s) = shared.poses.pop() else {
-            if shared.closing.load(Relaxed) {
-                break;
-            }
-            shared.pose_ready.notified().await;
-            continue;
-        };
+    while let Some(s) = next(&shared.closing, &shared.pose_ready, || shared.poses.pop()).await {
         if unrouted(Some(&publisher), &shared.counters.unrouted).await {
             continue;
         }
@@ -129,15 +145,8 @@ pub(super) async fn status_task(shared: Arc<Shared>, session: zenoh::Session) {
             return;
         }
     };
-    loop {
-        let next = lock(&shared.status).take();
-        let Some((payload, stamp)) = next else {
-            if shared.closing.load(Relaxed) {
-                break;
-            }
-            shared.status_ready.notified().await;
-            continue;
-        };
+    while let Some((payload, stamp)) = next(&shared.closing, &shared.status_ready, || lock(&shared.status).take()).await
+    {
         if unrouted(Some(&publisher), &shared.counters.unrouted).await {
             continue;
         }
@@ -168,7 +177,9 @@ pub(super) async fn image_task(shared: Arc<Shared>, session: zenoh::Session) {
             shared.image_ready.notified().await;
             continue;
         };
-        if unrouted(probe.as_ref(), &shared.counters.unrouted).await {
+        // ROS 2 subscribers are checked by the ROS 2 image task, which takes the same JPEG.
+        let to_zenoh = !unrouted(probe.as_ref(), &shared.counters.unrouted).await;
+        if !to_zenoh && shared.ros2.is_none() {
             // The image stays in `buf`, whose capacity the next swap reuses.
             continue;
         }
@@ -190,6 +201,17 @@ pub(super) async fn image_task(shared: Arc<Shared>, session: zenoh::Session) {
         match jpeg {
             Ok(jpeg) => {
                 let stamp = WireStamp::of(&frame_stamp);
+                let jpeg = match &shared.ros2 {
+                    Some(r2) if to_zenoh => {
+                        r2.on_jpeg(stamp.t_capture_unix_ns, jpeg.clone());
+                        jpeg
+                    }
+                    Some(r2) => {
+                        r2.on_jpeg(stamp.t_capture_unix_ns, jpeg);
+                        continue;
+                    }
+                    None => jpeg,
+                };
                 let r = session
                     .put(shared.keys.keyframe_image(id), jpeg)
                     .congestion_control(CongestionControl::Block)
