@@ -1,5 +1,5 @@
 //! rmw_zenoh's names: topic key expressions, liveliness tokens, QoS strings, GIDs and the
-//! attachment of every sample, as rmw_zenoh_cpp (Jazzy) writes them.
+//! attachment of every sample, as rmw_zenoh_cpp (Jazzy, 0.2.4 and later) writes them.
 //!
 //! - Topic key: `<domain>/<topic without its leading slash>/<DDS type name>/<type hash>`,
 //!   e.g. `0/endo/pose/geometry_msgs::msg::dds_::PoseStamped_/RIHS01_10f3…`.
@@ -12,7 +12,8 @@
 //!   keep last, depth 42, infinite durations, automatic liveliness).
 //! - GID: the XXH3 128-bit hash of the publisher's liveliness key, low 64 bits first.
 //! - Attachment: zenoh-ext serialization of (sequence number `i64`, source timestamp `i64` in
-//!   ns since the Unix epoch, GID `[u8; 16]`).
+//!   ns since the Unix epoch, GID `[u8; 16]`), positional since rmw_zenoh 0.2.4 (earlier
+//!   releases put a label string before each field).
 
 use zenoh::bytes::ZBytes;
 
