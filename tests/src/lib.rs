@@ -98,6 +98,27 @@ pub fn interop_python() -> PathBuf {
     python
 }
 
+/// Starts the interop client `tests/interop/<script>` (stdout piped) connected to the
+/// publisher's loopback `port` with `args` after `--connect`, and waits until it has joined.
+pub fn start_interop_client(
+    script: &str,
+    port: u16,
+    args: &[&str],
+    publisher: &endo_net::publisher::Publisher,
+) -> std::process::Child {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("interop").join(script);
+    let child = std::process::Command::new(interop_python())
+        .arg(&path)
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("python client starts");
+    assert!(wait_for(Duration::from_secs(30), || publisher.peers() >= 1), "the Python client connects");
+    std::thread::sleep(Duration::from_millis(500));
+    child
+}
+
 /// Polls `cond` every 20 ms for at most `limit`; true when it held.
 pub fn wait_for(limit: Duration, mut cond: impl FnMut() -> bool) -> bool {
     let end = std::time::Instant::now() + limit;

@@ -273,19 +273,10 @@ fn a_malformed_zenoh_config_or_a_taken_port_is_a_clear_start_up_error() {
 #[test]
 fn the_official_python_zenoh_client_loads_every_mesh() {
     let _serial = serial();
-    let python = tests::interop_python();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("interop/zenoh_client.py");
     let port = tests::free_port();
     let cfg = lockstep_config();
     let publisher = Publisher::start(tests::zenoh_peer_on(port, &[])).expect("publisher starts");
-    let child = std::process::Command::new(&python)
-        .arg(&script)
-        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--quiet", "3", "--timeout", "90"])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("python client starts");
-    assert!(tests::wait_for(Duration::from_secs(30), || publisher.peers() >= 1), "the Python client connects");
-    std::thread::sleep(Duration::from_millis(500));
+    let child = tests::start_interop_client("zenoh_client.py", port, &["--quiet", "3", "--timeout", "90"], &publisher);
     let frames = 150;
     let state = run_pipeline(&cfg, &publisher, frames);
     assert!(tests::wait_for(Duration::from_secs(20), || drained(&publisher)), "{:?}", publisher.report());

@@ -4,13 +4,10 @@
 //! CDR payloads, attachments, GIDs and liveliness tokens against rmw_zenoh's conventions.
 
 use endo_net::publisher::{Publisher, Ros2Options};
-use std::path::Path;
 use std::time::Duration;
 
 #[test]
 fn a_ros2_subscriber_decodes_every_topic_as_rmw_zenoh_publishes_it() {
-    let python = tests::interop_python();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("interop/ros2_client.py");
     let port = tests::free_port();
     let mut cfg = tests::small_sim_config(320, 240);
     cfg.pipeline.lockstep = true;
@@ -18,14 +15,12 @@ fn a_ros2_subscriber_decodes_every_topic_as_rmw_zenoh_publishes_it() {
     opts.ros2 =
         Some(Ros2Options { domain_id: 7, namespace: "/or_2/endo".into(), node: "endo_edge".into(), pose_queue: 64 });
     let publisher = Publisher::start(opts).expect("publisher starts");
-    let child = std::process::Command::new(&python)
-        .arg(&script)
-        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--domain", "7", "--until-gone", "--timeout", "90"])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("python client starts");
-    assert!(tests::wait_for(Duration::from_secs(30), || publisher.peers() >= 1), "the Python client connects");
-    std::thread::sleep(Duration::from_millis(500));
+    let child = tests::start_interop_client(
+        "ros2_client.py",
+        port,
+        &["--domain", "7", "--until-gone", "--timeout", "90"],
+        &publisher,
+    );
     let frames = 150;
     let state = tests::run_with_publisher(&cfg, &publisher, frames);
     for i in 0..3 {
