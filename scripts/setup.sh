@@ -20,6 +20,11 @@ command -v c++ >/dev/null 2>&1 || need+=(g++)
 # python3 with venv: the interop test runs a zenoh client nobody here wrote (the official Python
 # package, with trimesh), installed below into target/interop-venv.
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need+=(python3 python3-venv)
+# The viewer's browser test (tests/tests/viewer.rs): headless Chromium, driven by puppeteer-core
+# and Foxglove's WebSocket client from npm (tests/browser/package-lock.json), on Node.js.
+command -v chromium >/dev/null 2>&1 || need+=(chromium fonts-dejavu-core)
+command -v node >/dev/null 2>&1 || need+=(nodejs)
+command -v npm >/dev/null 2>&1 || need+=(npm)
 
 if ! command -v cargo >/dev/null 2>&1; then
     echo "setup: cargo not found; install the Rust toolchain (rustup) first" >&2
@@ -60,3 +65,13 @@ if [ ! -x "$venv/bin/python" ] || ! cmp -s "$req" "$venv/.requirements"; then
     cp "$req" "$venv/.requirements"
 fi
 echo "setup: interop client present ($venv)"
+
+# The browser test's npm packages (pinned by tests/browser/package-lock.json), again when the
+# lock file changes. The main job needs none of this.
+lock=tests/browser/package-lock.json
+if [ ! -d tests/browser/node_modules ] || ! cmp -s "$lock" tests/browser/node_modules/.package-lock.copy; then
+    echo "setup: installing the browser test's npm packages into tests/browser/node_modules"
+    (cd tests/browser && npm ci --no-audit --no-fund --silent)
+    cp "$lock" tests/browser/node_modules/.package-lock.copy
+fi
+echo "setup: browser test packages present (tests/browser/node_modules)"

@@ -141,6 +141,18 @@ mod tests {
     }
 
     #[test]
+    fn viewer_and_foxglove_addresses_and_tls_pair_are_checked() {
+        assert!(Config::from_toml_str("t.toml", "[viewer]\nenabled = true\nlisten = \"[::1]:0\"\n").is_ok());
+        let e = err("[viewer]\nlisten = \"localhost\"\n");
+        assert!(e.contains("viewer.listen") && e.contains("127.0.0.1:8080"), "{e}");
+        assert!(err("[viewer]\nmax_clients = 0\n").contains("viewer.max_clients"));
+        assert!(err("[viewer]\nclient_timeout_s = 0.1\n").contains("viewer.client_timeout_s"));
+        let e = err("[viewer]\ntls_cert = \"cert.pem\"\n");
+        assert!(e.contains("viewer.tls_cert") && e.contains("viewer.tls_key"), "{e}");
+        assert!(err("[foxglove]\nlisten = \"8765\"\n").contains("foxglove.listen"));
+    }
+
+    #[test]
     fn unknown_table_is_named() {
         let e = err("[sourse]\nfps = 30\n");
         assert!(e.contains("`sourse`"), "{e}");

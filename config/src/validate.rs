@@ -246,6 +246,23 @@ fn map_and_publish(cfg: &Config, p: &mut Problems) {
             "false, or set publish.enabled = true (ROS 2 goes out on its zenoh session)",
         );
     }
+    let v = &cfg.viewer;
+    if let Err(e) = v.listen.parse::<std::net::SocketAddr>() {
+        p.push("viewer.listen", &v.listen, format!("an address and port such as 127.0.0.1:8080 ({e})"));
+    }
+    p.range("viewer.max_clients", v.max_clients, 1, 64);
+    p.range("viewer.client_timeout_s", v.client_timeout_s, 0.5, 600.0);
+    if v.tls_cert.as_os_str().is_empty() != v.tls_key.as_os_str().is_empty() {
+        p.push(
+            "viewer.tls_cert",
+            &v.tls_cert.display().to_string(),
+            "set with viewer.tls_key (both PEM files), or neither for plain HTTP",
+        );
+    }
+    let fx = &cfg.foxglove;
+    if let Err(e) = fx.listen.parse::<std::net::SocketAddr>() {
+        p.push("foxglove.listen", &fx.listen, format!("an address and port such as 127.0.0.1:8765 ({e})"));
+    }
     p.range("limits.max_memory_mib", cfg.limits.max_memory_mib, 0, 1 << 24);
 }
 

@@ -97,6 +97,7 @@ pub fn stats_json(
     map: Option<&MapState>,
     publish: Option<&PublishReport>,
     igtl: Option<&endo_igtl::IgtlReport>,
+    viewer: Option<&endo_viewer::ViewerReport>,
 ) -> serde_json::Result<serde_json::Value> {
     let mut value = serde_json::to_value(report)?;
     if let Some(obj) = value.as_object_mut() {
@@ -111,6 +112,9 @@ pub fn stats_json(
         }
         if let Some(i) = igtl {
             obj.insert("igtl".into(), serde_json::to_value(i)?);
+        }
+        if let Some(v) = viewer {
+            obj.insert("viewer".into(), serde_json::to_value(v)?);
         }
     }
     Ok(value)

@@ -540,3 +540,55 @@ fn run_publishes_ros2_when_asked_and_refuses_what_cannot_work() {
         assert!(!out.status.success() && err.contains(want), "{args:?}: {err}");
     }
 }
+
+#[test]
+fn run_serves_the_viewer_when_asked_and_refuses_what_would_expose_it() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let stats = tmp.path().join("stats.json");
+    let out = bin()
+        .args(["run", "--frames", "20", "--lockstep", "--no-publish", "--viewer-listen", "127.0.0.1:0", "--config"])
+        .arg(&cfg)
+        .arg("--stats-json")
+        .arg(&stats)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line =
+        stdout.lines().find(|l| l.starts_with("viewer: open http://127.0.0.1:")).unwrap_or_else(|| panic!("{stdout}"));
+    assert!(line.ends_with("/ in a browser") && !line.contains(":0/"), "the chosen port is printed: {line}");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let v = &json["viewer"];
+    assert!(v["poses"].as_u64().is_some_and(|n| n == 20), "every frame's pose reached the viewer: {v}");
+    assert_eq!(v["clients"], 0, "{v}");
+
+    let cert = tmp.path().join("missing.pem");
+    let key = tmp.path().join("key.pem");
+    let tls = tmp.path().join("tls.toml");
+    std::fs::write(
+        &tls,
+        std::fs::read_to_string(&cfg).expect("config")
+            + &format!(
+                "\n[viewer]\ntls_cert = {:?}\ntls_key = {:?}\n",
+                cert.display().to_string(),
+                key.display().to_string()
+            ),
+    )
+    .expect("write");
+    for (file, args, want) in [
+        (&cfg, &["--viewer-listen", "0.0.0.0:0"][..], "viewer.listen = 0.0.0.0:0: beyond loopback without TLS"),
+        (&cfg, &["--viewer-listen", "nowhere"][..], "viewer.listen"),
+        (&tls, &["--viewer"][..], "viewer.tls_cert = "),
+    ] {
+        let out = bin()
+            .args(["run", "--frames", "1", "--no-publish"])
+            .args(args)
+            .arg("--config")
+            .arg(file)
+            .output()
+            .expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(want), "{args:?}: {err}");
+    }
+}

@@ -75,10 +75,21 @@ pub fn run_with_publisher(
     publisher: &endo_net::publisher::Publisher,
     frames: u64,
 ) -> endo_map::MapState {
+    run_with_sinks(cfg, publisher.chunk_sink(), publisher.frame_sink(), frames)
+}
+
+/// Runs `frames` frames of the standard pipeline with these sinks installed; returns the map
+/// once the mapper has stopped and its last chunks are handed over.
+pub fn run_with_sinks(
+    cfg: &config::Config,
+    chunk_sink: endo_map::ChunkSink,
+    frame_sink: endo_core::runner::Sink,
+    frames: u64,
+) -> endo_map::MapState {
     let std = endo_graph::standard_pipeline(cfg, sim_source(cfg)).expect("standard pipeline");
     let mapper = std.mapping.expect("the map runs by default");
-    mapper.set_sink(publisher.chunk_sink());
-    let report = std.builder.max_frames(Some(frames)).sink(publisher.frame_sink()).start().expect("starts").join();
+    mapper.set_sink(chunk_sink);
+    let report = std.builder.max_frames(Some(frames)).sink(frame_sink).start().expect("starts").join();
     assert_eq!(report.completed, frames, "lockstep processes every frame");
     mapper.join().expect("the mapper stops cleanly")
 }

@@ -53,6 +53,10 @@ pub struct Config {
     pub igtl: IgtlConfig,
     /// `[ros2]`: ROS 2 topics over rmw_zenoh on the publisher's zenoh session.
     pub ros2: Ros2Config,
+    /// `[viewer]`: the live 3D viewer the appliance serves to browsers.
+    pub viewer: ViewerConfig,
+    /// `[foxglove]`: the Foxglove WebSocket server (Foxglove, Lichtblick) and MCAP recording.
+    pub foxglove: FoxgloveConfig,
     /// `[models]`: which model files the appliance loads.
     pub models: ModelsConfig,
     /// `[limits]`: resources the configuration may claim.
@@ -138,6 +142,72 @@ impl Default for Ros2Config {
             distribution: "jazzy".into(),
             pose_queue: 64,
         }
+    }
+}
+
+/// `[viewer]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ViewerConfig {
+    /// Serve the live 3D viewer while `endo-edge run` runs: one page (the textured mesh, the
+    /// camera's trajectory and frustum, the newest keyframe, a status panel) and its WebSocket
+    /// (`docs/viewer.md`). Default false.
+    pub enabled: bool,
+    /// Address and port to listen on. Beyond loopback it needs TLS (`tls_cert` and `tls_key`)
+    /// or `allow_plaintext = true`. Port 0 picks a free one (printed). Default
+    /// `"127.0.0.1:8080"`.
+    pub listen: String,
+    /// Pages connected at once, 1 to 64; one more is refused with HTTP 503 (counted). Default 8.
+    pub max_clients: usize,
+    /// Seconds a page may take to accept one message before it is disconnected (and logged),
+    /// 0.5 to 600. Default 5.
+    pub client_timeout_s: f64,
+    /// PEM file of the server's certificate chain; with `tls_key`, the viewer serves HTTPS
+    /// and WSS only. Empty: plain HTTP. Default empty.
+    pub tls_cert: std::path::PathBuf,
+    /// PEM file of the certificate's private key. Default empty.
+    pub tls_key: std::path::PathBuf,
+    /// Allow plain HTTP beyond loopback (anyone on that network could then watch the video and
+    /// the map); it starts with a warning. Default false.
+    pub allow_plaintext: bool,
+}
+
+impl Default for ViewerConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            listen: "127.0.0.1:8080".into(),
+            max_clients: 8,
+            client_timeout_s: 5.0,
+            tls_cert: Default::default(),
+            tls_key: Default::default(),
+            allow_plaintext: false,
+        }
+    }
+}
+
+/// `[foxglove]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FoxgloveConfig {
+    /// Serve the Foxglove WebSocket protocol (Foxglove, Lichtblick): the map as
+    /// `foxglove.SceneUpdate`, the camera as `foxglove.FrameTransform`, keyframes as
+    /// `foxglove.CompressedImage`, and the status (`docs/viewer.md`). Default false.
+    pub enabled: bool,
+    /// Address and port to listen on; beyond loopback it needs `allow_plaintext = true` (the
+    /// protocol is served without TLS). Port 0 picks a free one (printed). Default
+    /// `"127.0.0.1:8765"`, Foxglove's default.
+    pub listen: String,
+    /// Also record the same channels to this MCAP file (Foxglove and Lichtblick open it).
+    /// Empty: no recording. Default empty.
+    pub mcap: std::path::PathBuf,
+    /// Allow `listen` beyond loopback; it starts with a warning. Default false.
+    pub allow_plaintext: bool,
+}
+
+impl Default for FoxgloveConfig {
+    fn default() -> Self {
+        Self { enabled: false, listen: "127.0.0.1:8765".into(), mcap: Default::default(), allow_plaintext: false }
     }
 }
 

@@ -12,6 +12,7 @@ use endo_igtl::{IgtlOptions, IgtlServer};
 use endo_map::ChunkSink;
 use endo_map::MapCounters;
 use endo_net::publisher::{PublishOptions, Publisher};
+use endo_viewer::{Viewer, ViewerOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -59,6 +60,24 @@ pub struct RunArgs {
     /// `ROS_DOMAIN_ID`) on the zenoh session: enables `[ros2]` and overrides `ros2.domain_id`.
     #[arg(long)]
     ros2_domain: Option<u32>,
+    /// Serve the live 3D viewer (enables `[viewer]`); its address is printed at start-up.
+    #[arg(long)]
+    viewer: bool,
+    /// Serve the viewer on this address (for example `127.0.0.1:8080`; port 0 picks a free
+    /// one): enables `[viewer]` and overrides `viewer.listen`.
+    #[arg(long)]
+    viewer_listen: Option<String>,
+    /// Serve the viewer and open it in this machine's browser (`xdg-open`), when there is one.
+    #[arg(long)]
+    viewer_open: bool,
+    /// Serve the Foxglove WebSocket protocol on this address (for example `127.0.0.1:8765`;
+    /// port 0 picks a free one): enables `[foxglove]` and overrides `foxglove.listen`.
+    #[arg(long)]
+    foxglove_listen: Option<String>,
+    /// Record the Foxglove channels to this MCAP file (enables `[foxglove]`; overrides
+    /// `foxglove.mcap`).
+    #[arg(long)]
+    mcap: Option<PathBuf>,
 }
 
 /// The configuration file with the command line's overrides.
@@ -87,6 +106,21 @@ fn configure(args: &RunArgs) -> Result<Config> {
         }
         cfg.ros2.enabled = true;
         cfg.ros2.domain_id = d;
+    }
+    if args.viewer || args.viewer_open {
+        cfg.viewer.enabled = true;
+    }
+    if let Some(listen) = &args.viewer_listen {
+        cfg.viewer.enabled = true;
+        cfg.viewer.listen = listen.clone();
+    }
+    if let Some(listen) = &args.foxglove_listen {
+        cfg.foxglove.enabled = true;
+        cfg.foxglove.listen = listen.clone();
+    }
+    if let Some(path) = &args.mcap {
+        cfg.foxglove.enabled = true;
+        cfg.foxglove.mcap = path.clone();
     }
     if cfg.ros2.enabled && !cfg.publish.enabled {
         bail!("ROS 2 ([ros2] or --ros2-domain) goes out on the zenoh session: it needs publishing (drop --no-publish)");
@@ -132,10 +166,7 @@ fn start_publisher(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Re
     if !cfg.publish.enabled {
         return Ok(None);
     }
-    let (w, h) = source.max_frame_size();
-    let scale = if cfg.enhancer.kind == config::EnhancerKind::None { 1 } else { cfg.enhancer.scale as usize };
-    let image_bytes = w as usize * h as usize * scale * scale * 3;
-    let mut opts = PublishOptions::from_config(cfg, image_bytes)
+    let mut opts = PublishOptions::from_config(cfg, keyframe_bytes(cfg, source))
         .with_context(|| format!("{}: key `publish.zenoh_config`", args.config.display()))?;
     if let Some(endpoint) = &args.zenoh_listen {
         let list = serde_json::to_string(&[endpoint])?;
@@ -150,16 +181,45 @@ fn start_igtl(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Result<
     if !cfg.igtl.enabled {
         return Ok(None);
     }
-    let (w, h) = source.max_frame_size();
-    let scale = if cfg.enhancer.kind == config::EnhancerKind::None { 1 } else { cfg.enhancer.scale as usize };
     let opts = IgtlOptions::from_config(cfg).with_context(|| args.config.display().to_string())?;
-    let server = IgtlServer::start(opts, w as usize * h as usize * scale * scale * 3)
-        .with_context(|| args.config.display().to_string())?;
+    let server =
+        IgtlServer::start(opts, keyframe_bytes(cfg, source)).with_context(|| args.config.display().to_string())?;
     println!(
         "OpenIGTLink: listening on {} (3D Slicer: OpenIGTLinkIF, client, that host and port)",
         server.local_addr()
     );
     Ok(Some(server))
+}
+
+/// The largest keyframe image the source can give, RGB bytes (enhanced when an enhancer runs).
+fn keyframe_bytes(cfg: &Config, source: &dyn FrameSource) -> usize {
+    let (w, h) = source.max_frame_size();
+    let scale = if cfg.enhancer.kind == config::EnhancerKind::None { 1 } else { cfg.enhancer.scale as usize };
+    w as usize * h as usize * scale * scale * 3
+}
+
+/// The viewer when `viewer.enabled`, with its address printed (and opened with `--viewer-open`).
+fn start_viewer(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Result<Option<Viewer>> {
+    if !cfg.viewer.enabled {
+        return Ok(None);
+    }
+    let opts = ViewerOptions::from_config(cfg, keyframe_bytes(cfg, source));
+    let viewer = Viewer::start(opts).with_context(|| args.config.display().to_string())?;
+    println!("viewer: open {} in a browser", viewer.url());
+    if args.viewer_open {
+        match std::process::Command::new("xdg-open")
+            .arg(viewer.url())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+        {
+            Ok(_) => tracing::info!(url = viewer.url(), "viewer: asked the desktop's browser to open it"),
+            Err(e) => {
+                tracing::warn!("viewer: --viewer-open: cannot run xdg-open ({e}); open the address above by hand")
+            }
+        }
+    }
+    Ok(Some(viewer))
 }
 
 /// A source, and the counters of its recording when one is made.
@@ -190,6 +250,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     let source = make_source(&cfg)?;
     let publisher = start_publisher(&cfg, &args, source.as_ref())?;
     let igtl = start_igtl(&cfg, &args, source.as_ref())?;
+    let viewer = start_viewer(&cfg, &args, source.as_ref())?;
     let (source, recording) = with_recording(&cfg, source)?;
     tracing::info!(config = %args.config.display(), source = source.name(), lockstep = cfg.pipeline.lockstep, "starting");
     let standard = endo_graph::standard_pipeline(&cfg, source)?;
@@ -209,6 +270,10 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         chunk_sinks.push(i.chunk_sink());
         frame_sinks.push(i.frame_sink());
     }
+    if let Some(v) = &viewer {
+        chunk_sinks.push(v.chunk_sink());
+        frame_sinks.push(v.frame_sink());
+    }
     if let Some(m) = &mapping
         && !chunk_sinks.is_empty()
     {
@@ -224,6 +289,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         map: map_counters.as_deref(),
         publisher: publisher.as_ref(),
         igtl: igtl.as_ref(),
+        viewer: viewer.as_ref(),
         recording: recording.as_deref(),
     };
     let mut service = crate::service::Service::from_env();
@@ -237,6 +303,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     let grace = if super::signalled() { Duration::from_millis(700) } else { Duration::from_secs(3) };
     let publish_report = publisher.map(|p| p.finish(grace));
     let igtl_report = igtl.map(|i| i.finish(grace / 3));
+    let viewer_report = viewer.map(|v| v.finish(grace / 3));
     print!("{report}");
     if let Some(t) = &tracking {
         println!("tracking: {t}");
@@ -248,6 +315,9 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         println!("publish: {r}");
     }
     if let Some(r) = &igtl_report {
+        println!("{r}");
+    }
+    if let Some(r) = &viewer_report {
         println!("{r}");
     }
     if let Some(r) = &recording {
@@ -264,6 +334,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
             map_state.as_ref(),
             publish_report.as_ref(),
             igtl_report.as_ref(),
+            viewer_report.as_ref(),
         )?;
         let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
@@ -295,6 +366,7 @@ struct Live<'a> {
     map: Option<&'a MapCounters>,
     publisher: Option<&'a Publisher>,
     igtl: Option<&'a IgtlServer>,
+    viewer: Option<&'a Viewer>,
     recording: Option<&'a RecordCounters>,
 }
 
@@ -325,16 +397,21 @@ impl Live<'_> {
                 service.tick(crate::service::progress(&running.monitor().report()), &last_line);
                 next_tick += Duration::from_millis(500);
             }
-            if (self.publisher.is_some() || self.igtl.is_some()) && Instant::now() >= next_publish {
+            if (self.publisher.is_some() || self.igtl.is_some() || self.viewer.is_some())
+                && Instant::now() >= next_publish
+            {
                 let now = Instant::now();
                 let done = running.monitor().completed();
                 let elapsed = now.duration_since(publish_prev.0).as_secs_f64().max(1e-9);
                 let fps = (done - publish_prev.1.min(done)) as f64 / elapsed;
                 publish_prev = (now, done);
                 let report = running.monitor().report();
-                let state = self
-                    .igtl
-                    .map_or_else(|| self.publisher.map_or("not-run", |p| p.tracking_state()), |i| i.tracking_state());
+                let state = match (self.igtl, self.publisher, self.viewer) {
+                    (Some(i), _, _) => i.tracking_state(),
+                    (_, Some(p), _) => p.tracking_state(),
+                    (_, _, Some(v)) => v.tracking_state(),
+                    _ => "not-run",
+                };
                 let igtl = self.igtl.map(|i| i.report());
                 let parts = report::StatusParts {
                     tracking: self.tracking,
@@ -348,6 +425,9 @@ impl Live<'_> {
                 }
                 if let Some(i) = self.igtl {
                     i.publish_status(state, &status);
+                }
+                if let Some(v) = self.viewer {
+                    v.publish_status(&status);
                 }
                 next_publish += publish_interval;
             }
@@ -367,6 +447,14 @@ impl Live<'_> {
         }
         if let Some(i) = self.igtl {
             line.push_str(&format!(" | {}", i.report()));
+        }
+        if let Some(v) = self.viewer {
+            let r = v.report();
+            line.push_str(&format!(
+                " | viewer {} page(s), {} skipped",
+                r.clients,
+                r.versions_skipped + r.poses_skipped
+            ));
         }
         if let Some(r) = self.recording {
             line.push_str(&format!(" | {r}"));
