@@ -98,6 +98,7 @@ pub fn stats_json(
     publish: Option<&PublishReport>,
     igtl: Option<&endo_igtl::IgtlReport>,
     viewer: Option<&endo_viewer::ViewerReport>,
+    foxglove: Option<&endo_viewer::foxglove::FoxgloveReport>,
 ) -> serde_json::Result<serde_json::Value> {
     let mut value = serde_json::to_value(report)?;
     if let Some(obj) = value.as_object_mut() {
@@ -115,6 +116,9 @@ pub fn stats_json(
         }
         if let Some(v) = viewer {
             obj.insert("viewer".into(), serde_json::to_value(v)?);
+        }
+        if let Some(f) = foxglove {
+            obj.insert("foxglove".into(), serde_json::to_value(f)?);
         }
     }
     Ok(value)

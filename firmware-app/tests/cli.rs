@@ -546,8 +546,12 @@ fn run_serves_the_viewer_when_asked_and_refuses_what_would_expose_it() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let cfg = small_config(tmp.path(), "");
     let stats = tmp.path().join("stats.json");
+    let mcap = tmp.path().join("run.mcap");
     let out = bin()
-        .args(["run", "--frames", "20", "--lockstep", "--no-publish", "--viewer-listen", "127.0.0.1:0", "--config"])
+        .args(["run", "--frames", "20", "--lockstep", "--no-publish", "--viewer-listen", "127.0.0.1:0"])
+        .args(["--foxglove-listen", "127.0.0.1:0", "--mcap"])
+        .arg(&mcap)
+        .arg("--config")
         .arg(&cfg)
         .arg("--stats-json")
         .arg(&stats)
@@ -562,6 +566,19 @@ fn run_serves_the_viewer_when_asked_and_refuses_what_would_expose_it() {
     let v = &json["viewer"];
     assert!(v["poses"].as_u64().is_some_and(|n| n == 20), "every frame's pose reached the viewer: {v}");
     assert_eq!(v["clients"], 0, "{v}");
+    assert!(stdout.contains("Foxglove: ws://127.0.0.1:") && stdout.contains("recording to"), "{stdout}");
+    let f = &json["foxglove"];
+    assert!(f["transforms"].as_u64().is_some_and(|n| n >= 18), "{f}");
+    assert!(std::fs::metadata(&mcap).is_ok_and(|m| m.len() > 1000), "the recording was written");
+    let out = bin()
+        .args(["run", "--frames", "1", "--no-publish", "--mcap"])
+        .arg(&mcap)
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("foxglove.mcap = ") && err.contains("exists"), "{err}");
 
     let cert = tmp.path().join("missing.pem");
     let key = tmp.path().join("key.pem");

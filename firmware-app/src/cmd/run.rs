@@ -12,6 +12,7 @@ use endo_igtl::{IgtlOptions, IgtlServer};
 use endo_map::ChunkSink;
 use endo_map::MapCounters;
 use endo_net::publisher::{PublishOptions, Publisher};
+use endo_viewer::foxglove::{FoxgloveOptions, FoxgloveServer};
 use endo_viewer::{Viewer, ViewerOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -222,6 +223,21 @@ fn start_viewer(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Resul
     Ok(Some(viewer))
 }
 
+/// The Foxglove WebSocket server (and MCAP recording) when `foxglove.enabled`.
+fn start_foxglove(cfg: &Config, args: &RunArgs, source: &dyn FrameSource) -> Result<Option<FoxgloveServer>> {
+    if !cfg.foxglove.enabled {
+        return Ok(None);
+    }
+    let opts = FoxgloveOptions::from_config(cfg, keyframe_bytes(cfg, source));
+    let server = FoxgloveServer::start(opts).with_context(|| args.config.display().to_string())?;
+    println!(
+        "Foxglove: ws://{} (Foxglove or Lichtblick: Open connection, Foxglove WebSocket){}",
+        server.local_addr(),
+        server.report().mcap.map_or(String::new(), |m| format!("; recording to {m}"))
+    );
+    Ok(Some(server))
+}
+
 /// A source, and the counters of its recording when one is made.
 type Recorded = (Box<dyn FrameSource>, Option<Arc<RecordCounters>>);
 
@@ -251,6 +267,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     let publisher = start_publisher(&cfg, &args, source.as_ref())?;
     let igtl = start_igtl(&cfg, &args, source.as_ref())?;
     let viewer = start_viewer(&cfg, &args, source.as_ref())?;
+    let foxglove = start_foxglove(&cfg, &args, source.as_ref())?;
     let (source, recording) = with_recording(&cfg, source)?;
     tracing::info!(config = %args.config.display(), source = source.name(), lockstep = cfg.pipeline.lockstep, "starting");
     let standard = endo_graph::standard_pipeline(&cfg, source)?;
@@ -274,6 +291,10 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         chunk_sinks.push(v.chunk_sink());
         frame_sinks.push(v.frame_sink());
     }
+    if let Some(f) = &foxglove {
+        chunk_sinks.push(f.chunk_sink());
+        frame_sinks.push(f.frame_sink());
+    }
     if let Some(m) = &mapping
         && !chunk_sinks.is_empty()
     {
@@ -290,6 +311,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         publisher: publisher.as_ref(),
         igtl: igtl.as_ref(),
         viewer: viewer.as_ref(),
+        foxglove: foxglove.as_ref(),
         recording: recording.as_deref(),
     };
     let mut service = crate::service::Service::from_env();
@@ -304,6 +326,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     let publish_report = publisher.map(|p| p.finish(grace));
     let igtl_report = igtl.map(|i| i.finish(grace / 3));
     let viewer_report = viewer.map(|v| v.finish(grace / 3));
+    let foxglove_report = foxglove.map(|f| f.finish(grace / 3));
     print!("{report}");
     if let Some(t) = &tracking {
         println!("tracking: {t}");
@@ -318,6 +341,9 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         println!("{r}");
     }
     if let Some(r) = &viewer_report {
+        println!("{r}");
+    }
+    if let Some(r) = &foxglove_report {
         println!("{r}");
     }
     if let Some(r) = &recording {
@@ -335,6 +361,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
             publish_report.as_ref(),
             igtl_report.as_ref(),
             viewer_report.as_ref(),
+            foxglove_report.as_ref(),
         )?;
         let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
@@ -367,6 +394,7 @@ struct Live<'a> {
     publisher: Option<&'a Publisher>,
     igtl: Option<&'a IgtlServer>,
     viewer: Option<&'a Viewer>,
+    foxglove: Option<&'a FoxgloveServer>,
     recording: Option<&'a RecordCounters>,
 }
 
@@ -397,7 +425,7 @@ impl Live<'_> {
                 service.tick(crate::service::progress(&running.monitor().report()), &last_line);
                 next_tick += Duration::from_millis(500);
             }
-            if (self.publisher.is_some() || self.igtl.is_some() || self.viewer.is_some())
+            if (self.publisher.is_some() || self.igtl.is_some() || self.viewer.is_some() || self.foxglove.is_some())
                 && Instant::now() >= next_publish
             {
                 let now = Instant::now();
@@ -428,6 +456,9 @@ impl Live<'_> {
                 }
                 if let Some(v) = self.viewer {
                     v.publish_status(&status);
+                }
+                if let Some(f) = self.foxglove {
+                    f.publish_status(&status);
                 }
                 next_publish += publish_interval;
             }

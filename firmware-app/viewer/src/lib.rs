@@ -13,6 +13,7 @@
 #![forbid(unsafe_code)]
 
 mod assets;
+pub mod foxglove;
 mod server;
 mod state;
 
