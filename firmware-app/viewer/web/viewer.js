@@ -59,10 +59,14 @@ const chunks = new Map(); // id -> { object, version, box }
 const latencies = []; // keyframe capture -> drawn, ms
 const state = {
   connected: false, hello: null, status: null, follow: false, autoFit: true,
-  t0: performance.now(), firstMeshMs: null, fullMapMs: null, mapExpected: null,
+  firstMeshMs: null, fullMapMs: null, mapExpected: null,
   messages: 0, chunkMessages: 0, drawnChunks: 0, lastPose: null, keyframes: 0, closeReason: null,
 };
 let dirty = true;
+// Poses alone redraw at most 10 times a second: on a tablet (or in software rendering) a redraw
+// per frame would cost more than it shows. Chunks, the view and resizes redraw at once.
+let poseDirty = false;
+let lastDraw = 0;
 let pendingDrawn = []; // t_capture_unix_ns of chunks added since the last frame
 
 function disposeObject(o) {
@@ -171,7 +175,7 @@ function onPoses(list) {
   } else if (p) {
     frustum.visible = false;
   }
-  dirty = true;
+  if (state.follow) dirty = true; else poseDirty = true;
 }
 
 function setTrajectory(points) {
@@ -300,10 +304,15 @@ function resize() {
 function frame() {
   requestAnimationFrame(frame);
   resize();
+  const now = performance.now();
+  if (poseDirty && now - lastDraw >= 100) dirty = true;
   if (!dirty) return;
   dirty = false;
+  poseDirty = false;
+  lastDraw = now;
   renderer.render(scene, view);
-  if (state.drawnChunks && state.firstMeshMs === null) state.firstMeshMs = performance.now() - state.t0;
+  // Milliseconds since the page's navigation started (what a person waits).
+  if (state.drawnChunks && state.firstMeshMs === null) state.firstMeshMs = performance.now();
   if (pendingDrawn.length) {
     const now = Date.now();
     for (const t of pendingDrawn) {
@@ -315,7 +324,7 @@ function frame() {
   updateBounds();
   if (state.fullMapMs === null && state.mapExpected && state.mapExpected.size > 0
       && [...state.mapExpected].every((id) => chunks.has(id))) {
-    state.fullMapMs = performance.now() - state.t0;
+    state.fullMapMs = performance.now();
   }
 }
 
