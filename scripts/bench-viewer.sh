@@ -8,6 +8,8 @@
 #      navigation start), then keyframe capture -> chunk drawn on the page (the page stamps each
 #      chunk that changed while it watched, after the frame that shows it), and the frame rate
 #      of that run (the browser renders with SwiftShader on the same cores).
+#   L. the default configuration unchanged with the page open from the start: keyframe capture
+#      -> drawn, and the frame rate (A1 below is its baseline).
 #   A/B. no client, then 7 reading WebSocket clients plus 1 that never reads
 #      (tests/browser/clients.mjs), each twice: the pipeline's frame rate and what the viewer
 #      counted. Chromium pages are not used for this load: eight software-rendering browsers
@@ -80,6 +82,26 @@ live = page["live"]
 print(f"run P: page load -> first mesh {live['firstMeshMs']:.0f} ms, -> whole {live['chunks']}-chunk map {live['fullMapMs']:.0f} ms")
 print(f"run P: keyframe capture -> drawn on the page: p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms, max {lat[-1] if lat else float('nan'):.1f} ms ({len(lat)} chunk versions)")
 print(f"run P: {stats['completed']} frames, {stats['completed'] / stats['duration_s']:.2f} fps, {stats['dropped_total']} dropped (Chromium rendering on the same cores)")
+PY
+
+# Run L: the default configuration unchanged, the page open from the start.
+port=$(free_port)
+RUST_LOG=warn "$bin" run --config config/sim.toml --seconds "$seconds" --viewer-listen "127.0.0.1:$port" \
+    --stats-json "$tmp/L-stats.json" >"$tmp/L-run.txt" &
+app=$!
+node tests/browser/viewer.mjs --url "http://127.0.0.1:$port/" --chunks 1 --until-closed \
+    --out "$tmp/shots-L" >"$tmp/L-page.json"
+wait "$app"
+python3 - "$tmp" <<'PY'
+import json, sys
+tmp = sys.argv[1]
+page = json.load(open(f"{tmp}/L-page.json"))
+stats = json.load(open(f"{tmp}/L-stats.json"))
+lat = sorted(page["latencies_ms"])
+q = lambda p: lat[min(len(lat) - 1, int(p * len(lat)))] if lat else float("nan")
+print(f"run L: default configuration, page open from the start (software rendering: {page['live'].get('software')}): "
+      f"keyframe capture -> drawn p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms ({len(lat)} chunk versions); "
+      f"{stats['completed']} frames, {stats['completed'] / stats['duration_s']:.2f} fps, {stats['dropped_total']} dropped")
 PY
 
 run() {

@@ -8,8 +8,20 @@ import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 
 const $ = (id) => document.getElementById(id);
 const canvas = $('view');
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
-renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+// Multisampling costs a software renderer (no GPU: SwiftShader, llvmpipe) several times the
+// drawing itself; such a page draws without it.
+function softwareRenderer() {
+  const gl = document.createElement('canvas').getContext('webgl2') || document.createElement('canvas').getContext('webgl');
+  if (!gl) return false;
+  const info = gl.getExtension('WEBGL_debug_renderer_info');
+  const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+  const lose = gl.getExtension('WEBGL_lose_context');
+  if (lose) lose.loseContext();
+  return /swiftshader|llvmpipe|software/i.test(name);
+}
+const software = softwareRenderer();
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: !software });
+renderer.setPixelRatio(software ? 1 : Math.min(window.devicePixelRatio, 2));
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x0d1117);
 const view = new THREE.PerspectiveCamera(50, 1, 0.0005, 20);
@@ -351,7 +363,7 @@ window.endoViewer = {
   state: () => ({
     connected: state.connected, firstMeshMs: state.firstMeshMs, fullMapMs: state.fullMapMs,
     messages: state.messages, chunkMessages: state.chunkMessages, keyframes: state.keyframes,
-    trajectory: trajCount, status: state.status, closeReason: state.closeReason, drawnChunks: state.drawnChunks,
+    trajectory: trajCount, software, status: state.status, closeReason: state.closeReason, drawnChunks: state.drawnChunks,
   }),
 };
 
