@@ -16,7 +16,6 @@
 use crate::{ImageSlot, lock, unix_ns_at};
 use bytes::Bytes;
 use endo_core::frame::{Frame, Stamp};
-use endo_map::encode::{ChunkMeta, glb};
 use endo_map::{ChunkId, ChunkSink, ChunkUpdate};
 use foxglove::schemas::{
     CompressedImage, FrameTransform, ModelPrimitive, Pose, Quaternion, SceneEntity, SceneEntityDeletion, SceneUpdate,
@@ -205,19 +204,9 @@ impl Shared {
 
     fn on_chunk(&self, u: &ChunkUpdate<'_>) {
         self.counters.chunk_updates.fetch_add(1, Relaxed);
-        let payload = if u.mesh.indices.is_empty() {
-            None
-        } else {
-            let meta =
-                ChunkMeta { id: u.id, version: u.version, keyframe_id: u.keyframe_id, t_source_s: u.stamp.t_source_s };
-            match glb(&[(meta, u.mesh)]) {
-                Ok(b) => Some(Bytes::from(b)),
-                Err(e) => {
-                    self.counters.encode_errors.fetch_add(1, Relaxed);
-                    tracing::warn!(chunk = %u.id, "foxglove: cannot encode chunk: {e}");
-                    return;
-                }
-            }
+        let Ok(payload) = crate::chunk_glb(u, "foxglove") else {
+            self.counters.encode_errors.fetch_add(1, Relaxed);
+            return;
         };
         let t = unix_ns_at(u.stamp.t_capture);
         if lock(&self.inbox).chunks.insert(u.id, (u.version, t, payload)).is_some() {
@@ -243,18 +232,10 @@ impl Shared {
             inbox.poses.push_back(item);
         }
         if f.pose.keyframe && f.pose.has_pose() {
-            let img = if f.enhanced.is_empty() { &f.pre } else { &f.enhanced };
-            match self.mailbox.try_lock() {
-                Ok(mut slot) if !img.as_bytes().is_empty() && img.as_bytes().len() <= slot.rgb.capacity() => {
-                    if slot.full {
-                        self.counters.images_skipped.fetch_add(1, Relaxed);
-                    }
-                    slot.rgb.clear();
-                    slot.rgb.extend_from_slice(img.as_bytes());
-                    (slot.width, slot.height, slot.id, slot.stamp, slot.full) =
-                        (img.width(), img.height(), f.pose.keyframe_id, f.stamp, true);
-                }
-                _ => {
+            // A replaced image and a skipped one are both images Foxglove never gets.
+            match crate::offer_keyframe(&self.mailbox, f) {
+                crate::Offer::Stored { replaced: false } => {}
+                crate::Offer::Stored { replaced: true } | crate::Offer::Skipped => {
                     self.counters.images_skipped.fetch_add(1, Relaxed);
                 }
             }

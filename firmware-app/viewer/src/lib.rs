@@ -249,6 +249,43 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// A chunk update as GLB bytes; `Ok(None)` for a removal (an empty mesh). `who` names the edge
+/// in the warning when it cannot be encoded (counted by the caller).
+pub(crate) fn chunk_glb(u: &ChunkUpdate<'_>, who: &str) -> Result<Option<Bytes>, ()> {
+    if u.mesh.indices.is_empty() {
+        return Ok(None);
+    }
+    let meta = ChunkMeta { id: u.id, version: u.version, keyframe_id: u.keyframe_id, t_source_s: u.stamp.t_source_s };
+    glb(&[(meta, u.mesh)]).map(|b| Some(Bytes::from(b))).map_err(|e| {
+        tracing::warn!(chunk = %u.id, "{who}: cannot encode chunk: {e}");
+    })
+}
+
+/// What became of a keyframe offered to a mailbox.
+pub(crate) enum Offer {
+    /// Copied in; `replaced`: an image not yet taken was overwritten.
+    Stored { replaced: bool },
+    /// Not copied: the encoder held the mailbox, or the image is empty or larger than planned.
+    Skipped,
+}
+
+/// Copies a frame's keyframe image (enhanced when there is one) into `mailbox` without waiting
+/// for it and without growing it.
+pub(crate) fn offer_keyframe(mailbox: &Mutex<ImageSlot>, f: &Frame) -> Offer {
+    let img = if f.enhanced.is_empty() { &f.pre } else { &f.enhanced };
+    match mailbox.try_lock() {
+        Ok(mut slot) if !img.as_bytes().is_empty() && img.as_bytes().len() <= slot.rgb.capacity() => {
+            let replaced = slot.full;
+            slot.rgb.clear();
+            slot.rgb.extend_from_slice(img.as_bytes());
+            (slot.width, slot.height, slot.id, slot.stamp, slot.full) =
+                (img.width(), img.height(), f.pose.keyframe_id, f.stamp, true);
+            Offer::Stored { replaced }
+        }
+        _ => Offer::Skipped,
+    }
+}
+
 /// The state every page's task reads.
 pub(crate) struct Shared {
     pub device: String,
@@ -279,19 +316,9 @@ impl Shared {
 
     fn on_chunk(&self, u: &ChunkUpdate<'_>) {
         self.counters.chunk_updates.fetch_add(1, Relaxed);
-        let glb = if u.mesh.indices.is_empty() {
-            None
-        } else {
-            let meta =
-                ChunkMeta { id: u.id, version: u.version, keyframe_id: u.keyframe_id, t_source_s: u.stamp.t_source_s };
-            match glb(&[(meta, u.mesh)]) {
-                Ok(b) => Some(Bytes::from(b)),
-                Err(e) => {
-                    self.counters.encode_errors.fetch_add(1, Relaxed);
-                    tracing::warn!(chunk = %u.id, "viewer: cannot encode chunk: {e}");
-                    return;
-                }
-            }
+        let Ok(glb) = chunk_glb(u, "viewer") else {
+            self.counters.encode_errors.fetch_add(1, Relaxed);
+            return;
         };
         let t = unix_ns_at(u.stamp.t_capture);
         lock(&self.chunks).update(u.id, u.version, u.keyframe_id, t, glb);
@@ -305,24 +332,15 @@ impl Shared {
         lock(&self.poses).push(PoseMsg::of(&f.stamp, t, &f.pose));
         if f.pose.keyframe && f.pose.has_pose() {
             self.counters.keyframes.fetch_add(1, Relaxed);
-            let img = if f.enhanced.is_empty() { &f.pre } else { &f.enhanced };
-            // The encoder copies out under this lock; never wait for it here.
-            match self.mailbox.try_lock() {
-                Ok(mut slot) if !img.as_bytes().is_empty() && img.as_bytes().len() <= slot.rgb.capacity() => {
-                    if slot.full {
+            // The encoder copies out under the mailbox's lock; never wait for it here.
+            match offer_keyframe(&self.mailbox, f) {
+                Offer::Stored { replaced } => {
+                    if replaced {
                         self.counters.images_replaced.fetch_add(1, Relaxed);
                     }
-                    slot.rgb.clear();
-                    slot.rgb.extend_from_slice(img.as_bytes());
-                    slot.width = img.width();
-                    slot.height = img.height();
-                    slot.id = f.pose.keyframe_id;
-                    slot.stamp = f.stamp;
-                    slot.full = true;
-                    drop(slot);
                     self.image_ready.notify_one();
                 }
-                _ => {
+                Offer::Skipped => {
                     self.counters.images_busy.fetch_add(1, Relaxed);
                 }
             }
