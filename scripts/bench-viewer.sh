@@ -6,7 +6,8 @@
 #      opened once the map has 20 chunks:
 #      page load -> first mesh drawn and -> the whole 20-chunk map drawn (from the page's
 #      navigation start), then keyframe capture -> chunk drawn on the page (the page stamps each
-#      chunk that changed while it watched, after the frame that shows it), and the frame rate
+#      chunk that changed while it watched when its message arrives and after the frame that
+#      shows it), and the frame rate
 #      of that run (the browser renders with SwiftShader on the same cores).
 #   L. the default configuration unchanged with the page open from the start: keyframe capture
 #      -> drawn, and the frame rate (A1 below is its baseline).
@@ -81,6 +82,9 @@ q = lambda p: lat[min(len(lat) - 1, int(p * len(lat)))] if lat else float("nan")
 live = page["live"]
 print(f"run P: page load -> first mesh {live['firstMeshMs']:.0f} ms, -> whole {live['chunks']}-chunk map {live['fullMapMs']:.0f} ms")
 print(f"run P: keyframe capture -> drawn on the page: p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms, max {lat[-1] if lat else float('nan'):.1f} ms ({len(lat)} chunk versions)")
+arr = sorted(page["arrivals_ms"])
+qa = lambda p: arr[min(len(arr) - 1, int(p * len(arr)))] if arr else float("nan")
+print(f"run P: keyframe capture -> arrived on the page: p50 {qa(0.5):.1f} ms, p99 {qa(0.99):.1f} ms ({page['after']['renders']} redraws)")
 print(f"run P: {stats['completed']} frames, {stats['completed'] / stats['duration_s']:.2f} fps, {stats['dropped_total']} dropped (Chromium rendering on the same cores)")
 PY
 
@@ -99,8 +103,11 @@ page = json.load(open(f"{tmp}/L-page.json"))
 stats = json.load(open(f"{tmp}/L-stats.json"))
 lat = sorted(page["latencies_ms"])
 q = lambda p: lat[min(len(lat) - 1, int(p * len(lat)))] if lat else float("nan")
+arr = sorted(page["arrivals_ms"])
+qa = lambda p: arr[min(len(arr) - 1, int(p * len(arr)))] if arr else float("nan")
 print(f"run L: default configuration, page open from the start (software rendering: {page['live'].get('software')}): "
-      f"keyframe capture -> drawn p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms ({len(lat)} chunk versions); "
+      f"keyframe capture -> arrived p50 {qa(0.5):.1f} ms, p99 {qa(0.99):.1f} ms, -> drawn p50 {q(0.5):.1f} ms, p99 {q(0.99):.1f} ms "
+      f"({len(lat)} chunk versions, {page['after']['renders']} redraws); "
       f"{stats['completed']} frames, {stats['completed'] / stats['duration_s']:.2f} fps, {stats['dropped_total']} dropped")
 PY
 

@@ -46,7 +46,7 @@ const browser = await puppeteer.launch({
   headless: true,
   args: [
     '--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist',
-    '--window-size=1280,800', '--disable-dev-shm-usage',
+    '--window-size=1280,800', '--disable-dev-shm-usage', ...(process.env.CHROMIUM_FLAGS ? process.env.CHROMIUM_FLAGS.split(' ') : []),
   ],
   defaultViewport: { width: 1280, height: 800 },
 });
@@ -91,6 +91,7 @@ try {
     result.after = await shoot('viewer-after');
   }
   result.latencies_ms = await page.evaluate(() => window.endoViewer.latencies());
+  result.arrivals_ms = await page.evaluate(() => window.endoViewer.arrivals());
   result.other_pages = await Promise.all(others.map((p) => p.evaluate(() => window.endoViewer.chunkCount())));
   if (frozen) frozen.terminate();
 } catch (e) {

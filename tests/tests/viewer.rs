@@ -101,6 +101,11 @@ fn chromium_shows_the_map_while_it_grows_and_keeps_it_after_the_run() {
     assert_eq!(report.timed_out + report.send_errors, 0, "{report}");
     let lat: Vec<f64> = v["latencies_ms"].as_array().expect("latencies").iter().filter_map(|x| x.as_f64()).collect();
     assert!(!lat.is_empty(), "chunks that changed while the page watched were stamped");
+    let arr: Vec<f64> = v["arrivals_ms"].as_array().expect("arrivals").iter().filter_map(|x| x.as_f64()).collect();
+    // Every chunk version drawn while watching was stamped on arrival first (a version that a
+    // newer one overtook during parsing is stamped on arrival only).
+    assert!(arr.len() >= lat.len(), "arrivals {} < drawn {}", arr.len(), lat.len());
+    assert!(v["after"]["renders"].as_u64().unwrap_or(0) >= 2, "the page redrew as the map changed: {}", v["after"]);
     println!(
         "viewer: coverage live {:.1}% / after {:.1}%; {} chunks; keyframe -> drawn {} samples; first mesh {} ms",
         live * 100.0,

@@ -69,14 +69,17 @@ world.add(frustum);
 const loader = new GLTFLoader();
 const chunks = new Map(); // id -> { object, version, box }
 const latencies = []; // keyframe capture -> drawn, ms
+const arrivals = []; // keyframe capture -> the chunk's message arrived, ms
 const state = {
   connected: false, hello: null, status: null, follow: false, autoFit: true,
   firstMeshMs: null, fullMapMs: null, mapExpected: null,
-  messages: 0, chunkMessages: 0, drawnChunks: 0, lastPose: null, keyframes: 0, closeReason: null,
+  messages: 0, chunkMessages: 0, drawnChunks: 0, renders: 0, lastPose: null, keyframes: 0, closeReason: null,
 };
 let dirty = true;
-// Poses alone redraw at most 10 times a second: on a tablet (or in software rendering) a redraw
-// per frame would cost more than it shows. Chunks, the view and resizes redraw at once.
+// Poses alone redraw at most 10 times a second (twice a second when the page renders in
+// software, where each redraw costs the machine tens of milliseconds of CPU: on the appliance's
+// own cores that would be taken from the pipeline). Chunks, the view and resizes redraw at once.
+const POSE_REDRAW_MS = software ? 500 : 100;
 let poseDirty = false;
 let lastDraw = 0;
 let pendingDrawn = []; // t_capture_unix_ns of chunks added since the last frame
@@ -138,6 +141,10 @@ function removeChunk(id) {
 
 function onChunk(h, glb) {
   state.chunkMessages++;
+  if (!h.snapshot) {
+    arrivals.push(Date.now() - h.t_capture_unix_ns / 1e6);
+    if (arrivals.length > 100000) arrivals.shift();
+  }
   const known = chunks.get(h.id);
   if (known && known.version >= h.version) return;
   loader.parse(glb, '', (gltf) => {
@@ -317,12 +324,13 @@ function frame() {
   requestAnimationFrame(frame);
   resize();
   const now = performance.now();
-  if (poseDirty && now - lastDraw >= 100) dirty = true;
+  if (poseDirty && now - lastDraw >= POSE_REDRAW_MS) dirty = true;
   if (!dirty) return;
   dirty = false;
   poseDirty = false;
   lastDraw = now;
   renderer.render(scene, view);
+  state.renders++;
   // Milliseconds since the page's navigation started (what a person waits).
   if (state.drawnChunks && state.firstMeshMs === null) state.firstMeshMs = performance.now();
   if (pendingDrawn.length) {
@@ -360,10 +368,12 @@ window.endoViewer = {
   chunkCount: () => chunks.size,
   chunkIds: () => [...chunks.keys()].sort(),
   latencies: () => latencies.slice(),
+  arrivals: () => arrivals.slice(),
   state: () => ({
     connected: state.connected, firstMeshMs: state.firstMeshMs, fullMapMs: state.fullMapMs,
     messages: state.messages, chunkMessages: state.chunkMessages, keyframes: state.keyframes,
     trajectory: trajCount, software, status: state.status, closeReason: state.closeReason, drawnChunks: state.drawnChunks,
+    renders: state.renders,
   }),
 };
 
