@@ -11,7 +11,7 @@ secs=${1:-30}
 jobs=${JOBS:-1}
 keep=${2:-}
 # TARGETS="glb igtl" runs only those.
-read -r -a targets <<<"${TARGETS:-config ply glb recording convert subscriber igtl}"
+read -r -a targets <<<"${TARGETS:-config ply glb recording convert subscriber igtl frame-stream}"
 if ! command -v cargo-afl >/dev/null 2>&1; then
     echo "fuzz: installing cargo-afl"
     cargo install cargo-afl --locked --version 0.18.2 -q

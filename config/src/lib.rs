@@ -177,6 +177,10 @@ mod tests {
     fn out_of_range_names_key_value_and_range() {
         let e = err("[pipeline]\npool_frames = 1000\n");
         assert_eq!(e, "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64");
+        let e = err("[pipeline]\nbackground_nice = 20\n");
+        assert_eq!(e, "t.toml: key `pipeline.background_nice` = 20 is out of range; allowed: 0 to 19");
+        let e = err("[pipeline]\nbackground_nice = -1\n");
+        assert!(e.contains("`pipeline.background_nice`"), "{e}");
         let e = err("[pipeline.rings.capture]\ncapacity = 0\n");
         assert!(e.contains("`pipeline.rings.capture.capacity` = 0"), "{e}");
     }

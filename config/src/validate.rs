@@ -65,6 +65,11 @@ fn device_and_source(cfg: &Config, p: &mut Problems) {
     p.range("replay.max_gap_s", cfg.replay.max_gap_s, 0.01, 60.0);
     p.range("v4l2.buffers", cfg.v4l2.buffers, 4, 32);
     p.range("v4l2.timeout_ms", cfg.v4l2.timeout_ms, 50, 60_000);
+    p.range("stream.connect_timeout_s", cfg.stream.connect_timeout_s, 0.0, 600.0);
+    p.range("stream.timeout_ms", cfg.stream.timeout_ms, 50, 60_000);
+    if cfg.source.kind == SourceKind::Stream && cfg.stream.socket.as_os_str().is_empty() {
+        p.push("stream.socket", &"\"\"", "the path of the producer's Unix socket".to_string());
+    }
     p.range("record.budget_mib", cfg.record.budget_mib, 1, 10_000_000);
     p.range("record.sync_interval_s", cfg.record.sync_interval_s, 0.1, 3600.0);
 }
@@ -96,6 +101,7 @@ fn pipeline(cfg: &Config, p: &mut Problems) {
             format!("{need} to {MAX_POOL_FRAMES} (the capacities of the rings in use plus one frame per stage and one at the source)"),
         );
     }
+    p.range("pipeline.background_nice", pl.background_nice, 0, 19);
 }
 
 /// The field of view and the brightness normalisation.

@@ -36,6 +36,9 @@ enum Command {
     /// Render a simulated sequence to disk (PNG frames, 16-bit depth, masks, 2×/4× views, TUM
     /// poses, intrinsics) for OpenCV, Open3D or COLMAP.
     SimExport(cmd::sim_export::SimExportArgs),
+    /// Run the simulated endoscope as its own process, serving its frames and ground truth on a
+    /// Unix socket to appliances with `source.kind = "stream"` (a hardware-in-the-loop feed).
+    HilSim(cmd::hil_sim::HilSimArgs),
     /// Evaluate odometry on a simulated sequence against ground truth: ATE, RPE, tracking rate
     /// and tracking time per frame.
     OdoEval(endo_eval::odo::OdoEvalArgs),
@@ -67,6 +70,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(args) => cmd::run::run(args),
         Command::CheckConfig { file } => cmd::check_config(&file),
         Command::SimExport(args) => cmd::sim_export::sim_export(args),
+        Command::HilSim(args) => cmd::hil_sim::hil_sim(args),
         Command::Devices => cmd::devices(),
         Command::OdoEval(args) => endo_eval::odo::odo_eval(args),
         Command::MeshExport(args) => endo_eval::mesh::mesh_export(args),

@@ -120,6 +120,11 @@ pub fn stats_json(
         if let Some(f) = foxglove {
             obj.insert("foxglove".into(), serde_json::to_value(f)?);
         }
+        let (lowered, failed) = endo_core::priority::background_threads();
+        obj.insert(
+            "background_threads".into(),
+            serde_json::json!({ "nice": endo_core::priority::background_nice(), "lowered": lowered, "failed": failed }),
+        );
     }
     Ok(value)
 }

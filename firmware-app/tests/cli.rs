@@ -609,3 +609,162 @@ fn run_serves_the_viewer_when_asked_and_refuses_what_would_expose_it() {
         assert!(!out.status.success() && err.contains(want), "{args:?}: {err}");
     }
 }
+
+/// `hil-sim` in its own process feeding `run` over a Unix socket: in lockstep the appliance
+/// builds exactly the map it builds with the simulator in-process; real time works too; a
+/// producer that is absent, wrong or broken stops the run with the socket named.
+#[test]
+fn hil_sim_feeds_the_appliance_from_its_own_process() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let socket = tmp.path().join("sim.sock");
+    let base = small_config(tmp.path(), "");
+    let text = std::fs::read_to_string(&base).expect("config");
+    let in_process = tmp.path().join("in-process.toml");
+    std::fs::write(&in_process, &text).expect("write");
+    let streamed = tmp.path().join("streamed.toml");
+    let streamed_text = format!(
+        "{}[stream]\nsocket = {:?}\nconnect_timeout_s = 20.0\n",
+        text.replacen("[source]\n", "[source]\nkind = \"stream\"\n", 1),
+        socket.display().to_string()
+    );
+    std::fs::write(&streamed, streamed_text).expect("write");
+    let producer = bin()
+        .args(["hil-sim", "--lockstep", "--frames", "60", "--config"])
+        .arg(&in_process)
+        .arg("--socket")
+        .arg(&socket)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("hil-sim starts");
+    let run = |cfg: &Path, tag: &str, extra: &[&str]| {
+        let (stats, mesh) = (tmp.path().join(format!("{tag}.json")), tmp.path().join(format!("{tag}.ply")));
+        let out = bin()
+            .args(["run", "--lockstep", "--no-publish", "--config"])
+            .arg(cfg)
+            .args(extra)
+            .arg("--stats-json")
+            .arg(&stats)
+            .arg("--mesh-out")
+            .arg(&mesh)
+            .output()
+            .expect("run");
+        assert!(out.status.success(), "{tag}: {}", String::from_utf8_lossy(&out.stderr));
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+        (s, std::fs::read(&mesh).expect("mesh"))
+    };
+    let (s_stream, mesh_stream) = run(&streamed, "streamed", &[]);
+    let p = producer.wait_with_output().expect("hil-sim ends");
+    let said = String::from_utf8_lossy(&p.stdout);
+    assert!(
+        p.status.success() && said.contains("sent 60 frames to 1 reader(s)"),
+        "{said}{}",
+        String::from_utf8_lossy(&p.stderr)
+    );
+    assert!(!socket.exists(), "the producer removes its socket");
+    let (s_sim, mesh_sim) = run(&in_process, "in-process", &["--frames", "60"]);
+    assert_eq!(s_stream["completed"], 60);
+    assert_eq!(s_stream["source"]["name"], "stream:hil-sim:slow-survey");
+    assert_eq!(s_stream["tracking"], s_sim["tracking"], "same frames, same tracking");
+    assert!(s_stream["map"]["chunks"].as_u64().unwrap_or(0) > 0, "{}", s_stream["map"]);
+    assert!(mesh_stream == mesh_sim, "the streamed run's mesh is the in-process run's, byte for byte");
+
+    // Real time: the producer paces at source.fps and stamps capture times that the appliance
+    // takes as its own (latency since capture is then positive and plausible).
+    let producer = bin()
+        .args(["hil-sim", "--seconds", "6", "--config"])
+        .arg(&in_process)
+        .arg("--socket")
+        .arg(&socket)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("hil-sim starts");
+    let stats = tmp.path().join("rt.json");
+    let out = bin()
+        .args(["run", "--no-publish", "--seconds", "3", "--config"])
+        .arg(&streamed)
+        .arg("--stats-json")
+        .arg(&stats)
+        .output()
+        .expect("run");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let p = producer.wait_with_output().expect("hil-sim ends");
+    assert!(p.status.success(), "{}", String::from_utf8_lossy(&p.stderr));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    assert!(s["completed"].as_u64().unwrap_or(0) >= 30, "{s}");
+    let cap = &s["stages"][0]["since_capture_us"];
+    assert!(cap["p50"].as_u64().is_some_and(|v| v > 0 && v < 2_000_000), "{cap}");
+
+    // No producer: the run waits connect_timeout_s, then names the socket.
+    let absent = tmp.path().join("absent.toml");
+    std::fs::write(
+        &absent,
+        std::fs::read_to_string(&streamed).expect("cfg").replace("connect_timeout_s = 20.0", "connect_timeout_s = 0.2"),
+    )
+    .expect("write");
+    let out = bin().args(["run", "--no-publish", "--seconds", "1", "--config"]).arg(&absent).output().expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains(&format!("stream {}", socket.display()))
+            && err.contains("cannot connect"),
+        "{err}"
+    );
+
+    // Something that is not a producer on the socket, and one of the wrong frame size.
+    for (bytes, says) in [
+        (b"GET / HTTP/1.1\r\nHost: x\r\n\r\n........".to_vec(), "not a valid frame stream"),
+        (header_bytes(320, 240), "320×240"),
+    ] {
+        let _ = std::fs::remove_file(&socket);
+        let listener = std::os::unix::net::UnixListener::bind(&socket).expect("bind");
+        let feeder = std::thread::spawn(move || {
+            if let Ok((mut c, _)) = listener.accept() {
+                let _ = std::io::Write::write_all(&mut c, &bytes);
+                std::thread::sleep(Duration::from_millis(300));
+            }
+        });
+        let out = bin().args(["run", "--no-publish", "--seconds", "2", "--config"]).arg(&absent).output().expect("run");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(says) && err.contains("stream "), "{says}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        feeder.join().expect("feeder");
+    }
+    // A producer that dies inside a frame: the run stops with the truncation named.
+    let _ = std::fs::remove_file(&socket);
+    let listener = std::os::unix::net::UnixListener::bind(&socket).expect("bind");
+    let feeder = std::thread::spawn(move || {
+        if let Ok((mut c, _)) = listener.accept() {
+            let mut b = header_bytes(160, 120);
+            b.extend_from_slice(b"FRM1");
+            b.extend_from_slice(&[0u8; 50]);
+            let _ = std::io::Write::write_all(&mut c, &b);
+        }
+    });
+    let out = bin().args(["run", "--no-publish", "--seconds", "2", "--config"]).arg(&absent).output().expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("ended inside a frame"), "{err}");
+    feeder.join().expect("feeder");
+
+    // hil-sim refuses a path that is some other file.
+    let file = tmp.path().join("not-a-socket");
+    std::fs::write(&file, b"x").expect("write");
+    let out = bin().args(["hil-sim", "--frames", "1", "--socket"]).arg(&file).output().expect("hil-sim");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("exists and is not a socket"), "{err}");
+    assert_eq!(std::fs::read(&file).expect("kept"), b"x", "the file is left alone");
+}
+
+/// A frame stream header announcing `w × h` frames with ground truth.
+fn header_bytes(w: u32, h: u32) -> Vec<u8> {
+    let mut b = b"ENDOFS01".to_vec();
+    b.extend_from_slice(&w.to_le_bytes());
+    b.extend_from_slice(&h.to_le_bytes());
+    b.extend_from_slice(&30.0f64.to_le_bytes());
+    b.extend_from_slice(&1u32.to_le_bytes());
+    b.extend_from_slice(&4u16.to_le_bytes());
+    b.extend_from_slice(b"test");
+    b
+}

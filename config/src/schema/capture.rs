@@ -13,6 +13,9 @@ pub enum SourceKind {
     Replay,
     /// A V4L2 video device.
     V4l2,
+    /// Frames from another process on this machine over a Unix socket (`endo-edge hil-sim
+    /// --socket PATH`, or any producer of the frame stream: docs/frame-stream.md).
+    Stream,
 }
 
 /// `[source]`
@@ -225,6 +228,26 @@ pub struct V4l2Config {
     /// Longest wait for a frame in milliseconds, 50 to 60,000; a device that delivers nothing
     /// for this long is reported as stalled and reopened. Default 1000.
     pub timeout_ms: u32,
+}
+
+/// `[stream]`
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StreamConfig {
+    /// The producer's Unix socket. Default `/run/endo-edge/hil-sim.sock`.
+    pub socket: PathBuf,
+    /// How long to keep trying to connect at start, 0 to 600 s (the producer may start
+    /// later). Default 10.
+    pub connect_timeout_s: f64,
+    /// Longest wait for a frame in milliseconds, 50 to 60,000; a producer that sends nothing
+    /// for this long stops the run with an error naming the socket. Default 2000.
+    pub timeout_ms: u32,
+}
+
+impl Default for StreamConfig {
+    fn default() -> Self {
+        Self { socket: PathBuf::from("/run/endo-edge/hil-sim.sock"), connect_timeout_s: 10.0, timeout_ms: 2000 }
+    }
 }
 
 impl Default for V4l2Config {

@@ -27,6 +27,8 @@ pub struct Config {
     pub replay: ReplayConfig,
     /// `[v4l2]`: a live video device, used when `source.kind = "v4l2"`.
     pub v4l2: V4l2Config,
+    /// `[stream]`: frames from another process, used when `source.kind = "stream"`.
+    pub stream: StreamConfig,
     /// `[record]`: recording of the captured frames.
     pub record: RecordConfig,
     /// `[pipeline]`: pool, rings and scheduling mode.

@@ -85,13 +85,17 @@ pub struct PipelineConfig {
     pub pool_frames: usize,
     /// Lockstep mode: nothing is dropped and every frame is processed in order. Default false.
     pub lockstep: bool,
+    /// How far the background threads (the mapper, the publishers, the viewers, OpenIGTLink)
+    /// lower their scheduling priority below the real-time path's
+    /// (Linux nice levels), 0 to 19; 0 = the same priority. Default 10.
+    pub background_nice: u8,
     /// The rings between stages.
     pub rings: RingsConfig,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        Self { pool_frames: 16, lockstep: false, rings: RingsConfig::default() }
+        Self { pool_frames: 16, lockstep: false, background_nice: 10, rings: RingsConfig::default() }
     }
 }
 

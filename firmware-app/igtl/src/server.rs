@@ -537,10 +537,15 @@ impl IgtlServer {
             departed: Mutex::new(ClientReport::default()),
             state: std::sync::atomic::AtomicU8::new(0),
         });
-        let spawn = |name: &str, f: Box<dyn FnOnce() + Send>| {
+        // Background threads (endo_core::priority); a client's threads, started by the accept
+        // thread, inherit its priority.
+        let spawn = |name: &'static str, f: Box<dyn FnOnce() + Send>| {
             std::thread::Builder::new()
                 .name(name.into())
-                .spawn(f)
+                .spawn(move || {
+                    endo_core::priority::enter_background(name);
+                    f()
+                })
                 .map_err(|source| IgtlError::Listen { addr: listen, source })
         };
         let s = Arc::clone(&shared);

@@ -5,6 +5,7 @@ use config::Config;
 use std::path::Path;
 use std::process::ExitCode;
 
+pub mod hil_sim;
 pub mod run;
 pub mod sim_export;
 pub mod subscribe;

@@ -134,8 +134,9 @@ fn configure(args: &RunArgs) -> Result<Config> {
     Ok(cfg)
 }
 
-/// The configured source: the simulator, a replay, or a V4L2 device.
-fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
+/// The configured source: the simulator, a replay, a V4L2 device, or another process's frame
+/// stream (waiting for it to connect at most `stream.connect_timeout_s`, or until `stop`).
+fn make_source(cfg: &Config, stop: &std::sync::atomic::AtomicBool) -> Result<Box<dyn FrameSource>> {
     Ok(match cfg.source.kind {
         SourceKind::Sim => endo_eval::sim_source(cfg),
         SourceKind::Replay => {
@@ -159,6 +160,11 @@ fn make_source(cfg: &Config) -> Result<Box<dyn FrameSource>> {
             "source.kind = \"v4l2\" ({}): this endo-edge was built without the `v4l2` feature",
             cfg.v4l2.device.display()
         ),
+        SourceKind::Stream => Box::new(endo_capture::stream::StreamSource::connect(
+            &cfg.stream,
+            (cfg.source.width, cfg.source.height),
+            Some(stop),
+        )?),
     })
 }
 
@@ -262,8 +268,10 @@ fn with_recording(cfg: &Config, source: Box<dyn FrameSource>) -> Result<Recorded
 /// Runs the pipeline until stopped, then prints and writes what it did.
 pub fn run(args: RunArgs) -> Result<ExitCode> {
     let cfg = configure(&args)?;
+    // Before any thread starts: the background threads lower their own priority from this.
+    endo_core::priority::set_background_nice(cfg.pipeline.background_nice);
     let stop = super::stop_on_signal()?;
-    let source = make_source(&cfg)?;
+    let source = make_source(&cfg, &stop)?;
     let publisher = start_publisher(&cfg, &args, source.as_ref())?;
     let igtl = start_igtl(&cfg, &args, source.as_ref())?;
     let viewer = start_viewer(&cfg, &args, source.as_ref())?;

@@ -467,6 +467,7 @@ impl FoxgloveServer {
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("endo-foxglove")
+            .on_thread_start(|| endo_core::priority::enter_background("endo-foxglove"))
             .enable_all()
             .build()
             .map_err(FoxgloveError::Runtime)?;
@@ -527,7 +528,10 @@ impl FoxgloveServer {
         let (quality, capacity) = (opts.jpeg_quality.clamp(1, 100), opts.image_capacity);
         let worker = std::thread::Builder::new()
             .name("endo-foxglove".into())
-            .spawn(move || worker(&w, &channels, quality, capacity))
+            .spawn(move || {
+                endo_core::priority::enter_background("endo-foxglove");
+                worker(&w, &channels, quality, capacity)
+            })
             .map_err(FoxgloveError::Runtime)?;
         Ok(Self { _ctx: ctx, runtime, shared, server: Some(server), mcap, worker: Some(worker), addr: local })
     }

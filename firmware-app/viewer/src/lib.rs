@@ -434,6 +434,7 @@ impl Viewer {
             .worker_threads(1)
             .max_blocking_threads(2)
             .thread_name("endo-viewer")
+            .on_thread_start(|| endo_core::priority::enter_background("endo-viewer"))
             .enable_all()
             .build()
             .map_err(ViewerError::Runtime)?;

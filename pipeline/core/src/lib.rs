@@ -48,8 +48,10 @@
 
 pub mod camera;
 pub mod frame;
+pub mod frame_stream;
 pub mod image;
 pub mod pool;
+pub mod priority;
 pub mod ring;
 pub mod runner;
 pub mod source;

@@ -10,7 +10,7 @@ pub use endo_core::image::RgbImage as Image;
 pub use endo_net::subscriber::Handler;
 
 /// The targets, by name (the harness's binaries and the corpus folders).
-pub const TARGETS: [&str; 7] = ["config", "ply", "glb", "recording", "convert", "subscriber", "igtl"];
+pub const TARGETS: [&str; 8] = ["config", "ply", "glb", "recording", "convert", "subscriber", "igtl", "frame-stream"];
 
 /// Runs `target` on `data`; false for an unknown target name.
 pub fn run(target: &str, data: &[u8]) -> bool {
@@ -28,6 +28,7 @@ pub fn run(target: &str, data: &[u8]) -> bool {
             let _ = std::fs::remove_dir_all(&out);
         }
         "igtl" => igtl(data),
+        "frame-stream" => frame_stream(data),
         _ => return false,
     }
     true
@@ -85,6 +86,21 @@ pub fn convert(data: &[u8], dst: &mut endo_core::image::RgbImage) {
         3 => mjpeg_to_rgb(rest, Some((w, h)), dst),
         _ => mjpeg_to_rgb(rest, None, dst),
     };
+}
+
+/// The frame stream a `source.kind = "stream"` appliance reads from another process: the
+/// stream header, then up to 8 frames into slots of at most 64 × 64 pixels.
+pub fn frame_stream(data: &[u8]) {
+    use endo_core::frame_stream::{StreamHeader, read_frame};
+    let mut r = data;
+    let Ok(h) = StreamHeader::read_from(&mut r) else { return };
+    let mut frame = endo_core::frame::Frame::with_capacity(64, 64, 1, true);
+    let mut scratch = Vec::new();
+    for _ in 0..8 {
+        if !matches!(read_frame(&mut r, &h, &mut frame, &mut scratch), Ok(Some(_))) {
+            break;
+        }
+    }
 }
 
 /// The subscriber's message handler. Input: a flag byte (bit 0: a delete), the key's length,

@@ -331,6 +331,7 @@ impl Publisher {
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .thread_name("endo-publish")
+            .on_thread_start(|| endo_core::priority::enter_background("endo-publish"))
             .enable_all()
             .build()
             .map_err(NetError::Runtime)?;

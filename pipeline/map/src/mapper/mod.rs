@@ -197,7 +197,10 @@ pub fn mapper(
         mesh: Mesh::default(),
         dirty: Vec::with_capacity(1024),
     };
-    let thread = std::thread::Builder::new().name("mapper".into()).spawn(move || worker.run(parker))?;
+    let thread = std::thread::Builder::new().name("mapper".into()).spawn(move || {
+        endo_core::priority::enter_background("mapper");
+        worker.run(parker)
+    })?;
     let camera = CameraModel::from_config(&cfg.camera);
     let stage = MapStage {
         inbox: Arc::clone(&inbox),

@@ -22,6 +22,7 @@ fn main() -> std::io::Result<()> {
     let meta = ChunkMeta { id: ChunkId([1, -2, 3]), version: 4, keyframe_id: 5, t_source_s: 1.5 };
     let chunk = glb(&[(meta, &mesh)]).map_err(std::io::Error::other)?;
     put(dir, "glb", "chunk.glb", &chunk)?;
+    put(dir, "frame-stream", "two-frames", &frame_stream()?)?;
     let mut ply = Vec::new();
     write_ply(&mesh, &mut ply)?;
     put(dir, "ply", "binary.ply", &ply)?;
@@ -96,4 +97,24 @@ fn main() -> std::io::Result<()> {
         put(dir, "igtl", &format!("body-{mode}"), &b)?;
     }
     Ok(())
+}
+
+/// A 4 × 3 frame stream with ground truth and two frames, as `endo-edge hil-sim` writes it.
+fn frame_stream() -> std::io::Result<Vec<u8>> {
+    use endo_core::frame_stream::{StreamHeader, encode_frame};
+    let h = StreamHeader { source: "seed".into(), width: 4, height: 3, fps: 30.0, ground_truth: true };
+    let mut f = endo_core::frame::Frame::with_capacity(4, 3, 1, true);
+    f.raw.set_size(4, 3).map_err(std::io::Error::other)?;
+    f.raw.as_bytes_mut().iter_mut().enumerate().for_each(|(i, b)| *b = (i * 9) as u8);
+    f.truth.depth_mm = (0..12).map(|i| 40.0 + i as f32).collect();
+    f.truth.tool_mask = (0..12).map(|i| if i < 4 { 255 } else { 0 }).collect();
+    f.truth.intrinsics = endo_core::frame::Intrinsics { fx: 3.0, fy: 3.0, cx: 2.0, cy: 1.5, width: 4, height: 3 };
+    let mut out = Vec::new();
+    h.write_to(&mut out)?;
+    let mut buf = Vec::new();
+    for seq in 0..2 {
+        encode_frame(&h, seq, 1_000_000 * seq, &f, &mut buf)?;
+        out.extend_from_slice(&buf);
+    }
+    Ok(out)
 }

@@ -1,0 +1,106 @@
+//! Scheduling priority of the appliance's threads.
+//!
+//! Two classes: the **real-time path** (the source, preprocessing, depth, tracking and the
+//! stage threads every frame passes through) keeps the priority the process started with; the
+//! **background** work that only keyframes or subscribers cause (the mapper thread, the
+//! publishers' and viewers' runtimes, the OpenIGTLink connections) lowers
+//! its own thread's priority when it starts, so that on a saturated machine the scheduler takes
+//! time from it first and a fusion or a slow network client cannot make frames late.
+//!
+//! On Linux a thread's priority is its nice value (`setpriority(2)` on the thread id; threads
+//! have their own nice value there), raised by `pipeline.background_nice` (0 to 19; 0 = same
+//! as the real-time path). Raising a nice value needs no privilege; lowering it again would,
+//! which is why the real-time path is left alone rather than raised. Elsewhere nothing changes.
+//!
+//! The level is one setting for the process, set once by the binary before it starts threads
+//! ([`set_background_nice`]); each background thread calls [`enter_background`] first thing.
+
+use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
+
+/// Highest nice value the kernel accepts.
+pub const MAX_NICE: u8 = 19;
+
+static BACKGROUND_NICE: AtomicU8 = AtomicU8::new(0);
+static LOWERED: AtomicU64 = AtomicU64::new(0);
+static FAILED: AtomicU64 = AtomicU64::new(0);
+
+/// Sets how much background threads lower their priority (clamped to [`MAX_NICE`]); applies to
+/// threads that call [`enter_background`] from now on.
+pub fn set_background_nice(nice: u8) {
+    BACKGROUND_NICE.store(nice.min(MAX_NICE), Ordering::Relaxed);
+}
+
+/// The level set by [`set_background_nice`].
+pub fn background_nice() -> u8 {
+    BACKGROUND_NICE.load(Ordering::Relaxed)
+}
+
+/// Threads that lowered their priority, and threads that could not (their warning was logged).
+pub fn background_threads() -> (u64, u64) {
+    (LOWERED.load(Ordering::Relaxed), FAILED.load(Ordering::Relaxed))
+}
+
+/// Moves the calling thread to the background class (see the module documentation). Never
+/// fails the caller: a system that refuses is logged once per thread and counted, and the
+/// thread runs on at its old priority.
+pub fn enter_background(what: &str) {
+    let nice = background_nice();
+    if nice == 0 {
+        return;
+    }
+    match lower_this_thread(nice) {
+        Ok(()) => {
+            LOWERED.fetch_add(1, Ordering::Relaxed);
+        }
+        Err(e) => {
+            FAILED.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(thread = what, nice, "cannot lower the thread's priority: {e}");
+        }
+    }
+}
+
+/// Adds `by` to the calling thread's nice value (capped at [`MAX_NICE`]).
+#[cfg(target_os = "linux")]
+fn lower_this_thread(by: u8) -> std::io::Result<()> {
+    let tid = rustix::thread::gettid();
+    let now = rustix::process::getpriority_process(Some(tid))?;
+    let target = (now + i32::from(by)).min(i32::from(MAX_NICE));
+    rustix::process::setpriority_process(Some(tid), target)?;
+    Ok(())
+}
+
+#[cfg(not(target_os = "linux"))]
+fn lower_this_thread(_by: u8) -> std::io::Result<()> {
+    Err(std::io::Error::new(std::io::ErrorKind::Unsupported, "per-thread priorities are implemented for Linux only"))
+}
+
+/// The calling thread's nice value (Linux).
+#[cfg(target_os = "linux")]
+pub fn this_thread_nice() -> std::io::Result<i32> {
+    Ok(rustix::process::getpriority_process(Some(rustix::thread::gettid()))?)
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_background_thread_is_nicer_and_the_others_are_not() {
+        set_background_nice(7);
+        let main_before = this_thread_nice().expect("nice of this thread");
+        let (bg, other) = std::thread::scope(|s| {
+            let bg = s.spawn(|| {
+                let before = this_thread_nice().expect("nice");
+                enter_background("test");
+                (before, this_thread_nice().expect("nice"))
+            });
+            let other = s.spawn(|| this_thread_nice().expect("nice"));
+            (bg.join().expect("thread"), other.join().expect("thread"))
+        });
+        assert_eq!(bg.1, (bg.0 + 7).min(19), "the background thread lowered its own priority");
+        assert_eq!(other, main_before, "a thread that did not ask keeps the process's priority");
+        assert_eq!(this_thread_nice().expect("nice"), main_before, "the calling thread is untouched");
+        assert!(background_threads().0 >= 1);
+        set_background_nice(0);
+    }
+}

@@ -1,0 +1,89 @@
+#!/usr/bin/env bash
+# The real-time path on this machine, all runs in one command (so ratios compare like with like):
+#   S/I. the default configuration in real time for S seconds (default 30), fed by `endo-edge
+#        hil-sim` in its own process over a Unix socket (S), then with the simulator in-process
+#        (I): frame rate, late, dropped, tracking p50/p99, capture -> end of pipeline p50/p99.
+#   M.   the mapper at full load (fast-pan profile, a keyframe every few frames) beside
+#        tracking: the same run with the map off, on with the background threads at the
+#        real-time path's priority (background_nice = 0), and on at the default (10), twice
+#        each in turn, 20 s each: tracking p99, and its ratio to the map-off run's.
+# Prints the machine (CPU model, numpy sgemm) first. Needs ./scripts/setup.sh.
+# Usage: scripts/bench-realtime.sh [S]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+seconds=${1:-30}
+cargo build -q --release -p firmware-app
+bin=target/release/endo-edge
+py=target/interop-venv/bin/python
+tmp=$(mktemp -d)
+trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$tmp"' EXIT
+
+echo "machine: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores"
+OMP_NUM_THREADS=2 OPENBLAS_NUM_THREADS=2 "$py" - <<'PY'
+import numpy as np, time
+a = np.random.rand(4096, 4096).astype(np.float32); b = np.random.rand(4096, 4096).astype(np.float32)
+a @ b
+t = []
+for _ in range(3):
+    s = time.perf_counter(); a @ b; t.append(time.perf_counter() - s)
+print(f"sgemm (numpy 4096^3, 2 threads): {2 * 4096**3 / sorted(t)[1] / 1e9:.0f} GFLOP/s")
+PY
+
+summary() {
+    python3 - "$1" "$2" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1])); st = {x["name"]: x for x in s["stages"]}
+t = st["track"]["latency_us"]; end = s["stages"][-1]["since_capture_us"]
+m = s.get("map") or {}; c = m.get("capture_to_chunks_ms") or {}
+kf = f"; keyframe -> chunks p50 {c['p50']:.1f} p99 {c['p99']:.1f} ms" if c else ""
+print(f"{sys.argv[2]}: {s['completed']} frames, {s['completed'] / s['duration_s']:.2f} fps, {s['source']['late']} late, "
+      f"{s['dropped_total']} dropped; tracking p50 {t['p50'] / 1e3:.2f} p99 {t['p99'] / 1e3:.2f} ms; "
+      f"capture -> end p50 {end['p50'] / 1e3:.2f} p99 {end['p99'] / 1e3:.2f} ms{kf}")
+PY
+}
+
+# S: the simulator in its own process.
+sock="$tmp/sim.sock"
+python3 - config/sim.toml "$tmp/stream.toml" "$sock" <<'PY'
+import sys
+s = open(sys.argv[1]).read()
+s = s.replace('kind = "sim"', 'kind = "stream"', 1).replace('socket = "/run/endo-edge/hil-sim.sock"', f'socket = "{sys.argv[3]}"', 1)
+assert 'kind = "stream"' in s and sys.argv[3] in s
+open(sys.argv[2], "w").write(s)
+PY
+RUST_LOG=warn "$bin" hil-sim --config config/sim.toml --socket "$sock" --seconds "$((seconds + 15))" >"$tmp/hil-sim.txt" 2>&1 &
+sim=$!
+RUST_LOG=warn "$bin" run --config "$tmp/stream.toml" --seconds "$seconds" --stats-json "$tmp/S.json" >/dev/null 2>&1
+kill -INT "$sim" 2>/dev/null || true
+wait "$sim" || true
+summary "$tmp/S.json" "run S (hil-sim in its own process, over a Unix socket)"
+grep "^hil-sim: sent" "$tmp/hil-sim.txt" | sed 's/^/  /'
+# I: in-process.
+RUST_LOG=warn "$bin" run --config config/sim.toml --seconds "$seconds" --stats-json "$tmp/I.json" >/dev/null 2>&1
+summary "$tmp/I.json" "run I (the simulator in-process, the default)"
+
+# M: the mapper beside tracking.
+sed 's/^profile = "slow-survey"/profile = "fast-pan"/' config/sim.toml >"$tmp/on10.toml"
+grep -q '^background_nice = 10' "$tmp/on10.toml"
+sed 's/^background_nice = 10/background_nice = 0/' "$tmp/on10.toml" >"$tmp/on0.toml"
+python3 - "$tmp/on10.toml" "$tmp/off.toml" <<'PY'
+import sys
+s = open(sys.argv[1]).read()
+i = s.index("[map]"); j = s.index("enabled", i); k = s.index("\n", j)
+open(sys.argv[2], "w").write(s[:j] + "enabled = false" + s[k:])
+PY
+for rep in 1 2; do
+    for c in off on0 on10; do
+        RUST_LOG=warn "$bin" run --config "$tmp/$c.toml" --seconds 20 --stats-json "$tmp/M-$c-$rep.json" >/dev/null 2>&1
+    done
+done
+python3 - "$tmp" <<'PY'
+import json, sys
+tmp = sys.argv[1]
+p99 = lambda f: {x["name"]: x for x in json.load(open(f))["stages"]}["track"]["latency_us"]["p99"] / 1e3
+for rep in (1, 2):
+    off = p99(f"{tmp}/M-off-{rep}.json")
+    on0 = p99(f"{tmp}/M-on0-{rep}.json"); on10 = p99(f"{tmp}/M-on10-{rep}.json")
+    print(f"run M{rep} (fast-pan, 20 s): tracking p99 map off {off:.2f} ms; map on, background at the same priority "
+          f"{on0:.2f} ms ({on0 / off:.2f}x); map on, background 10 nice levels lower {on10:.2f} ms ({on10 / off:.2f}x)")
+PY
