@@ -7,7 +7,14 @@
 #        tracking: the same run with the map off, on with the background threads at the
 #        real-time path's priority (background_nice = 0), and on at the default (10), twice
 #        each in turn, 20 s each: tracking p99, and its ratio to the map-off run's.
-# Prints the machine (CPU model, numpy sgemm) first. Needs ./scripts/setup.sh.
+#   R.   no simulator on the cores: 20 s of the slow survey exported as PNG frames
+#        (`sim-export`), replayed in real time at 30 fps, looping, for 60 s with the learned
+#        depth network, bicubic keyframes and the map: frame rate, late, dropped, tracking and
+#        depth times. Then OpenCV's ORB (detect + describe, 1,000 features, one thread,
+#        models/baselines/orb_time.py) on the same frames: tracking p99 / ORB p99.
+# Prints the machine (CPU model, numpy sgemm) first. Needs ./scripts/setup.sh; R needs
+# OpenCV in $PYTHON (default target/bench-venv/bin/python, made here from the pins of
+# models/requirements.txt: numpy and opencv-python-headless only).
 # Usage: scripts/bench-realtime.sh [S]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -86,4 +93,45 @@ for rep in (1, 2):
     on0 = p99(f"{tmp}/M-on0-{rep}.json"); on10 = p99(f"{tmp}/M-on10-{rep}.json")
     print(f"run M{rep} (fast-pan, 20 s): tracking p99 map off {off:.2f} ms; map on, background at the same priority "
           f"{on0:.2f} ms ({on0 / off:.2f}x); map on, background 10 nice levels lower {on10:.2f} ms ({on10 / off:.2f}x)")
+PY
+
+# R: a replay, no simulator running; then ORB on the same frames.
+venv=target/bench-venv
+if [ -z "${PYTHON:-}" ] && [ ! -x "$venv/bin/python" ]; then
+    python3 -m venv "$venv"
+    "$venv/bin/pip" install -q $(grep -E '^(numpy|opencv-python-headless)==' models/requirements.txt)
+fi
+pyr=${PYTHON:-$venv/bin/python}
+"$bin" sim-export --profile slow-survey --seconds 20 --hr none --out "$tmp/seq" >/dev/null
+python3 - config/sim.toml "$tmp/seq" "$tmp/replay.toml" <<'PY'
+import json, re, sys
+s = open(sys.argv[1]).read(); seq = sys.argv[2]
+k = json.load(open(f"{seq}/intrinsics.json"))
+k = k.get("native", k)
+def put(key, value, section):
+    global s
+    i = s.index(f"[{section}]"); j = s.index(f"\n{key} ", i); e = s.index("\n", j + 1)
+    s = s[:j] + f"\n{key} = {value}" + s[e:]
+put("kind", '"replay"', "source")
+put("loop", "true", "replay")
+s = s.replace("[replay]\n", f'[replay]\ndir = "{seq}/rgb"\n', 1)
+put("intrinsics", '"config"', "camera")
+for key in ("fx", "fy", "cx", "cy"):
+    put(key, k[key], "camera")
+put("kind", '"model"', "depth")
+put("pool_frames", 20, "pipeline")
+open(sys.argv[3], "w").write(s)
+PY
+RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R.json" >/dev/null 2>&1
+summary "$tmp/R.json" "run R (replay of 20 s at 30 fps, looping, 60 s; learned depth, bicubic, map)"
+"$pyr" models/baselines/orb_time.py --frames "$tmp/seq/rgb" --json >"$tmp/orb.json"
+python3 - "$tmp/R.json" "$tmp/orb.json" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1])); st = {x["name"]: x for x in s["stages"]}
+orb = json.load(open(sys.argv[2]))
+t = st["track"]["latency_us"]; d = st.get("depth", {}).get("latency_us")
+if d:
+    print(f"run R: depth network p50 {d['p50'] / 1e3:.2f} p99 {d['p99'] / 1e3:.2f} ms per frame")
+print(f"ORB ({orb['opencv']}, 1,000 features, 1 thread, same {orb['frames']} frames): p50 {orb['time_p50_ms']:.2f} "
+      f"p99 {orb['time_p99_ms']:.2f} ms; tracking p99 / ORB p99 = {t['p99'] / 1e3 / orb['time_p99_ms']:.2f}")
 PY
