@@ -198,6 +198,7 @@ fn map_and_publish(cfg: &Config, p: &mut Problems) {
     p.range("map.capacity", m.capacity, 2, MAX_KEYFRAMES);
     p.range("map.redundant_coverage", m.redundant_coverage, 0.3, 1.0);
     p.range("map.queue", m.queue, 1, 8);
+    p.range("map.yield_above_track_ms", m.yield_above_track_ms, 0.0, 1000.0);
     let me = &cfg.mesh;
     p.range("mesh.voxel_mm", me.voxel_mm, 0.2, 10.0);
     p.range("mesh.truncation_voxels", me.truncation_voxels, 2.0, 16.0);

@@ -91,11 +91,23 @@ pub struct MapConfig {
     pub queue: usize,
     /// `tracker` or `truth`. Default `tracker`.
     pub poses: MapPoses,
+    /// In real time, fusion waits while the tracker's recent time per frame (a running mean)
+    /// is above this many milliseconds, for at most one second per keyframe, so that keyframe
+    /// work never makes frames late; 0 = never wait. 0 to 1000. Default 30 (about nine tenths of
+    /// the frame interval at 30 fps).
+    pub yield_above_track_ms: f64,
 }
 
 impl Default for MapConfig {
     fn default() -> Self {
-        Self { enabled: true, capacity: 24, redundant_coverage: 0.8, queue: 2, poses: MapPoses::Tracker }
+        Self {
+            enabled: true,
+            capacity: 24,
+            redundant_coverage: 0.8,
+            queue: 2,
+            poses: MapPoses::Tracker,
+            yield_above_track_ms: 30.0,
+        }
     }
 }
 

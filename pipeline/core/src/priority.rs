@@ -15,7 +15,8 @@
 //! The level is one setting for the process, set once by the binary before it starts threads
 //! ([`set_background_nice`]); each background thread calls [`enter_background`] first thing.
 
-use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
+use std::time::Duration;
 
 /// Highest nice value the kernel accepts.
 pub const MAX_NICE: u8 = 19;
@@ -59,6 +60,29 @@ pub fn enter_background(what: &str) {
     }
 }
 
+/// How busy the real-time path is: a running mean of the tracker's time per frame, written by
+/// the tracker after every frame and read by background work that yields to it (fusion waits
+/// while it is above `map.yield_above_track_ms`).
+#[derive(Debug, Default)]
+pub struct TrackLoad {
+    mean_us: AtomicU32,
+}
+
+impl TrackLoad {
+    /// Adds one frame's time: the mean moves a quarter of the way to it.
+    pub fn record(&self, d: Duration) {
+        let us = u32::try_from(d.as_micros()).unwrap_or(u32::MAX).max(1);
+        let old = self.mean_us.load(Ordering::Relaxed);
+        let new = if old == 0 { us } else { ((u64::from(old) * 3 + u64::from(us)) / 4) as u32 };
+        self.mean_us.store(new.max(1), Ordering::Relaxed);
+    }
+
+    /// The running mean (zero before the first frame).
+    pub fn recent(&self) -> Duration {
+        Duration::from_micros(u64::from(self.mean_us.load(Ordering::Relaxed)))
+    }
+}
+
 /// Adds `by` to the calling thread's nice value (capped at [`MAX_NICE`]).
 #[cfg(target_os = "linux")]
 fn lower_this_thread(by: u8) -> std::io::Result<()> {
@@ -78,6 +102,28 @@ fn lower_this_thread(_by: u8) -> std::io::Result<()> {
 #[cfg(target_os = "linux")]
 pub fn this_thread_nice() -> std::io::Result<i32> {
     Ok(rustix::process::getpriority_process(Some(rustix::thread::gettid()))?)
+}
+
+#[cfg(test)]
+mod load_tests {
+    use super::*;
+
+    #[test]
+    fn the_load_is_a_running_mean_of_frame_times() {
+        let l = TrackLoad::default();
+        assert_eq!(l.recent(), Duration::ZERO);
+        l.record(Duration::from_millis(8));
+        assert_eq!(l.recent(), Duration::from_millis(8));
+        for _ in 0..3 {
+            l.record(Duration::from_millis(40));
+        }
+        // 8 → 16 → 22 → 26.5 ms: a spike shows within a few frames, one frame does not dominate.
+        assert_eq!(l.recent(), Duration::from_micros(26_500));
+        for _ in 0..20 {
+            l.record(Duration::from_millis(8));
+        }
+        assert!(l.recent() < Duration::from_micros(8_100), "{:?}", l.recent());
+    }
 }
 
 #[cfg(all(test, target_os = "linux"))]

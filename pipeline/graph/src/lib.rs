@@ -135,6 +135,7 @@ pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> 
             Box::new(endo_preprocess::Preprocess::new(&cfg.preprocess, w, h)),
         );
     let mut tracking = None;
+    let load = Arc::new(endo_core::priority::TrackLoad::default());
     if cfg.odometry.enabled {
         let (with_depth, depth) = depth_stage(cfg, b, truth)?;
         b = with_depth;
@@ -145,7 +146,8 @@ pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> 
             depth,
             w,
             h,
-        );
+        )
+        .with_load(Arc::clone(&load));
         tracking = Some(tracker.counters());
         b = b.stage("track", rings.track.capacity, rings.track.when_full, Box::new(tracker));
     }
@@ -153,7 +155,7 @@ pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> 
     let mut mapping = None;
     if cfg.map.enabled && cfg.odometry.enabled {
         let scale = if cfg.enhancer.kind == EnhancerKind::None { 1 } else { cfg.enhancer.scale };
-        let (stage, handle) = endo_map::mapper(cfg, w, h, scale, w as usize * h as usize)
+        let (stage, handle) = endo_map::mapper(cfg, w, h, scale, w as usize * h as usize, Some(load))
             .map_err(|source| PipelineError::Spawn { name: "mapper".into(), source })?;
         b = b.stage("map", rings.map.capacity, rings.map.when_full, Box::new(stage));
         mapping = Some(handle);

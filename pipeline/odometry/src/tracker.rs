@@ -116,6 +116,7 @@ pub struct Tracker {
     started: bool,
     next_kf_id: u32,
     counters: Arc<TrackerCounters>,
+    load: Option<Arc<endo_core::priority::TrackLoad>>,
 }
 
 impl std::fmt::Debug for Tracker {
@@ -181,7 +182,14 @@ impl Tracker {
             started: false,
             next_kf_id: 0,
             counters: Arc::default(),
+            load: None,
         }
+    }
+
+    /// Reports the time of every frame to `load` (background work yields to it).
+    pub fn with_load(mut self, load: Arc<endo_core::priority::TrackLoad>) -> Self {
+        self.load = Some(load);
+        self
     }
 
     /// The tracker's counters (share them with a status display before starting the pipeline).
@@ -451,6 +459,7 @@ impl Stage for Tracker {
     }
 
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
+        let t0 = std::time::Instant::now();
         let mut out = PoseEstimate { state: TrackState::Lost, segment: self.segment, ..PoseEstimate::default() };
         let result = self.track(frame, &mut out);
         if out.has_pose() {
@@ -482,6 +491,9 @@ impl Stage for Tracker {
             }
         }
         frame.pose = out;
+        if let Some(l) = &self.load {
+            l.record(t0.elapsed());
+        }
         result
     }
 }

@@ -32,6 +32,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
+use std::time::Duration;
 use worker::Worker;
 
 /// A new version of one chunk, handed to the chunk sink in the mapper thread.
@@ -160,6 +161,7 @@ pub fn mapper(
     max_h: u32,
     max_scale: u32,
     depth_px: usize,
+    load: Option<Arc<endo_core::priority::TrackLoad>>,
 ) -> Result<(MapStage, MapperHandle), std::io::Error> {
     let raw_px = max_w as usize * max_h as usize;
     let texture_px = raw_px * (max_scale.max(1) as usize).pow(2);
@@ -196,6 +198,9 @@ pub fn mapper(
         scratch: ChunkScratch::default(),
         mesh: Mesh::default(),
         dirty: Vec::with_capacity(1024),
+        yield_to: load
+            .filter(|_| !cfg.pipeline.lockstep && cfg.map.yield_above_track_ms > 0.0)
+            .map(|l| (l, Duration::from_secs_f64(cfg.map.yield_above_track_ms / 1e3))),
     };
     let thread = std::thread::Builder::new().name("mapper".into()).spawn(move || {
         endo_core::priority::enter_background("mapper");
@@ -243,7 +248,7 @@ mod tests {
     fn degenerate_depth_yields_no_chunk_and_no_panic() {
         let mut cfg = Config::default();
         cfg.pipeline.lockstep = true;
-        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0).expect("mapper starts");
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, None).expect("mapper starts");
         let chunks = Arc::new(AtomicU64::new(0));
         let seen = Arc::clone(&chunks);
         handle.set_sink(Box::new(move |_| {
@@ -271,7 +276,7 @@ mod tests {
     fn a_valid_keyframe_is_fused_and_meshed() {
         let mut cfg = Config::default();
         cfg.pipeline.lockstep = true;
-        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0).expect("mapper starts");
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, None).expect("mapper starts");
         let mut f = keyframe_frame(40.0);
         stage.process(&mut f).expect("processed");
         drop(stage);
@@ -281,5 +286,46 @@ mod tests {
         // A plane at z = 40 mm, seen head-on.
         let m = state.merged_mesh();
         assert!(m.positions.iter().all(|p| (p[2] - 40.0).abs() < 0.3), "vertices off the plane");
+    }
+
+    #[test]
+    fn in_real_time_fusion_waits_while_the_tracker_is_slow() {
+        use endo_core::priority::TrackLoad;
+        use std::time::{Duration, Instant};
+        let cfg = Config::default();
+        assert!(!cfg.pipeline.lockstep && cfg.map.yield_above_track_ms == 30.0);
+        let load = Arc::new(TrackLoad::default());
+        load.record(Duration::from_millis(50));
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, Some(Arc::clone(&load))).expect("mapper starts");
+        let counters = handle.counters();
+        stage.process(&mut keyframe_frame(40.0)).expect("handed over");
+        std::thread::sleep(Duration::from_millis(150));
+        assert_eq!(counters.fused.load(Ordering::Relaxed), 0, "nothing fused while tracking is slow");
+        // Tracking speeds up: the running mean falls below 30 ms within a few frames.
+        for _ in 0..8 {
+            load.record(Duration::from_millis(5));
+        }
+        let t = Instant::now();
+        while counters.fused.load(Ordering::Relaxed) == 0 && t.elapsed() < Duration::from_secs(5) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        drop(stage);
+        let state = handle.join().expect("stops");
+        assert_eq!(state.report.fused, 1);
+        assert_eq!(state.report.yielded, 1);
+        assert!(state.report.yielded_ms >= 150.0 && state.report.yielded_ms < 1100.0, "{}", state.report.yielded_ms);
+
+        // In lockstep, or with the level at 0, fusion never waits.
+        for (lockstep, level) in [(true, 30.0), (false, 0.0)] {
+            let mut cfg = Config::default();
+            cfg.pipeline.lockstep = lockstep;
+            cfg.map.yield_above_track_ms = level;
+            let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, Some(Arc::clone(&load))).expect("starts");
+            load.record(Duration::from_secs(10));
+            stage.process(&mut keyframe_frame(40.0)).expect("handed over");
+            drop(stage);
+            let state = handle.join().expect("stops");
+            assert_eq!((state.report.fused, state.report.yielded), (1, 0), "lockstep {lockstep}, level {level}");
+        }
     }
 }

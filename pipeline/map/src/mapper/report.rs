@@ -35,6 +35,10 @@ pub struct MapCounters {
     pub vertices: AtomicU64,
     /// Triangles over all chunks now.
     pub faces: AtomicU64,
+    /// Keyframes whose fusion waited for the tracker (`map.yield_above_track_ms`).
+    pub yielded: AtomicU64,
+    /// Microseconds fusion waited for the tracker, in all.
+    pub yielded_us: AtomicU64,
 }
 
 /// Latency histograms of the mapper, in microseconds.
@@ -124,6 +128,10 @@ pub struct MapReport {
     pub handover_to_chunks_ms: LatencyMs,
     /// Capture → last chunk emitted.
     pub capture_to_chunks_ms: LatencyMs,
+    /// Keyframes whose fusion waited for the tracker.
+    pub yielded: u64,
+    /// Milliseconds fusion waited for the tracker, in all.
+    pub yielded_ms: f64,
 }
 
 /// One line: what was fused and held, the mesh, the block budget and the fusion latency.
@@ -145,7 +153,11 @@ impl std::fmt::Display for MapReport {
             f,
             "blocks {} of {} ({} evicted); keyframe to chunks p50 {:.1} ms, p99 {:.1} ms",
             self.blocks, self.max_blocks, self.blocks_evicted, self.fuse_to_chunks_ms.p50, self.fuse_to_chunks_ms.p99
-        )
+        )?;
+        if self.yielded > 0 {
+            write!(f, "; {} fusions waited {:.0} ms for the tracker", self.yielded, self.yielded_ms)?;
+        }
+        Ok(())
     }
 }
 

@@ -26,7 +26,12 @@ pub(crate) struct Worker {
     pub(crate) scratch: ChunkScratch,
     pub(crate) mesh: Mesh,
     pub(crate) dirty: Vec<ChunkId>,
+    /// In real time: the tracker's load and the level above which fusion waits.
+    pub(crate) yield_to: Option<(Arc<endo_core::priority::TrackLoad>, Duration)>,
 }
+
+/// The longest one keyframe's fusion waits for the tracker.
+const MAX_YIELD: Duration = Duration::from_secs(1);
 
 impl Worker {
     pub(crate) fn run(mut self, parker: Parker) -> MapState {
@@ -42,6 +47,7 @@ impl Worker {
         loop {
             match self.inbox.queue.pop() {
                 Some(kf) => {
+                    self.yield_to_tracking();
                     self.process(&kf);
                     let _ = self.inbox.free.push(kf);
                 }
@@ -55,6 +61,22 @@ impl Worker {
         }
         let report = self.report();
         MapState { volume: self.volume, keyframes: self.keyframes, chunks: self.chunks, report }
+    }
+
+    /// Waits (at most [`MAX_YIELD`]) while the tracker's recent time per frame is above the
+    /// configured level, so that fusion does not take the cores frames need; counted.
+    fn yield_to_tracking(&self) {
+        let Some((load, above)) = &self.yield_to else { return };
+        let start = Instant::now();
+        let mut waited = false;
+        while load.recent() > *above && start.elapsed() < MAX_YIELD && !self.inbox.closed.load(Ordering::Acquire) {
+            waited = true;
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if waited {
+            self.counters.yielded.fetch_add(1, Ordering::Relaxed);
+            self.counters.yielded_us.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
+        }
     }
 
     fn report(&self) -> MapReport {
@@ -94,6 +116,8 @@ impl Worker {
             fuse_to_chunks_ms: f,
             handover_to_chunks_ms: h,
             capture_to_chunks_ms: cap,
+            yielded: get(&c.yielded),
+            yielded_ms: get(&c.yielded_us) as f64 / 1e3,
         }
     }
 
