@@ -25,16 +25,7 @@ py=target/interop-venv/bin/python
 tmp=$(mktemp -d)
 trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$tmp"' EXIT
 
-echo "machine: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores"
-OMP_NUM_THREADS=2 OPENBLAS_NUM_THREADS=2 "$py" - <<'PY'
-import numpy as np, time
-a = np.random.rand(4096, 4096).astype(np.float32); b = np.random.rand(4096, 4096).astype(np.float32)
-a @ b
-t = []
-for _ in range(3):
-    s = time.perf_counter(); a @ b; t.append(time.perf_counter() - s)
-print(f"sgemm (numpy 4096^3, 2 threads): {2 * 4096**3 / sorted(t)[1] / 1e9:.0f} GFLOP/s")
-PY
+scripts/machine.sh "$py"
 
 summary() {
     python3 - "$1" "$2" <<'PY'
