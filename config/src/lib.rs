@@ -112,6 +112,25 @@ mod tests {
     }
 
     #[test]
+    fn a_field_of_view_becomes_the_pinhole_of_the_frames_size() {
+        let cfg = Config::from_toml_str("t.toml", "[camera]\nintrinsics = \"fov\"\nhfov_deg = 90.0\n").expect("valid");
+        let c = cfg.camera.resolve(1280, 720);
+        assert_eq!(c.intrinsics, IntrinsicsSource::Config);
+        assert!((c.fx - 640.0).abs() < 1e-9 && (c.fy - 640.0).abs() < 1e-9, "{c:?}");
+        assert!((c.cx - 639.5).abs() < 1e-12 && (c.cy - 359.5).abs() < 1e-12, "{c:?}");
+        // The simulator's 70-degree lens at 640 x 480 (its sim-export intrinsics).
+        let c = Config::from_toml_str("t.toml", "[camera]\nintrinsics = \"fov\"\n")
+            .expect("valid")
+            .camera
+            .resolve(640, 480);
+        assert!((c.fx - 457.007_362_157_476_7).abs() < 1e-6, "{c:?}");
+        // `config` and `source` are left alone.
+        assert_eq!(Config::default().camera.resolve(640, 480), Config::default().camera);
+        let e = err("[camera]\nintrinsics = \"fov\"\nhfov_deg = 200.0\n");
+        assert!(e.contains("`camera.hfov_deg`") && e.contains("10 to 170"), "{e}");
+    }
+
+    #[test]
     fn unknown_key_is_named_with_its_line() {
         let e = err("[source]\nfps = 30\nframerate = 30\n");
         assert!(e.starts_with("t.toml: line 3"), "{e}");
@@ -267,7 +286,7 @@ mod tests {
     #[test]
     fn shipped_files_are_valid() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        for name in ["sim.toml", "v4l2.toml", "replay-phantom.toml", "service.toml"] {
+        for name in ["sim.toml", "v4l2.toml", "replay-phantom.toml", "replay-real.toml", "service.toml"] {
             let path = root.join(name);
             if let Err(e) = Config::load(&path) {
                 panic!("{name}: {e}");

@@ -140,6 +140,9 @@ fn enhancer_and_lens(cfg: &Config, p: &mut Problems) {
         p.range("camera.cx", c.cx, 0.0, f64::from(MAX_FRAME_SIDE));
         p.range("camera.cy", c.cy, 0.0, f64::from(MAX_FRAME_SIDE));
     }
+    if c.intrinsics == IntrinsicsSource::Fov {
+        p.range("camera.hfov_deg", c.hfov_deg, 10.0, 170.0);
+    }
     for (key, v, lim) in [
         ("camera.k1", c.k1, 2.0),
         ("camera.k2", c.k2, 2.0),

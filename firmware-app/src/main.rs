@@ -54,6 +54,12 @@ enum Command {
     /// Measure a super-resolution network against bicubic and Lanczos: PSNR and SSIM on the Y
     /// channel, per image and mean, on a folder of images or on simulated frames.
     SrEval(endo_eval::sr::SrEvalArgs),
+    /// Run the depth network on a folder of frames: one 16-bit PNG per frame, same stem, depth
+    /// in units of 0.01 mm, 0 where there is none, at the frame's resolution.
+    Depth(endo_eval::depth::DepthArgs),
+    /// Check depth maps and poses on video without ground truth: frames a few apart warped into
+    /// each other through them, against no warp and a constant depth (mean RGB error).
+    PhotoEval(endo_eval::photo::PhotoEvalArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -77,6 +83,8 @@ fn main() -> std::process::ExitCode {
         Command::MeshEval(args) => endo_eval::mesh::mesh_eval(args),
         Command::Subscribe(args) => cmd::subscribe::subscribe(args),
         Command::SrEval(args) => endo_eval::sr::sr_eval(args),
+        Command::Depth(args) => endo_eval::depth::depth(args),
+        Command::PhotoEval(args) => endo_eval::photo::photo_eval(args),
     };
     match result {
         Ok(code) => code,

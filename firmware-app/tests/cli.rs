@@ -108,7 +108,7 @@ fn a_malformed_zenoh_config_stops_run_with_the_file_named() {
 
 #[test]
 fn check_config_accepts_the_shipped_files() {
-    for f in ["config/sim.toml", "config/v4l2.toml", "config/replay-phantom.toml"] {
+    for f in ["config/sim.toml", "config/v4l2.toml", "config/replay-phantom.toml", "config/replay-real.toml"] {
         let out = bin().args(["check-config", f]).output().expect("runs");
         assert!(out.status.success(), "{f}: {}", String::from_utf8_lossy(&out.stderr));
     }
@@ -767,4 +767,212 @@ fn header_bytes(w: u32, h: u32) -> Vec<u8> {
     b.extend_from_slice(&4u16.to_le_bytes());
     b.extend_from_slice(b"test");
     b
+}
+
+/// The real phantom frames beside the repository (`../shared/data`).
+fn phantom_dir() -> PathBuf {
+    repo_root().join("../shared/data/phantom-bowel-320x240")
+}
+
+#[test]
+fn depth_writes_one_map_per_frame_and_names_a_missing_or_corrupt_model() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let out_dir = tmp.path().join("depth");
+    let out = bin().args(["depth", "--images"]).arg(phantom_dir()).arg("--out").arg(&out_dir).output().expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut frames: Vec<String> = std::fs::read_dir(phantom_dir())
+        .expect("phantom")
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.ends_with(".png"))
+        .collect();
+    frames.sort();
+    assert_eq!(frames.len(), 50);
+    for name in &frames {
+        let img = image::open(out_dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let image::DynamicImage::ImageLuma16(d) = img else { panic!("{name}: not 16-bit grey") };
+        assert_eq!(d.dimensions(), (320, 240), "{name}");
+        // The phantom is lit to its edges (no scope border): the field of view is the frame.
+        let valid: Vec<f64> = d.as_raw().iter().filter(|&&v| v > 0).map(|&v| f64::from(v) / 100.0).collect();
+        assert!(valid.len() as f64 > 0.9 * 320.0 * 240.0, "{name}: {} pixels with depth", valid.len());
+        assert!(valid.iter().all(|&mm| (1.0..=500.0).contains(&mm)), "{name}: depth outside depth.min_mm..max_mm");
+    }
+    // A missing model and a corrupt one: exit 2, the file named, nothing written.
+    let bad = tmp.path().join("corrupt.onnx");
+    std::fs::write(&bad, b"not an onnx graph").expect("write");
+    for model in [tmp.path().join("missing.onnx"), bad] {
+        let dir = tmp.path().join("none");
+        let out = bin()
+            .args(["depth", "--images"])
+            .arg(phantom_dir())
+            .arg("--out")
+            .arg(&dir)
+            .arg("--model")
+            .arg(&model)
+            .output()
+            .expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains(&model.display().to_string()) && !err.contains("panicked"), "{err}");
+        assert!(!dir.exists(), "nothing written for {}", model.display());
+    }
+    // The frames' own folder as --out would replace them: refused.
+    let out =
+        bin().args(["depth", "--images"]).arg(phantom_dir()).arg("--out").arg(phantom_dir()).output().expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("would replace the frames"));
+}
+
+#[test]
+fn replay_real_tracks_maps_publishes_and_writes_poses_on_real_frames() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let (mesh, poses, stats) = (tmp.path().join("map.glb"), tmp.path().join("poses.txt"), tmp.path().join("s.json"));
+    let out = bin()
+        .args(["run", "--config", "config/replay-real.toml", "--lockstep", "--zenoh-listen", "tcp/127.0.0.1:0"])
+        .arg("--mesh-out")
+        .arg(&mesh)
+        .arg("--poses-out")
+        .arg(&poses)
+        .arg("--stats-json")
+        .arg(&stats)
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("tracking: track "), "{stdout}");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let t = &s["tracking"];
+    let (frames, tracked) = (s["completed"].as_u64().expect("completed"), t["tracked"].as_u64().expect("tracked"));
+    assert_eq!(frames, 50, "{t}");
+    assert!(tracked as f64 >= 0.9 * frames as f64, "{t}");
+    assert!(s["publish"]["mesh_updates"].as_u64().is_some_and(|n| n > 0), "{}", s["publish"]);
+    // One line per frame, in order, named by file; a pose on each tracked one.
+    let text = std::fs::read_to_string(&poses).expect("poses");
+    let lines: Vec<&str> =
+        text.lines().filter(|l| !l.starts_with("# endo-edge") && !l.starts_with("# frame =")).collect();
+    assert_eq!(lines.len(), 50, "{text}");
+    for (k, line) in lines.iter().enumerate() {
+        let name = format!("frame_{:04}.png", 200 + k);
+        let cols: Vec<&str> = line.trim_start_matches("# ").split_whitespace().collect();
+        assert_eq!(cols[0], name, "{line}");
+        if !line.starts_with('#') {
+            let v: Vec<f64> = cols[1..].iter().map(|c| c.parse().expect("number")).collect();
+            assert_eq!(v.len(), 7, "{line}");
+            let qn = (v[3] * v[3] + v[4] * v[4] + v[5] * v[5] + v[6] * v[6]).sqrt();
+            assert!((qn - 1.0).abs() < 1e-6 && v.iter().all(|x| x.is_finite()), "{line}");
+        }
+    }
+    assert_eq!(lines.iter().filter(|l| !l.starts_with('#')).count() as u64, tracked);
+    let g = gltf::Gltf::open(&mesh).expect("mesh is a valid GLB");
+    let blob = g.blob.as_deref().expect("GLB binary chunk");
+    let vertices: usize = g
+        .meshes()
+        .flat_map(|m| m.primitives().collect::<Vec<_>>())
+        .filter_map(|p| p.reader(|_| Some(blob)).read_positions().map(|it| it.count()))
+        .sum();
+    assert!(vertices > 1000, "{vertices} vertices");
+    // A disk that refuses the poses: the run completes, the mesh is written, exit 1 naming it.
+    if Path::new("/dev/full").exists() {
+        std::fs::remove_file(&mesh).expect("remove");
+        let out = bin()
+            .args([
+                "run",
+                "--config",
+                "config/replay-real.toml",
+                "--lockstep",
+                "--no-publish",
+                "--poses-out",
+                "/dev/full",
+            ])
+            .arg("--mesh-out")
+            .arg(&mesh)
+            .output()
+            .expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(err.contains("--poses-out /dev/full: cannot write") && !err.contains("panicked"), "{err}");
+        assert!(mesh.is_file(), "the mesh is still written");
+    }
+    // Poses need the tracker.
+    let cfg = small_config(tmp.path(), "[odometry]\nenabled = false\n[map]\nenabled = false\n");
+    let out = bin()
+        .args(["run", "--no-publish", "--frames", "3", "--config"])
+        .arg(&cfg)
+        .arg("--poses-out")
+        .arg(&poses)
+        .output()
+        .expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--poses-out needs the tracker"));
+}
+
+#[test]
+fn photo_eval_finds_true_geometry_better_than_none_and_a_constant_depth() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "");
+    let seq = tmp.path().join("seq");
+    let out = bin()
+        .args(["sim-export", "--seconds", "2", "--hr", "none", "--profile", "fast-pan", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&seq)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // The simulator's true poses, named by frame file (the TUM list has times in its first column).
+    let gt = std::fs::read_to_string(seq.join("groundtruth.txt")).expect("groundtruth");
+    let named: String = gt
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .enumerate()
+        .map(|(k, l)| format!("{k:06}.png {}\n", l.split_whitespace().skip(1).collect::<Vec<_>>().join(" ")))
+        .collect();
+    let poses = tmp.path().join("gt.txt");
+    std::fs::write(&poses, named).expect("write");
+    // The simulator's lens is the 70-degree pinhole of config/replay-real.toml's `fov`.
+    let out = bin()
+        .args(["photo-eval", "--gap", "5", "--depth-unit-mm", "0.1", "--pose-unit-mm", "1", "--json", "--images"])
+        .arg(seq.join("rgb"))
+        .arg("--depth")
+        .arg(seq.join("depth"))
+        .arg("--poses")
+        .arg(&poses)
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("json")).expect("json");
+    // Fast panning over the deformable wall, lit from the moving tip: on both figures the true
+    // geometry beats no warp and the constant depth of the same pixels.
+    assert_eq!(v["pairs"].as_u64(), Some(55), "{v}");
+    for figure in ["rgb", "texture"] {
+        let e = &v[figure];
+        let (none, constant, depth) = (e["unwarped"].as_f64(), e["constant"].as_f64(), e["depth"].as_f64());
+        let (none, constant, depth) = (none.expect("unwarped"), constant.expect("constant"), depth.expect("depth"));
+        assert!(depth < 0.95 * none && depth < 0.95 * constant, "{figure}: {v}");
+    }
+    // A pose file that names a frame not in the folder, and a malformed line: named.
+    std::fs::write(&poses, "999999.png 0 0 0 0 0 0 1\n").expect("write");
+    let out = bin()
+        .args(["photo-eval", "--images"])
+        .arg(seq.join("rgb"))
+        .arg("--depth")
+        .arg(seq.join("depth"))
+        .arg("--poses")
+        .arg(&poses)
+        .output()
+        .expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("`999999.png` is not in --images"));
+    std::fs::write(&poses, "000000.png 0 0 zero 0 0 0 1\n").expect("write");
+    let out = bin()
+        .args(["photo-eval", "--images"])
+        .arg(seq.join("rgb"))
+        .arg("--depth")
+        .arg(seq.join("depth"))
+        .arg("--poses")
+        .arg(&poses)
+        .output()
+        .expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("gt.txt line 1"));
 }

@@ -11,6 +11,11 @@ pub enum IntrinsicsSource {
     Source,
     /// `fx`, `fy`, `cx`, `cy` and the distortion coefficients of `[camera]`.
     Config,
+    /// A pinhole with the horizontal field of view `hfov_deg`, square pixels and the principal
+    /// point at the image centre, at whatever size the source delivers (for uncalibrated video
+    /// of any resolution); resolved to `config` values when the source is opened
+    /// ([`CameraConfig::resolve`]).
+    Fov,
 }
 
 /// `[camera]`: the pinhole model with OpenCV's radial-tangential distortion, in pixels of the
@@ -38,6 +43,29 @@ pub struct CameraConfig {
     pub p2: f64,
     /// Radial distortion k3, -2 to 2. Default 0.
     pub k3: f64,
+    /// Horizontal field of view in degrees, 10 to 170, for `fov`. Default 70.
+    pub hfov_deg: f64,
+}
+
+impl CameraConfig {
+    /// With `intrinsics = "fov"`: the `config` intrinsics of that field of view for frames of
+    /// `width × height` pixels (`fx = fy = width / 2 / tan(hfov / 2)`, principal point at the
+    /// centre). Other settings are returned unchanged.
+    pub fn resolve(&self, width: u32, height: u32) -> Self {
+        if self.intrinsics != IntrinsicsSource::Fov {
+            return self.clone();
+        }
+        let half = (self.hfov_deg.clamp(10.0, 170.0) * 0.5).to_radians();
+        let f = f64::from(width) * 0.5 / half.tan();
+        Self {
+            intrinsics: IntrinsicsSource::Config,
+            fx: f,
+            fy: f,
+            cx: (f64::from(width) - 1.0) * 0.5,
+            cy: (f64::from(height) - 1.0) * 0.5,
+            ..self.clone()
+        }
+    }
 }
 
 impl Default for CameraConfig {
@@ -53,6 +81,7 @@ impl Default for CameraConfig {
             p1: 0.0,
             p2: 0.0,
             k3: 0.0,
+            hfov_deg: 70.0,
         }
     }
 }

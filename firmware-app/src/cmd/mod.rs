@@ -6,6 +6,7 @@ use std::path::Path;
 use std::process::ExitCode;
 
 pub mod hil_sim;
+pub mod poses;
 pub mod run;
 pub mod sim_export;
 pub mod subscribe;

@@ -44,6 +44,15 @@ pub struct RunArgs {
     /// `.ply`.
     #[arg(long)]
     mesh_out: Option<PathBuf>,
+    /// Write the tracked pose of every frame to this file, TUM format (`frame tx ty tz qx qy qz
+    /// qw`, metres; the frame's file name for a replay, else its sequence number; frames without
+    /// a pose as `# <frame> lost` comment lines). Needs `odometry.enabled`.
+    #[arg(long)]
+    poses_out: Option<PathBuf>,
+    /// Replay this folder of PNG/JPEG frames (or recording): sets `source.kind = "replay"` and
+    /// overrides `replay.dir`.
+    #[arg(long)]
+    replay_dir: Option<PathBuf>,
     /// Do not publish over zenoh (overrides `publish.enabled`).
     #[arg(long)]
     no_publish: bool,
@@ -90,6 +99,13 @@ fn configure(args: &RunArgs) -> Result<Config> {
     if let Some(dir) = &args.record {
         cfg.record.enabled = true;
         cfg.record.dir = dir.clone();
+    }
+    if let Some(dir) = &args.replay_dir {
+        cfg.source.kind = SourceKind::Replay;
+        cfg.replay.dir = Some(dir.clone());
+    }
+    if args.poses_out.is_some() && !cfg.odometry.enabled {
+        bail!("--poses-out needs the tracker: set odometry.enabled = true");
     }
     if args.mesh_out.is_some() && !(cfg.map.enabled && cfg.odometry.enabled) {
         bail!("--mesh-out needs the map: set map.enabled = true and odometry.enabled = true");
@@ -272,10 +288,26 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     endo_core::priority::set_background_nice(cfg.pipeline.background_nice);
     let stop = super::stop_on_signal()?;
     let source = make_source(&cfg, &stop)?;
+    let mut cfg = cfg;
+    if cfg.camera.intrinsics == config::IntrinsicsSource::Fov {
+        let (w, h) = source.max_frame_size();
+        cfg.camera = cfg.camera.resolve(w, h);
+        tracing::info!(
+            hfov_deg = cfg.camera.hfov_deg,
+            fx = cfg.camera.fx,
+            cx = cfg.camera.cx,
+            cy = cfg.camera.cy,
+            "camera.intrinsics = \"fov\": a pinhole at the source's {w}x{h}"
+        );
+    }
     let publisher = start_publisher(&cfg, &args, source.as_ref())?;
     let igtl = start_igtl(&cfg, &args, source.as_ref())?;
     let viewer = start_viewer(&cfg, &args, source.as_ref())?;
     let foxglove = start_foxglove(&cfg, &args, source.as_ref())?;
+    let poses = match &args.poses_out {
+        Some(path) => Some(super::poses::PoseWriter::create(path, source.item_names())?),
+        None => None,
+    };
     let (source, recording) = with_recording(&cfg, source)?;
     tracing::info!(config = %args.config.display(), source = source.name(), lockstep = cfg.pipeline.lockstep, "starting");
     let standard = endo_graph::standard_pipeline(&cfg, source)?;
@@ -302,6 +334,9 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     if let Some(f) = &foxglove {
         chunk_sinks.push(f.chunk_sink());
         frame_sinks.push(f.frame_sink());
+    }
+    if let Some(p) = &poses {
+        frame_sinks.push(p.sink());
     }
     if let Some(m) = &mapping
         && !chunk_sinks.is_empty()
@@ -357,6 +392,16 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     if let Some(r) = &recording {
         println!("record: {r}");
     }
+    let poses_error = match (poses, &args.poses_out) {
+        (Some(p), Some(path)) => match p.finish() {
+            Ok(r) => {
+                println!("poses: {r} in {}", path.display());
+                None
+            }
+            Err(e) => Some(e),
+        },
+        _ => None,
+    };
     if let (Some(path), Some(m)) = (&args.mesh_out, &map_state) {
         endo_map::encode::write_file(path, &m.chunk_list())?;
         tracing::info!(file = %path.display(), chunks = m.chunks.len(), "mesh written");
@@ -374,6 +419,11 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         let json = serde_json::to_string_pretty(&value)?;
         std::fs::write(path, json).with_context(|| format!("cannot write {}", path.display()))?;
         tracing::info!(file = %path.display(), "statistics written");
+    }
+    if let Some(e) = poses_error {
+        // The mesh and the statistics above are written; the poses are not all on disk.
+        eprintln!("error: {e:#}");
+        return Ok(ExitCode::from(1));
     }
     if !report.panicked.is_empty() {
         eprintln!("error: {} panicked (the log above says where); the run is incomplete", report.panicked.join(", "));

@@ -435,6 +435,9 @@ impl<S: FrameSource> FrameSource for RecordingSource<S> {
     fn nominal_fps(&self) -> Option<f64> {
         self.inner.nominal_fps()
     }
+    fn item_names(&self) -> Option<Vec<String>> {
+        self.inner.item_names()
+    }
 
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
         let filled = self.inner.fill(seq, frame)?;

@@ -252,6 +252,15 @@ impl FrameSource for ReplaySource {
         self.stop = Some(stop);
     }
 
+    fn item_names(&self) -> Option<Vec<String>> {
+        Some(
+            self.files
+                .iter()
+                .map(|f| f.file_name().map_or_else(|| f.display().to_string(), |n| n.to_string_lossy().into_owned()))
+                .collect(),
+        )
+    }
+
     fn fill(&mut self, seq: u64, frame: &mut Frame) -> Result<Filled, SourceError> {
         if self.next >= self.files.len() {
             if !self.looping {
@@ -267,6 +276,7 @@ impl FrameSource for ReplaySource {
         }
         let i = self.next;
         self.next += 1;
+        frame.source_item = u32::try_from(i).ok();
         frame.stamp.t_source_s = seq as f64 / self.fps;
         if let Some(times) = &self.times_ns {
             // Recorded gaps longer than `max_gap` are played `max_gap` long.

@@ -239,6 +239,9 @@ pub struct Frame {
     pub pose: PoseEstimate,
     /// Depth from a depth network, when a depth stage runs; empty otherwise.
     pub depth: DepthMap,
+    /// Which item of the source this frame is, when the source has named items: the index of
+    /// the file in a replay's list ([`crate::source::FrameSource::item_names`]); `None` else.
+    pub source_item: Option<u32>,
 }
 
 impl Frame {
@@ -256,6 +259,7 @@ impl Frame {
             truth: GroundTruth::with_capacity(if ground_truth { px } else { 0 }),
             pose: PoseEstimate::default(),
             depth: DepthMap::default(),
+            source_item: None,
         }
     }
 
@@ -275,6 +279,7 @@ impl Frame {
         self.truth.valid = false;
         self.pose = PoseEstimate::default();
         self.depth.valid = false;
+        self.source_item = None;
     }
 }
 

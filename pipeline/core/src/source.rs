@@ -95,6 +95,12 @@ pub trait FrameSource: Send {
             Pacing::Device => None,
         }
     }
+    /// The names of the source's items (a replay's file names, in playing order), asked once
+    /// before the first frame; frames then carry their item's index in
+    /// [`crate::frame::Frame::source_item`]. `None` for sources without named items.
+    fn item_names(&self) -> Option<Vec<String>> {
+        None
+    }
 }
 
 impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
@@ -124,5 +130,8 @@ impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
     }
     fn nominal_fps(&self) -> Option<f64> {
         (**self).nominal_fps()
+    }
+    fn item_names(&self) -> Option<Vec<String>> {
+        (**self).item_names()
     }
 }

@@ -4,16 +4,20 @@
 //! Metrics: [`trajectory`] (ATE after alignment, RPE), [`surface`] (accuracy, completeness,
 //! Chamfer distance, F-score against a reference surface), [`image_quality`] (PSNR and SSIM on
 //! the Y channel). Runs, each with the arguments of its `endo-edge` command: [`odo`]
-//! (`odo-eval`), [`mesh`] (`mesh-export`, `mesh-eval`), [`sr`] (`sr-eval`). They run the
+//! (`odo-eval`), [`mesh`] (`mesh-export`, `mesh-eval`), [`sr`] (`sr-eval`), [`depth`] (`depth`:
+//! a depth network on a folder of frames) and [`photo`] (`photo-eval`: depth and poses checked
+//! on video by warping frames, where there is no ground truth). They run the
 //! standard pipeline on the simulator in lockstep ([`sim_source`]), so a seed gives the same
 //! figures every time.
 //!
 //! Being the runs behind commands, they report with `anyhow` like the binary does.
 #![forbid(unsafe_code)]
 
+pub mod depth;
 pub mod image_quality;
 pub mod mesh;
 pub mod odo;
+pub mod photo;
 pub mod sr;
 pub mod surface;
 pub mod trajectory;

@@ -126,6 +126,14 @@ pub struct StandardPipeline {
 pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> Result<StandardPipeline, GraphError> {
     let (w, h) = source.max_frame_size();
     let truth = source.provides_ground_truth();
+    // `camera.intrinsics = "fov"` becomes the pinhole of that field of view at the source's size.
+    let resolved;
+    let cfg = if cfg.camera.intrinsics == IntrinsicsSource::Fov {
+        resolved = config::Config { camera: cfg.camera.resolve(w, h), ..cfg.clone() };
+        &resolved
+    } else {
+        cfg
+    };
     let rings = &cfg.pipeline.rings;
     let mut b =
         PipelineBuilder::new(source).pool_frames(cfg.pipeline.pool_frames).lockstep(cfg.pipeline.lockstep).stage(

@@ -56,7 +56,8 @@ fn fill(kf: &mut Keyframe, frame: &Frame, s: &Sources, first_truth: Option<&nalg
     let camera = match s.intrinsics {
         IntrinsicsSource::Source if frame.truth.valid => CameraModel::pinhole(&frame.truth.intrinsics),
         IntrinsicsSource::Source => return false,
-        IntrinsicsSource::Config => s.camera,
+        // `fov` was resolved to `config` values when the pipeline was built.
+        IntrinsicsSource::Config | IntrinsicsSource::Fov => s.camera,
     };
     let (src, dw, dh): (&[f32], u32, u32) = match s.depth {
         DepthKind::Truth if frame.truth.valid => (&frame.truth.depth_mm, rw, rh),
