@@ -1,0 +1,207 @@
+#!/usr/bin/env python3
+"""Depth maps and camera motion from endo-edge against a structure-from-motion reconstruction.
+
+Real endoscopic video has no dense ground truth; a structure-from-motion (SfM) reconstruction
+gives sparse points and camera poses up to one unknown scale. This script measures, on such a
+sequence in the layout of the sinus endoscopy data of DenseDescriptorLearning-Pytorch
+(`motion.yaml`, `structure.ply`, `view_indexes_per_point`, `visible_view_indexes`,
+`camera_intrinsics_per_view`, frames named `<frame number>.jpg`):
+
+- depth: for every frame, the SfM points seen in it are projected with the SfM pose; the depth of
+  `endo-edge depth`'s PNG at those pixels, scaled per frame by the ratio of medians, gives AbsRel
+  (mean |d - z| / z); the same for a constant depth (the median of the SfM depths), the baseline
+  any useful depth must beat;
+- motion: the positions of `endo-edge run --poses-out` against the SfM camera centres after a
+  similarity alignment (Umeyama): ATE RMSE in SfM units and as a fraction of the SfM path length,
+  beside the same figure for a camera that does not move; and the fraction of frames tracked.
+
+Usage:
+  python eval_sfm.py --seq SEQ_DIR [--depth DEPTH_DIR] [--poses POSES.txt] [--json]
+"""
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+
+import numpy as np
+from PIL import Image
+
+
+def fail(msg):
+    print(f"eval_sfm: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+def read_motion(path):
+    """world_from_camera per visible view: list of (R 3x3, t 3)."""
+    poses, cur, block = [], {}, None
+    for line in path.read_text().splitlines():
+        s = line.strip()
+        if s.startswith("poses[") and s.endswith(":") and "]" in s and not s.startswith("poses[]"):
+            if cur:
+                poses.append(cur)
+            cur, block = {}, None
+        elif s in ("position:", "orientation:"):
+            block = s[:-1]
+        elif block and ":" in s:
+            k, v = s.split(":", 1)
+            cur[(block, k.strip())] = float(v)
+    if cur:
+        poses.append(cur)
+    out = []
+    for p in poses:
+        try:
+            t = np.array([p[("position", a)] for a in "xyz"])
+            qx, qy, qz, qw = (p[("orientation", a)] for a in "xyzw")
+        except KeyError:
+            fail(f"{path}: a pose without position or orientation")
+        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
+        r = np.array([
+            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+        ])
+        out.append((r, t))
+    return out
+
+
+def read_points(path):
+    lines = path.read_text().splitlines()
+    try:
+        end = lines.index("end_header")
+        count = next(int(l.split()[2]) for l in lines[:end] if l.startswith("element vertex"))
+    except (ValueError, StopIteration):
+        fail(f"{path}: not an ASCII PLY with vertices")
+    pts = np.array([[float(v) for v in l.split()[:3]] for l in lines[end + 1:end + 1 + count]])
+    if pts.shape != (count, 3):
+        fail(f"{path}: {len(pts)} vertices of the {count} announced")
+    return pts
+
+
+def read_visibility(path, n_points):
+    """Per point, the frame numbers that see it (a negative line starts the next point)."""
+    seen, k = [[] for _ in range(n_points)], -1
+    for line in path.read_text().split():
+        v = int(float(line))
+        if v < 0:
+            k += 1
+        elif 0 <= k < n_points:
+            seen[k].append(v)
+    return seen
+
+
+def umeyama(src, dst):
+    """Similarity (s, R, t) minimising |dst - (s R src + t)|."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    u, d, vt = np.linalg.svd(cov)
+    e = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2, 2] = -1
+    r = u @ e @ vt
+    var = (a * a).sum() / len(src)
+    s = np.trace(np.diag(d) @ e) / var if var > 0 else 1.0
+    return s, r, mu_d - s * r @ mu_s
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seq", required=True, type=pathlib.Path)
+    ap.add_argument("--depth", type=pathlib.Path, help="endo-edge depth output (16-bit PNGs, 0.01 mm)")
+    ap.add_argument("--poses", type=pathlib.Path, help="endo-edge run --poses-out file (TUM, names)")
+    ap.add_argument("--min-points", type=int, default=20, help="SfM points a frame needs to be scored")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    seq = args.seq
+    for name in ("motion.yaml", "structure.ply", "view_indexes_per_point", "visible_view_indexes", "camera_intrinsics_per_view"):
+        if not (seq / name).is_file():
+            fail(f"--seq {seq}: no {name}")
+    views = [int(float(v)) for v in (seq / "visible_view_indexes").read_text().split()]
+    poses = read_motion(seq / "motion.yaml")
+    if len(poses) < len(views):
+        fail(f"{seq / 'motion.yaml'}: {len(poses)} poses for {len(views)} visible views")
+    f, cx, cy = (float(v) for v in (seq / "camera_intrinsics_per_view").read_text().split()[:3])
+    result = {"sequence": str(seq), "views": len(views), "intrinsics": {"f": f, "cx": cx, "cy": cy}}
+
+    if args.depth:
+        pts = read_points(seq / "structure.ply")
+        seen = read_visibility(seq / "view_indexes_per_point", len(pts))
+        per_view = {v: [] for v in views}
+        for k, vs in enumerate(seen):
+            for v in vs:
+                if v in per_view:
+                    per_view[v].append(k)
+        ours, const, used, points = [], [], 0, 0
+        for i, v in enumerate(views):
+            png = args.depth / f"{v:08d}.png"
+            if not png.is_file() or len(per_view[v]) < args.min_points:
+                continue
+            d = np.asarray(Image.open(png), dtype=np.float64) / 100.0
+            r, t = poses[i]
+            xc = (pts[per_view[v]] - t) @ r  # camera_from_world = R^T (X - t)
+            z = xc[:, 2]
+            keep = z > 1e-9
+            u = np.round(f * xc[keep, 0] / z[keep] + cx).astype(int)
+            w = np.round(f * xc[keep, 1] / z[keep] + cy).astype(int)
+            z = z[keep]
+            inside = (u >= 0) & (w >= 0) & (u < d.shape[1]) & (w < d.shape[0])
+            u, w, z = u[inside], w[inside], z[inside]
+            dd = d[w, u]
+            ok = dd > 0
+            if ok.sum() < args.min_points:
+                continue
+            z, dd = z[ok], dd[ok]
+            s = np.median(z) / np.median(dd)
+            ours.append(float(np.mean(np.abs(s * dd - z) / z)))
+            const.append(float(np.mean(np.abs(np.median(z) - z) / z)))
+            used += 1
+            points += len(z)
+        if used == 0:
+            fail(f"--depth {args.depth}: no frame with {args.min_points} SfM points inside a depth map")
+        result["depth"] = {"frames": used, "points": points, "abs_rel": float(np.mean(ours)),
+                           "abs_rel_constant": float(np.mean(const))}
+
+    if args.poses:
+        ours = {}
+        for n, line in enumerate(args.poses.read_text().splitlines(), 1):
+            if not line.strip() or line.startswith("#"):
+                continue
+            c = line.split()
+            if len(c) != 8:
+                fail(f"--poses {args.poses} line {n}: expected `frame tx ty tz qx qy qz qw`")
+            ours[pathlib.Path(c[0]).stem] = np.array([float(x) for x in c[1:4]])
+        keys = [(i, v) for i, v in enumerate(views) if f"{v:08d}" in ours]
+        if len(keys) < 3:
+            fail(f"--poses {args.poses}: {len(keys)} frames in common with the SfM views")
+        src = np.array([ours[f"{v:08d}"] for _, v in keys])
+        dst = np.array([poses[i][1] for i, _ in keys])
+        s, r, t = umeyama(src, dst)
+        err = dst - (s * (r @ src.T).T + t)
+        ate = float(np.sqrt((err * err).sum(1).mean()))
+        still = float(np.sqrt(((dst - dst.mean(0)) ** 2).sum(1).mean()))
+        all_dst = np.array([poses[i][1] for i in range(len(views))])
+        path = float(np.linalg.norm(np.diff(all_dst, axis=0), axis=1).sum())
+        result["motion"] = {"frames": len(views), "tracked": len(keys), "tracked_fraction": len(keys) / len(views),
+                            "ate_sfm_units": ate, "ate_still_camera": still, "sfm_path_length": path,
+                            "ate_fraction_of_path": ate / path if path > 0 else float("nan"),
+                            "still_fraction_of_path": still / path if path > 0 else float("nan"), "scale": s}
+
+    if "depth" in result:
+        d = result["depth"]
+        print(f"depth: {d['frames']} frames, {d['points']} SfM points: AbsRel {d['abs_rel']:.3f} after per-frame median "
+              f"scaling (a constant depth: {d['abs_rel_constant']:.3f})")
+    if "motion" in result:
+        m = result["motion"]
+        print(f"motion: {m['tracked']} of {m['frames']} frames tracked ({100 * m['tracked_fraction']:.1f}%); ATE after "
+              f"similarity alignment {m['ate_sfm_units']:.4f} SfM units = {100 * m['ate_fraction_of_path']:.1f}% of the "
+              f"path ({m['sfm_path_length']:.3f}); a still camera: {100 * m['still_fraction_of_path']:.1f}%")
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

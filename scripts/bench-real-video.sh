@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Depth, tracking and geometry on real video, for each depth network given, in one command:
+#   sinus endoscopy with structure from motion (DenseDescriptorLearning-Pytorch at c50cbf1,
+#   models/MANIFEST.toml; fetch it yourself and pass its sequence folder):
+#     - `endo-edge depth` -> AbsRel at the SfM points after per-frame median scaling, beside a
+#       constant depth (models/depth/eval_sfm.py);
+#     - `endo-edge run --lockstep --poses-out` on the 1920x1080 frames (the sequence's own
+#       intrinsics) -> tracked fraction, ATE after similarity alignment against the SfM camera
+#       centres, as a fraction of the path, beside a still camera;
+#     - `endo-edge photo-eval --gap 3` on the same run;
+#   the real phantom frames (../shared/data): tracked fraction and `photo-eval --gap 3`.
+# Needs numpy and pillow in $PYTHON (default python3; models/requirements.txt pins them).
+# Usage: scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]
+#        (default: the shipped depth network; name your own exports to compare them in one run)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+seq=${1:?usage: scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]}
+shift
+models=("$@")
+[ ${#models[@]} -gt 0 ] || models=(models/depth/depth-sim-w8-160x120.onnx)
+py=${PYTHON:-python3}
+cargo build -q --release -p firmware-app
+bin=target/release/endo-edge
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+
+# The sequence's frames as a folder of their own, and its intrinsics in a configuration.
+mkdir -p "$tmp/frames"
+ln -s "$(cd "$seq" && pwd)"/*.jpg "$tmp/frames/"
+read -r f cx cy < <(head -3 "$seq/camera_intrinsics_per_view" | tr '\n' ' '; echo)
+phantom=../shared/data/phantom-bowel-320x240
+
+for model in "${models[@]}"; do
+    name=$(basename "$model" .onnx)
+    echo "== $name"
+    sed -e "s|^intrinsics = \"fov\".*|intrinsics = \"config\"\nfx = $f\nfy = $f\ncx = $cx\ncy = $cy|" \
+        -e 's|^hfov_deg.*||' -e "s|^kind = \"model\"|kind = \"model\"\nmodel = \"$model\"|" \
+        config/replay-real.toml > "$tmp/sinus.toml"
+    sed -e "s|^kind = \"model\"|kind = \"model\"\nmodel = \"$model\"|" config/replay-real.toml > "$tmp/phantom.toml"
+    # Your own exports are not in models/MANIFEST.toml: allowed here, with the loader's warning.
+    printf '\n[models]\nallow_unlisted = true\n' | tee -a "$tmp/sinus.toml" >> "$tmp/phantom.toml"
+    "$bin" depth --config "$tmp/sinus.toml" --images "$tmp/frames" --out "$tmp/depth-$name" | sed 's/^/sinus /'
+    "$bin" run --config "$tmp/sinus.toml" --replay-dir "$tmp/frames" --lockstep --no-publish \
+        --poses-out "$tmp/poses-$name.txt" 2>/dev/null | grep -E "^tracking:|frames in" | sed 's/^/sinus /'
+    "$py" models/depth/eval_sfm.py --seq "$seq" --depth "$tmp/depth-$name" --poses "$tmp/poses-$name.txt" | sed 's/^/sinus /'
+    "$bin" photo-eval --config "$tmp/sinus.toml" --images "$tmp/frames" --depth "$tmp/depth-$name" \
+        --poses "$tmp/poses-$name.txt" --gap 3 | sed 's/^/sinus /'
+    "$bin" depth --config "$tmp/phantom.toml" --images "$phantom" --out "$tmp/pdepth-$name" > /dev/null
+    "$bin" run --config "$tmp/phantom.toml" --lockstep --no-publish --poses-out "$tmp/pposes-$name.txt" 2>/dev/null \
+        | grep -E "^tracking:" | sed 's/^/phantom /'
+    "$bin" photo-eval --config "$tmp/phantom.toml" --images "$phantom" --depth "$tmp/pdepth-$name" \
+        --poses "$tmp/pposes-$name.txt" --gap 3 | sed 's/^/phantom /'
+done
