@@ -37,15 +37,29 @@ fn small_config(dir: &Path, extra: &str) -> PathBuf {
     path
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
+/// Every line `out` writes, sent as it comes; the thread returns all of them once `out` closes.
+fn forward_lines(
+    out: impl std::io::Read + Send + 'static,
+) -> (std::sync::mpsc::Receiver<String>, std::thread::JoinHandle<String>) {
+    use std::io::BufRead;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let handle = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+            all.push_str(&line);
+            all.push('\n');
+            let _ = tx.send(line);
+        }
+        all
+    });
+    (rx, handle)
 }
 
 #[test]
 fn run_publishes_and_subscribe_writes_the_map_trajectory_and_latency() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let cfg = small_config(tmp.path(), "");
-    let port = free_port();
+    let port = tests::free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let out = tmp.path().join("received");
     let sub = bin()
@@ -454,9 +468,10 @@ fn run_serves_openigtlink_and_refuses_it_beyond_loopback_without_consent() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let cfg = small_config(tmp.path(), "");
     let stats = tmp.path().join("stats.json");
-    let port = free_port();
-    let child = bin()
-        .args(["run", "--seconds", "4", "--igtl-listen", &format!("127.0.0.1:{port}"), "--config"])
+    // Port 0: the server takes one the system picks and prints it, so no other test's listener
+    // (zenoh binds port 0 too) can take it between choosing and binding.
+    let mut child = bin()
+        .args(["run", "--seconds", "4", "--igtl-listen", "127.0.0.1:0", "--config"])
         .arg(&cfg)
         .arg("--stats-json")
         .arg(&stats)
@@ -464,14 +479,23 @@ fn run_serves_openigtlink_and_refuses_it_beyond_loopback_without_consent() {
         .stderr(Stdio::piped())
         .spawn()
         .expect("runs");
-    let t0 = Instant::now();
-    let mut stream = loop {
-        match std::net::TcpStream::connect(("127.0.0.1", port)) {
-            Ok(s) => break s,
-            Err(_) if t0.elapsed() < Duration::from_secs(30) => std::thread::sleep(Duration::from_millis(20)),
-            Err(e) => panic!("the OpenIGTLink port never opened: {e}"),
+    let (lines, stdout_reader) = forward_lines(child.stdout.take().expect("stdout"));
+    let prefix = "OpenIGTLink: listening on ";
+    let addr = loop {
+        match lines.recv_timeout(Duration::from_secs(60)) {
+            Ok(l) if l.starts_with(prefix) => {
+                break l[prefix.len()..].split_whitespace().next().unwrap_or_default().to_string();
+            }
+            Ok(_) => {}
+            Err(e) => {
+                let out = child.wait_with_output().expect("ends");
+                panic!("no listening line ({e}): {}", String::from_utf8_lossy(&out.stderr));
+            }
         }
     };
+    let addr: std::net::SocketAddr = addr.parse().unwrap_or_else(|e| panic!("{addr}: {e}"));
+    assert!(addr.ip().is_loopback() && addr.port() != 0, "the chosen port is printed: {addr}");
+    let mut stream = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("{addr}: {e}"));
     stream.set_read_timeout(Some(Duration::from_secs(20))).expect("timeout");
     let (mut transforms, mut last_status) = (0, None);
     loop {
@@ -491,8 +515,8 @@ fn run_serves_openigtlink_and_refuses_it_beyond_loopback_without_consent() {
     }
     let out = child.wait_with_output().expect("ends");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains(&format!("OpenIGTLink: listening on 127.0.0.1:{port}")), "{stdout}");
+    let stdout = stdout_reader.join().expect("stdout reader");
+    assert!(stdout.contains(&format!("igtl {addr}: ")), "the report names the address: {stdout}");
     assert!(transforms >= 30, "poses at the frame rate: {transforms}");
     let last = last_status.expect("status messages");
     assert_eq!(last.code, codec::status_code::SHUTTING_DOWN, "{last:?}");

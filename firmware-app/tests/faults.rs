@@ -150,7 +150,7 @@ fn an_unlisted_model_is_refused_unless_allowed() {
 #[test]
 fn listening_beyond_loopback_without_tls_is_refused_unless_allowed() {
     let tmp = tempfile::tempdir().expect("tempdir");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("port");
+    let port = tests::free_port();
     let listen = format!("tcp/0.0.0.0:{port}");
     let args = ["run", "--lockstep", "--frames", "3", "--zenoh-listen", &listen];
     let (code, err) = run_with(&args, &config(tmp.path(), ""));
@@ -185,7 +185,7 @@ fn a_config_over_the_memory_limit_is_refused_at_check_and_at_start() {
 #[test]
 fn without_its_router_the_appliance_runs_and_says_no_router() {
     let tmp = tempfile::tempdir().expect("tempdir");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("port");
+    let port = tests::free_port();
     let zenoh = write(
         &tmp.path().join("client.json5"),
         &format!(

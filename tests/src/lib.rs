@@ -46,12 +46,21 @@ impl Stage for SlowStage {
     }
 }
 
-/// A TCP port on 127.0.0.1 that was free a moment ago (for one test's zenoh session).
+/// A TCP port on 127.0.0.1 that is free now, for a test that must name a port before the process
+/// that listens on it starts. It is drawn below Linux's ephemeral range (32768 up), which every
+/// `:0` listener of the tests running beside it draws from (zenoh's among them), so none of those
+/// can take it in the meantime.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+    let mut x = nanos ^ std::process::id().rotate_left(16);
+    for _ in 0..1000 {
+        x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        let port = u16::try_from(20_000 + (x >> 8) % 12_000).expect("below 32000");
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
+    panic!("no free loopback port in 20000..32000")
 }
 
 /// The default publisher zenoh configuration (loopback peer, no multicast), listening on `port`,
