@@ -97,6 +97,14 @@ pub fn estimate(cfg: &Config) -> Estimate {
     }
     if cfg.enhancer.kind == EnhancerKind::OmdfSr {
         parts.push(Part { what: "SR model", keys: "enhancer.model", bytes: model(&cfg.enhancer.model) });
+        if cfg.sr_in_background() {
+            // Each job holds the plain texture and the refined one.
+            parts.push(Part {
+                what: "SR texture jobs",
+                keys: "enhancer.queue, source.width, source.height, enhancer.scale",
+                bytes: (cfg.enhancer.queue.clamp(1, 8) as u64 + 2) * (px * 3 + px * 3 * scale * scale),
+            });
+        }
     }
     parts.sort_by_key(|p| std::cmp::Reverse(p.bytes));
     Estimate { parts }

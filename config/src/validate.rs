@@ -130,6 +130,7 @@ fn enhancer_and_lens(cfg: &Config, p: &mut Problems) {
     p.range("enhancer.every_nth", e.every_nth, 1, 1000);
     p.range("enhancer.overlap", e.overlap, 0, 32);
     p.range("enhancer.threads", e.threads, 1, 16);
+    p.range("enhancer.queue", e.queue, 1, 8);
     if e.kind == EnhancerKind::OmdfSr && e.model.as_os_str().is_empty() {
         p.push("enhancer.model", &"(empty)", "an ONNX file of OmDF-SR when enhancer.kind = \"omdf-sr\"");
     }

@@ -84,6 +84,10 @@ pub fn status_json(
             "fused": get(&m.fused), "skipped": get(&m.skipped), "chunks": get(&m.chunks),
             "vertices": get(&m.vertices), "blocks": get(&m.blocks),
         })),
+        "enhancer": parts.map.filter(|m| m.refining.load(std::sync::atomic::Ordering::Relaxed)).map(|m| serde_json::json!({
+            "queued": get(&m.sr_queued), "refined": get(&m.sr_applied), "skipped": get(&m.sr_skipped),
+            "unused": get(&m.sr_unused), "failed": get(&m.sr_failed), "last_ms": get(&m.sr_last_us) as f64 / 1e3,
+        })),
         "publish": parts.publisher.map(|p| p.report()),
         "network": parts.publisher.map(|p| serde_json::json!({ "peers": p.peers(), "routers": p.routers(), "state": p.network() })),
         "igtl": parts.igtl,

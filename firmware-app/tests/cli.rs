@@ -462,6 +462,44 @@ fn sr_eval_prints_psnr_and_ssim_per_image_and_as_json() {
 }
 
 #[test]
+fn run_refines_keyframe_textures_with_omdf_sr_off_the_frame_path() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let cfg = small_config(tmp.path(), "[enhancer]\nkind = \"omdf-sr\"\n");
+    let stats = tmp.path().join("stats.json");
+    let mesh = tmp.path().join("mesh.glb");
+    let out = bin()
+        .args(["run", "--frames", "40", "--lockstep", "--no-publish", "--config"])
+        .arg(&cfg)
+        .arg("--stats-json")
+        .arg(&stats)
+        .arg("--mesh-out")
+        .arg(&mesh)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    // No enhance stage in the frame pipeline: the network runs beside the mapper.
+    let stages: Vec<&str> =
+        json["stages"].as_array().expect("stages").iter().filter_map(|s| s["name"].as_str()).collect();
+    assert!(!stages.iter().any(|s| s.starts_with("enhance")), "{stages:?}");
+    let map = &json["map"];
+    let r = &map["refiner"];
+    assert!(r["name"].as_str().is_some_and(|n| n.starts_with("omdf-sr x2")), "{r}");
+    let queued = r["queued"].as_u64().expect("queued");
+    assert!(queued >= 1 && queued == map["handed_over"].as_u64().expect("handed over"), "{map}");
+    // Lockstep: every keyframe's texture refined, nothing skipped.
+    assert_eq!(r["applied"].as_u64(), Some(queued), "{r}");
+    assert_eq!((r["skipped"].as_u64(), r["failed"].as_u64()), (Some(0), Some(0)), "{r}");
+    assert!(r["compute_ms"]["p50"].as_f64().is_some_and(|v| v > 0.0), "{r}");
+    // Chunks were emitted again with the refined textures.
+    let (emitted, chunks) = (map["chunks_emitted"].as_u64().unwrap_or(0), map["chunks"].as_u64().unwrap_or(0));
+    assert!(chunks >= 1 && emitted > chunks, "{map}");
+    assert!(stdout.contains("textures refined of"), "{stdout}");
+    assert!(std::fs::metadata(&mesh).is_ok_and(|m| m.len() > 1000));
+}
+
+#[test]
 fn run_serves_openigtlink_and_refuses_it_beyond_loopback_without_consent() {
     use endo_igtl::codec::{self, Header, Status};
     use std::io::Read;

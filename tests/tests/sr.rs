@@ -157,28 +157,24 @@ fn tiles_on_two_threads_give_the_one_thread_image_and_state() {
 }
 
 #[test]
-fn the_pipeline_super_resolves_keyframes_with_the_omdf_sr_enhancer() {
+fn the_pipeline_super_resolves_keyframe_textures_beside_the_mapper() {
     let mut cfg = tests::small_sim_config(160, 128);
     cfg.pipeline.lockstep = true;
     cfg.enhancer.kind = EnhancerKind::OmdfSr;
     cfg.enhancer.model = repo().join(LITE_INT8);
+    assert!(cfg.sr_in_background());
     let std = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("starts with the network");
     let mapper = std.mapping.expect("map");
-    // Per keyframe: preprocessed width and height, enhanced width and height.
-    type Seen = std::sync::Arc<std::sync::Mutex<Vec<(u32, u32, u32, u32)>>>;
-    let enhanced: Seen = std::sync::Arc::default();
-    let seen = std::sync::Arc::clone(&enhanced);
+    // Per keyframe: preprocessed width and height; the frame itself is not enhanced.
+    type Seen = std::sync::Arc<std::sync::Mutex<Vec<(u64, u32, u32, bool)>>>;
+    let keyframes: Seen = std::sync::Arc::default();
+    let seen = std::sync::Arc::clone(&keyframes);
     let report = std
         .builder
         .max_frames(Some(40))
         .sink(Box::new(move |f: &endo_core::frame::Frame| {
             if f.pose.keyframe {
-                seen.lock().expect("lock").push((
-                    f.pre.width(),
-                    f.pre.height(),
-                    f.enhanced.width(),
-                    f.enhanced.height(),
-                ));
+                seen.lock().expect("lock").push((f.stamp.seq, f.pre.width(), f.pre.height(), f.enhanced.is_empty()));
             }
         }))
         .start()
@@ -187,14 +183,52 @@ fn the_pipeline_super_resolves_keyframes_with_the_omdf_sr_enhancer() {
     let state = mapper.join().expect("mapper");
     assert_eq!(report.completed, 40);
     let names: Vec<&str> = report.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(!names.iter().any(|n| n.starts_with("enhance")), "no enhancer on the frame path: {names:?}");
+    let seen = keyframes.lock().expect("lock").clone();
+    assert!(!seen.is_empty() && seen.iter().all(|k| k.3), "{seen:?}");
+    let r = state.report.refiner.clone().expect("the refiner's report");
+    assert!(state.report.fused >= 1 && r.applied == state.report.fused && r.queued == r.applied, "{r:?}");
+    // Every held keyframe's texture is the network's: its preprocessed image, twice as large.
+    for (_, k) in state.keyframes.held() {
+        let &(_, pw, ph, _) = seen.iter().find(|s| s.0 == k.stamp.seq).expect("a keyframe the sink saw");
+        assert!(k.enhanced && (k.texture.width(), k.texture.height()) == (2 * pw, 2 * ph), "{}", k.id);
+        assert_eq!(k.mapping.scale, 2.0);
+    }
+}
+
+#[test]
+fn every_nth_frame_is_super_resolved_on_the_frame_path() {
+    let mut cfg = tests::small_sim_config(160, 128);
+    cfg.pipeline.lockstep = true;
+    cfg.enhancer.kind = EnhancerKind::OmdfSr;
+    cfg.enhancer.select = config::EnhanceSelect::EveryNth;
+    cfg.enhancer.every_nth = 10;
+    cfg.enhancer.model = repo().join(LITE_INT8);
+    assert!(!cfg.sr_in_background());
+    let std = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("starts with the network");
+    let mapper = std.mapping.expect("map");
+    type Seen = std::sync::Arc<std::sync::Mutex<Vec<(u64, u32, u32, u32, u32)>>>;
+    let enhanced: Seen = std::sync::Arc::default();
+    let seen = std::sync::Arc::clone(&enhanced);
+    let report = std
+        .builder
+        .max_frames(Some(40))
+        .sink(Box::new(move |f: &endo_core::frame::Frame| {
+            if !f.enhanced.is_empty() {
+                let e = &f.enhanced;
+                seen.lock().expect("lock").push((f.stamp.seq, f.pre.width(), f.pre.height(), e.width(), e.height()));
+            }
+        }))
+        .start()
+        .expect("runs")
+        .join();
+    let _ = mapper.join().expect("mapper");
+    let names: Vec<&str> = report.stages.iter().map(|s| s.name.as_str()).collect();
     assert!(names.contains(&"enhance-omdf-sr"), "{names:?}");
     let sizes = enhanced.lock().expect("lock").clone();
-    assert!(
-        // The preprocessed image (cropped to the optics' circle), twice as large.
-        !sizes.is_empty() && sizes.iter().all(|&(pw, ph, ew, eh)| pw > 0 && (ew, eh) == (2 * pw, 2 * ph)),
-        "{sizes:?}"
-    );
-    assert!(state.report.fused >= 1);
+    assert_eq!(sizes.iter().map(|s| s.0).collect::<Vec<_>>(), [0, 10, 20, 30], "{sizes:?}");
+    // The preprocessed image (cropped to the optics' circle), twice as large.
+    assert!(sizes.iter().all(|&(_, pw, ph, ew, eh)| pw > 0 && (ew, eh) == (2 * pw, 2 * ph)), "{sizes:?}");
 }
 
 #[test]

@@ -46,6 +46,12 @@ pub struct EnhancerConfig {
     /// Threads that run the tiles of an enhanced frame, 1 to 16, for `omdf-sr`; the image does
     /// not depend on it. Default 2.
     pub threads: u32,
+    /// `omdf-sr` on keyframes with the map on: the network runs in a thread of its own, off the
+    /// real-time path, and this many keyframe textures (1 to 8) may wait for it; when full, the
+    /// oldest waiting one is given up for the newest (counted) in real time, and the map stage
+    /// waits in lockstep. The keyframe's chunks are published at once with its plain texture and
+    /// again when the refined one is ready. Default 2.
+    pub queue: usize,
 }
 
 impl Default for EnhancerConfig {
@@ -58,6 +64,7 @@ impl Default for EnhancerConfig {
             model: PathBuf::from("models/omdf_sr/omdf-sr-lite-x2-248x328.onnx"),
             overlap: 8,
             threads: 2,
+            queue: 2,
         }
     }
 }

@@ -65,6 +65,18 @@ pub struct Config {
     pub limits: LimitsConfig,
 }
 
+impl Config {
+    /// True when the OmDF-SR network refines keyframe textures in a thread of its own, off the
+    /// real-time path (`enhancer.kind = "omdf-sr"`, `select = "keyframes"`, odometry and the map
+    /// on); otherwise an enhancer runs in the frame pipeline, on the frames it selects.
+    pub fn sr_in_background(&self) -> bool {
+        self.enhancer.kind == EnhancerKind::OmdfSr
+            && self.enhancer.select == EnhanceSelect::Keyframes
+            && self.odometry.enabled
+            && self.map.enabled
+    }
+}
+
 /// `[igtl]`
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]

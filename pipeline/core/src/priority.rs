@@ -60,6 +60,25 @@ pub fn enter_background(what: &str) {
     }
 }
 
+/// Moves the calling thread below the background class, to the lowest priority there is
+/// ([`MAX_NICE`]), for work that should only take what nothing else wants (the keyframe
+/// texture refiner: a second of network per keyframe that must not slow the mapper or a
+/// frame). With `pipeline.background_nice = 0` nothing changes, as for [`enter_background`].
+pub fn enter_idle(what: &str) {
+    if background_nice() == 0 {
+        return;
+    }
+    match lower_this_thread(MAX_NICE) {
+        Ok(()) => {
+            LOWERED.fetch_add(1, Ordering::Relaxed);
+        }
+        Err(e) => {
+            FAILED.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(thread = what, nice = MAX_NICE, "cannot lower the thread's priority: {e}");
+        }
+    }
+}
+
 /// How busy the real-time path is: a running mean of the tracker's time per frame, written by
 /// the tracker after every frame and read by background work that yields to it (fusion waits
 /// while it is above `map.yield_above_track_ms`).

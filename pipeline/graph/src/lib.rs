@@ -163,7 +163,12 @@ pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> 
     let mut mapping = None;
     if cfg.map.enabled && cfg.odometry.enabled {
         let scale = if cfg.enhancer.kind == EnhancerKind::None { 1 } else { cfg.enhancer.scale };
-        let (stage, handle) = endo_map::mapper(cfg, w, h, scale, w as usize * h as usize, Some(load))
+        let refiner: Option<Box<dyn endo_map::TextureRefiner>> = if cfg.sr_in_background() {
+            Some(Box::new(SrTextures { frames: load_sr(cfg)?, file: cfg.enhancer.model.clone() }))
+        } else {
+            None
+        };
+        let (stage, handle) = endo_map::mapper(cfg, w, h, scale, w as usize * h as usize, Some(load), refiner)
             .map_err(|source| PipelineError::Spawn { name: "mapper".into(), source })?;
         b = b.stage("map", rings.map.capacity, rings.map.when_full, Box::new(stage));
         mapping = Some(handle);
@@ -211,22 +216,46 @@ fn enhance_stage(cfg: &config::Config, b: PipelineBuilder, px: usize) -> Result<
         EnhancerKind::Bicubic => {
             Box::new(endo_enhance::BicubicEnhancer::new(e.scale, e.every_nth, px).on_keyframes(on_keyframes))
         }
+        // Off the real-time path: the mapper's refiner (see `standard_pipeline`).
+        EnhancerKind::OmdfSr if cfg.sr_in_background() => return Ok(b),
         EnhancerKind::OmdfSr => {
-            let net = models::SrNet::load(&e.model).map_err(GraphError::SrModel)?;
-            check_listed(cfg, "enhancer.model", &e.model, net.verified())?;
-            if net.scale() != e.scale {
-                return Err(GraphError::SrScale {
-                    file: e.model.clone(),
-                    model_scale: net.scale(),
-                    configured: e.scale,
-                });
-            }
-            let frames =
-                models::SrFrames::with_threads(net, e.overlap, e.threads as usize).map_err(GraphError::SrModel)?;
-            Box::new(endo_enhance::SrEnhancer::new(frames, e.every_nth).on_keyframes(on_keyframes))
+            Box::new(endo_enhance::SrEnhancer::new(load_sr(cfg)?, e.every_nth).on_keyframes(on_keyframes))
         }
     };
     Ok(b.max_scale(e.scale).stage("enhance", ring.capacity, ring.when_full, stage))
+}
+
+/// The configured OmDF-SR network, checked against the manifest and `enhancer.scale`.
+fn load_sr(cfg: &config::Config) -> Result<models::SrFrames, GraphError> {
+    let e = &cfg.enhancer;
+    let net = models::SrNet::load(&e.model).map_err(GraphError::SrModel)?;
+    check_listed(cfg, "enhancer.model", &e.model, net.verified())?;
+    if net.scale() != e.scale {
+        return Err(GraphError::SrScale { file: e.model.clone(), model_scale: net.scale(), configured: e.scale });
+    }
+    models::SrFrames::with_threads(net, e.overlap, e.threads as usize).map_err(GraphError::SrModel)
+}
+
+/// OmDF-SR as the mapper's texture refiner: keyframe textures super-resolved in a thread of
+/// their own, the DAFM state carried from keyframe to keyframe within a tracking segment.
+struct SrTextures {
+    frames: models::SrFrames,
+    file: PathBuf,
+}
+
+impl endo_map::TextureRefiner for SrTextures {
+    fn describe(&self) -> String {
+        format!("omdf-sr x{} ({})", self.frames.net().scale(), self.file.display())
+    }
+    fn scale(&self) -> u32 {
+        self.frames.net().scale()
+    }
+    fn refine(&mut self, rgb: &[u8], w: u32, h: u32, out: &mut [u8]) -> Result<(), String> {
+        self.frames.run(rgb, w, h, out).map_err(|e| e.to_string())
+    }
+    fn reset(&mut self) {
+        self.frames.reset();
+    }
 }
 
 #[cfg(test)]

@@ -322,6 +322,25 @@ impl KeyframeMap {
         self.spare = (0..self.slots.len()).find(|&i| !self.used[i]).unwrap_or(spare);
         Ok(Insertion { slot: spare, evicted })
     }
+
+    /// Gives the held keyframe of frame `seq` a new texture of the same crop, `scale` times the
+    /// raw resolution (a refined, super-resolved one). Returns its slot, or `None` when no held
+    /// keyframe is that frame.
+    pub fn replace_texture(
+        &mut self,
+        seq: u64,
+        texture: &RgbImage,
+        scale: u32,
+    ) -> Result<Option<usize>, endo_core::image::CapacityError> {
+        let Some(slot) = (0..self.slots.len()).find(|&i| self.used[i] && self.slots[i].stamp.seq == seq) else {
+            return Ok(None);
+        };
+        let k = &mut self.slots[slot];
+        k.texture.copy_from(texture)?;
+        k.mapping.scale = scale.max(1) as f32;
+        k.enhanced = true;
+        Ok(Some(slot))
+    }
 }
 
 #[cfg(test)]

@@ -20,7 +20,7 @@ pub mod mapper;
 pub mod volume;
 
 pub use keyframes::{Keyframe, KeyframeMap};
-pub use mapper::{ChunkSink, ChunkUpdate, MapCounters, MapStage, MapState, MapperHandle, mapper};
+pub use mapper::{ChunkSink, ChunkUpdate, MapCounters, MapStage, MapState, MapperHandle, TextureRefiner, mapper};
 pub use volume::{ChunkId, Mesh, Volume, VolumeParams};
 
 use endo_core::camera::CameraModel;

@@ -41,6 +41,8 @@ pub struct MapStage {
     pub(crate) lockstep: bool,
     /// The first frame's true pose (the world of `map.poses = "truth"`).
     pub(crate) first_truth: Option<nalgebra::Isometry3<f64>>,
+    /// The texture refiner's jobs, when one runs.
+    pub(crate) jobs: Option<Arc<super::refine::Jobs>>,
 }
 
 impl Drop for MapStage {
@@ -158,6 +160,9 @@ impl Stage for MapStage {
         }
         self.counters.handed_over.fetch_add(1, Ordering::Relaxed);
         inbox.wake.unpark();
+        if let Some(jobs) = &self.jobs {
+            jobs.submit(frame, self.lockstep, &self.counters);
+        }
         Ok(())
     }
 }

@@ -13,11 +13,13 @@
 //! chunk version (an empty mesh tells a subscriber to drop a chunk that no longer exists).
 
 mod inbox;
+mod refine;
 mod report;
 mod worker;
 
 pub use inbox::MapStage;
-pub use report::{LatencyMs, MapCounters, MapLatency, MapReport};
+pub use refine::TextureRefiner;
+pub use report::{LatencyMs, MapCounters, MapLatency, MapReport, RefinerReport};
 pub use worker::colour_from_keyframes;
 
 use crate::keyframes::{Keyframe, KeyframeMap};
@@ -114,6 +116,7 @@ impl MapState {
 /// The handle of a running mapper: counters, the chunk sink, and the final state.
 pub struct MapperHandle {
     thread: Option<JoinHandle<MapState>>,
+    refiner: Option<(JoinHandle<()>, Arc<refine::Jobs>)>,
     counters: Arc<MapCounters>,
     latency: Arc<Mutex<MapLatency>>,
     sink: Arc<Mutex<Option<ChunkSink>>>,
@@ -142,7 +145,16 @@ impl MapperHandle {
     pub fn join(mut self) -> Option<MapState> {
         self.inbox.closed.store(true, Ordering::Release);
         self.inbox.wake.unpark();
-        self.thread.take()?.join().ok()
+        let state = self.thread.take()?.join().ok();
+        if let Some((thread, jobs)) = self.refiner.take() {
+            // The mapper closed the jobs before it stopped; this covers a mapper that died.
+            jobs.closed.store(true, Ordering::Release);
+            jobs.wake_refiner.unpark();
+            if thread.join().is_err() {
+                tracing::error!("the texture refiner thread panicked; keyframes kept their plain textures");
+            }
+        }
+        state
     }
 }
 
@@ -150,11 +162,17 @@ impl Drop for MapperHandle {
     fn drop(&mut self) {
         self.inbox.closed.store(true, Ordering::Release);
         self.inbox.wake.unpark();
+        if let Some((_, jobs)) = &self.refiner {
+            jobs.closed.store(true, Ordering::Release);
+            jobs.wake_refiner.unpark();
+        }
     }
 }
 
 /// Builds the map stage and starts its mapper thread, for raw frames up to `max_w × max_h`,
-/// textures enhanced up to `max_scale` and depth maps up to `depth_px` values.
+/// textures enhanced up to `max_scale` and depth maps up to `depth_px` values. With a
+/// `refiner`, keyframe textures are refined in a thread of its own, `cfg.enhancer.queue` of them
+/// waiting at most (see [`TextureRefiner`]); its scale must not exceed `max_scale`.
 pub fn mapper(
     cfg: &Config,
     max_w: u32,
@@ -162,6 +180,7 @@ pub fn mapper(
     max_scale: u32,
     depth_px: usize,
     load: Option<Arc<endo_core::priority::TrackLoad>>,
+    refiner: Option<Box<dyn TextureRefiner>>,
 ) -> Result<(MapStage, MapperHandle), std::io::Error> {
     let raw_px = max_w as usize * max_h as usize;
     let texture_px = raw_px * (max_scale.max(1) as usize).pow(2);
@@ -182,6 +201,26 @@ pub fn mapper(
     });
     let counters = Arc::new(MapCounters::default());
     let latency = Arc::new(Mutex::new(MapLatency::default()));
+    let refiner_name = refiner.as_ref().map(|r| r.describe());
+    let mut refiner_thread = None;
+    let jobs = match refiner {
+        Some(r) => {
+            let scale = r.scale().clamp(1, max_scale.max(1));
+            let refiner_parker = Parker::new();
+            let jobs =
+                Arc::new(refine::Jobs::new(cfg.enhancer.queue, raw_px, scale, refiner_parker.unparker().clone()));
+            counters.refining.store(true, Ordering::Relaxed);
+            let (j, wake, c, l) =
+                (Arc::clone(&jobs), parker.unparker().clone(), Arc::clone(&counters), Arc::clone(&latency));
+            let thread = std::thread::Builder::new().name("enhancer".into()).spawn(move || {
+                endo_core::priority::enter_idle("enhancer");
+                refine::run_refiner(r, j, refiner_parker, wake, c, l);
+            })?;
+            refiner_thread = Some((thread, Arc::clone(&jobs)));
+            Some(jobs)
+        }
+        None => None,
+    };
     let sink: Arc<Mutex<Option<ChunkSink>>> = Arc::new(Mutex::new(None));
     let volume = Volume::new(VolumeParams::from_config(&cfg.mesh));
     // The map keeps depth at about half the raw resolution on each axis.
@@ -201,6 +240,10 @@ pub fn mapper(
         yield_to: load
             .filter(|_| !cfg.pipeline.lockstep && cfg.map.yield_above_track_ms > 0.0)
             .map(|l| (l, Duration::from_secs_f64(cfg.map.yield_above_track_ms / 1e3))),
+        jobs: jobs.clone(),
+        pending: Vec::with_capacity(cfg.enhancer.queue.clamp(1, 8) + 2),
+        last_seq: None,
+        refiner_name,
     };
     let thread = std::thread::Builder::new().name("mapper".into()).spawn(move || {
         endo_core::priority::enter_background("mapper");
@@ -220,8 +263,9 @@ pub fn mapper(
         },
         first_truth: None,
         lockstep: cfg.pipeline.lockstep,
+        jobs,
     };
-    Ok((stage, MapperHandle { thread: Some(thread), counters, latency, sink, inbox }))
+    Ok((stage, MapperHandle { thread: Some(thread), refiner: refiner_thread, counters, latency, sink, inbox }))
 }
 
 #[cfg(test)]
@@ -248,7 +292,7 @@ mod tests {
     fn degenerate_depth_yields_no_chunk_and_no_panic() {
         let mut cfg = Config::default();
         cfg.pipeline.lockstep = true;
-        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, None).expect("mapper starts");
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, None, None).expect("mapper starts");
         let chunks = Arc::new(AtomicU64::new(0));
         let seen = Arc::clone(&chunks);
         handle.set_sink(Box::new(move |_| {
@@ -276,7 +320,7 @@ mod tests {
     fn a_valid_keyframe_is_fused_and_meshed() {
         let mut cfg = Config::default();
         cfg.pipeline.lockstep = true;
-        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, None).expect("mapper starts");
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, None, None).expect("mapper starts");
         let mut f = keyframe_frame(40.0);
         stage.process(&mut f).expect("processed");
         drop(stage);
@@ -296,7 +340,7 @@ mod tests {
         assert!(!cfg.pipeline.lockstep && cfg.map.yield_above_track_ms == 30.0);
         let load = Arc::new(TrackLoad::default());
         load.record(Duration::from_millis(50));
-        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, Some(Arc::clone(&load))).expect("mapper starts");
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, Some(Arc::clone(&load)), None).expect("mapper starts");
         let counters = handle.counters();
         stage.process(&mut keyframe_frame(40.0)).expect("handed over");
         std::thread::sleep(Duration::from_millis(150));
@@ -320,12 +364,140 @@ mod tests {
             let mut cfg = Config::default();
             cfg.pipeline.lockstep = lockstep;
             cfg.map.yield_above_track_ms = level;
-            let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, Some(Arc::clone(&load))).expect("starts");
+            let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, Some(Arc::clone(&load)), None).expect("starts");
             load.record(Duration::from_secs(10));
             stage.process(&mut keyframe_frame(40.0)).expect("handed over");
             drop(stage);
             let state = handle.join().expect("stops");
             assert_eq!((state.report.fused, state.report.yielded), (1, 0), "lockstep {lockstep}, level {level}");
         }
+    }
+
+    /// A refiner that paints every texture one colour, optionally slowly, and counts resets.
+    struct Paint {
+        colour: [u8; 3],
+        delay: Duration,
+        resets: Arc<AtomicU64>,
+    }
+    impl TextureRefiner for Paint {
+        fn describe(&self) -> String {
+            "paint x2".into()
+        }
+        fn scale(&self) -> u32 {
+            2
+        }
+        fn refine(&mut self, rgb: &[u8], w: u32, h: u32, out: &mut [u8]) -> Result<(), String> {
+            std::thread::sleep(self.delay);
+            if rgb.len() != (w * h * 3) as usize || out.len() != rgb.len() * 4 {
+                return Err(format!("sizes: {} in, {} out for {w}x{h}", rgb.len(), out.len()));
+            }
+            out.chunks_exact_mut(3).for_each(|p| p.copy_from_slice(&self.colour));
+            Ok(())
+        }
+        fn reset(&mut self) {
+            self.resets.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    fn paint(delay_ms: u64) -> (Box<dyn TextureRefiner>, Arc<AtomicU64>) {
+        let resets = Arc::new(AtomicU64::new(0));
+        let r = Paint { colour: [200, 30, 10], delay: Duration::from_millis(delay_ms), resets: Arc::clone(&resets) };
+        (Box::new(r), resets)
+    }
+
+    #[test]
+    fn a_refined_texture_recolours_the_keyframe_chunks_as_new_versions() {
+        let mut cfg = Config::default();
+        cfg.pipeline.lockstep = true;
+        let (refiner, resets) = paint(0);
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 2, 0, None, Some(refiner)).expect("mapper starts");
+        let versions = Arc::new(Mutex::new(HashMap::<ChunkId, Vec<u32>>::new()));
+        let seen = Arc::clone(&versions);
+        handle.set_sink(Box::new(move |u| {
+            if let Ok(mut v) = seen.lock() {
+                v.entry(u.id).or_default().push(u.version);
+            }
+        }));
+        // Segments 0, 0, 1: the refiner's state is reset once, at the new segment.
+        for (i, segment) in [0u32, 0, 1].into_iter().enumerate() {
+            let mut f = keyframe_frame(40.0);
+            f.stamp.seq = 10 * i as u64;
+            f.pose.keyframe_id = i as u32;
+            f.pose.segment = segment;
+            f.pre.as_bytes_mut().fill(90);
+            stage.process(&mut f).expect("processed");
+        }
+        drop(stage);
+        let state = handle.join().expect("stops");
+        let r = state.report.refiner.clone().expect("a refiner report");
+        assert_eq!((r.queued, r.applied, r.skipped, r.failed), (3, 3, 0, 0), "{r:?}");
+        assert_eq!(r.compute_ms.count, 3);
+        assert_eq!(resets.load(Ordering::Relaxed), 1);
+        // Every vertex now carries the refined colour, none the plain grey.
+        let m = state.merged_mesh();
+        assert!(!m.colours.is_empty());
+        assert!(m.colours.iter().all(|c| *c == [200, 30, 10]), "{:?}", &m.colours[..4]);
+        // Each chunk was emitted with the plain texture first, then again, in order.
+        let v = versions.lock().expect("versions");
+        assert!(!v.is_empty());
+        for (id, list) in v.iter() {
+            assert!(list.len() >= 2, "{id:?}: {list:?}");
+            assert!(list.windows(2).all(|w| w[1] == w[0] + 1), "{id:?}: {list:?}");
+        }
+        assert!(state.keyframes.held().all(|(_, k)| k.enhanced && k.texture.width() == 128));
+        assert!(state.report.to_string().contains("paint x2: 3 textures refined of 3 queued"), "{}", state.report);
+    }
+
+    #[test]
+    fn in_real_time_a_slow_refiner_never_holds_the_stage_and_every_texture_is_accounted_for() {
+        let mut cfg = Config::default();
+        cfg.enhancer.queue = 1;
+        cfg.map.yield_above_track_ms = 0.0;
+        let (refiner, _) = paint(400);
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 2, 0, None, Some(refiner)).expect("mapper starts");
+        let counters = handle.counters();
+        for i in 0..8u64 {
+            let mut f = keyframe_frame(40.0);
+            f.stamp.seq = i;
+            f.pose.keyframe_id = i as u32;
+            stage.process(&mut f).expect("processed");
+        }
+        // The stage handed all eight over while the refiner was still on its first: the queue
+        // of one gave up the older ones.
+        assert_eq!(counters.sr_queued.load(Ordering::Relaxed), 8);
+        assert!(counters.sr_skipped.load(Ordering::Relaxed) >= 3, "{counters}");
+        drop(stage);
+        let state = handle.join().expect("stops");
+        let r = state.report.refiner.expect("report");
+        assert!(r.applied >= 1, "{r:?}");
+        assert_eq!(r.applied + r.unused + r.skipped + r.failed, r.queued, "nothing unaccounted: {r:?}");
+    }
+
+    #[test]
+    fn a_failing_refiner_leaves_the_plain_texture_and_is_counted() {
+        let mut cfg = Config::default();
+        cfg.pipeline.lockstep = true;
+        struct Fails;
+        impl TextureRefiner for Fails {
+            fn describe(&self) -> String {
+                "fails".into()
+            }
+            fn scale(&self) -> u32 {
+                2
+            }
+            fn refine(&mut self, _: &[u8], _: u32, _: u32, _: &mut [u8]) -> Result<(), String> {
+                Err("no".into())
+            }
+            fn reset(&mut self) {}
+        }
+        let (mut stage, handle) = mapper(&cfg, 64, 48, 2, 0, None, Some(Box::new(Fails))).expect("starts");
+        let mut f = keyframe_frame(40.0);
+        f.pre.as_bytes_mut().fill(90);
+        stage.process(&mut f).expect("processed");
+        drop(stage);
+        let state = handle.join().expect("stops");
+        let r = state.report.refiner.clone().expect("report");
+        assert_eq!((r.queued, r.applied, r.failed), (1, 0, 1), "{r:?}");
+        assert!(state.merged_mesh().colours.iter().all(|c| *c == [90, 90, 90]));
     }
 }

@@ -39,6 +39,20 @@ pub struct MapCounters {
     pub yielded: AtomicU64,
     /// Microseconds fusion waited for the tracker, in all.
     pub yielded_us: AtomicU64,
+    /// True when keyframe textures are refined off the real-time path.
+    pub refining: std::sync::atomic::AtomicBool,
+    /// Keyframe textures queued for the refiner.
+    pub sr_queued: AtomicU64,
+    /// Queued textures given up for a newer keyframe before the refiner took them.
+    pub sr_skipped: AtomicU64,
+    /// Refined textures given to their keyframe (its chunks emitted again).
+    pub sr_applied: AtomicU64,
+    /// Refined textures whose keyframe had left the map or was never fused.
+    pub sr_unused: AtomicU64,
+    /// Textures the refiner failed on (the keyframe keeps its plain texture).
+    pub sr_failed: AtomicU64,
+    /// Microseconds the refiner took on the last texture.
+    pub sr_last_us: AtomicU64,
 }
 
 /// Latency histograms of the mapper, in microseconds.
@@ -52,12 +66,23 @@ pub struct MapLatency {
     pub handover_to_chunks_us: Histogram<u64>,
     /// From capture to the last chunk emitted (everything before, SR included).
     pub capture_to_chunks_us: Histogram<u64>,
+    /// The refiner on one keyframe texture.
+    pub sr_compute_us: Histogram<u64>,
+    /// From a keyframe's capture to its chunks emitted again with the refined texture.
+    pub sr_capture_to_chunks_us: Histogram<u64>,
 }
 
 impl Default for MapLatency {
     fn default() -> Self {
         let h = || Histogram::new_with_bounds(1, 600_000_000, 3).unwrap_or_else(|_| unreachable!("valid bounds"));
-        Self { integrate_us: h(), fuse_to_chunks_us: h(), handover_to_chunks_us: h(), capture_to_chunks_us: h() }
+        Self {
+            integrate_us: h(),
+            fuse_to_chunks_us: h(),
+            handover_to_chunks_us: h(),
+            capture_to_chunks_us: h(),
+            sr_compute_us: h(),
+            sr_capture_to_chunks_us: h(),
+        }
     }
 }
 
@@ -132,6 +157,29 @@ pub struct MapReport {
     pub yielded: u64,
     /// Milliseconds fusion waited for the tracker, in all.
     pub yielded_ms: f64,
+    /// The texture refiner off the real-time path, when one ran.
+    pub refiner: Option<RefinerReport>,
+}
+
+/// What the texture refiner did in a run.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct RefinerReport {
+    /// The refiner (`omdf-sr x2 (file)`).
+    pub name: String,
+    /// Keyframe textures queued.
+    pub queued: u64,
+    /// Queued textures given up for newer keyframes (real time only).
+    pub skipped: u64,
+    /// Refined textures given to their keyframe.
+    pub applied: u64,
+    /// Refined textures whose keyframe had left the map.
+    pub unused: u64,
+    /// Textures it failed on.
+    pub failed: u64,
+    /// The refiner on one texture.
+    pub compute_ms: LatencyMs,
+    /// Keyframe capture → its chunks emitted again with the refined texture.
+    pub capture_to_chunks_ms: LatencyMs,
 }
 
 /// One line: what was fused and held, the mesh, the block budget and the fusion latency.
@@ -157,6 +205,22 @@ impl std::fmt::Display for MapReport {
         if self.yielded > 0 {
             write!(f, "; {} fusions waited {:.0} ms for the tracker", self.yielded, self.yielded_ms)?;
         }
+        if let Some(r) = &self.refiner {
+            write!(
+                f,
+                "; {}: {} textures refined of {} queued ({} skipped, {} unused, {} failed), {:.0} ms p50 / {:.0} ms p99 each, capture to refined chunks p50 {:.0} ms, p99 {:.0} ms",
+                r.name,
+                r.applied,
+                r.queued,
+                r.skipped,
+                r.unused,
+                r.failed,
+                r.compute_ms.p50,
+                r.compute_ms.p99,
+                r.capture_to_chunks_ms.p50,
+                r.capture_to_chunks_ms.p99
+            )?;
+        }
         Ok(())
     }
 }
@@ -173,6 +237,17 @@ impl std::fmt::Display for MapCounters {
             get(&self.chunks),
             get(&self.vertices),
             get(&self.blocks)
-        )
+        )?;
+        if self.refining.load(Ordering::Relaxed) {
+            write!(
+                f,
+                ", SR {} of {} ({} skipped, last {:.0} ms)",
+                get(&self.sr_applied),
+                get(&self.sr_queued),
+                get(&self.sr_skipped),
+                get(&self.sr_last_us) as f64 / 1e3
+            )?;
+        }
+        Ok(())
     }
 }

@@ -2,12 +2,16 @@
 //! changed, and vertex colours from the keyframe that sees each vertex best.
 
 use super::inbox::Inbox;
-use super::{ChunkEntry, ChunkSink, ChunkUpdate, LatencyMs, MapCounters, MapLatency, MapReport, MapState};
+use super::refine::{Job, Jobs};
+use super::{
+    ChunkEntry, ChunkSink, ChunkUpdate, LatencyMs, MapCounters, MapLatency, MapReport, MapState, RefinerReport,
+};
 use crate::keyframes::{Keyframe, KeyframeMap};
 use crate::sample_texture;
 use crate::volume::{ChunkId, ChunkScratch, Mesh, Volume, chunk_bounds};
 use config::MeshColour;
 use crossbeam_utils::sync::Parker;
+use endo_core::frame::Stamp;
 use nalgebra::{Point3, Vector3};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -28,6 +32,15 @@ pub(crate) struct Worker {
     pub(crate) dirty: Vec<ChunkId>,
     /// In real time: the tracker's load and the level above which fusion waits.
     pub(crate) yield_to: Option<(Arc<endo_core::priority::TrackLoad>, Duration)>,
+    /// The texture refiner's jobs, when one runs.
+    pub(crate) jobs: Option<Arc<Jobs>>,
+    /// Refined textures whose keyframe the mapper has not taken yet.
+    #[expect(clippy::vec_box, reason = "the boxes go back to the free queue as they came")]
+    pub(crate) pending: Vec<Box<Job>>,
+    /// Sequence number of the last keyframe taken from the inbox.
+    pub(crate) last_seq: Option<u64>,
+    /// What the refiner is, when one runs.
+    pub(crate) refiner_name: Option<String>,
 }
 
 /// The longest one keyframe's fusion waits for the tracker.
@@ -45,19 +58,38 @@ impl Worker {
         }
         let _done = Done(Arc::clone(&self.inbox));
         loop {
+            self.take_refined();
             match self.inbox.queue.pop() {
                 Some(kf) => {
                     self.yield_to_tracking();
                     self.process(&kf);
+                    self.last_seq = Some(kf.stamp.seq);
                     let _ = self.inbox.free.push(kf);
+                    self.apply_pending();
                 }
                 None if self.inbox.closed.load(Ordering::Acquire) => {
-                    if self.inbox.queue.is_empty() {
-                        break;
+                    if !self.inbox.queue.is_empty() {
+                        continue;
+                    }
+                    // No keyframe can come any more: the refiner finishes what it holds.
+                    match &self.jobs {
+                        Some(j) if !j.refiner_done.load(Ordering::Acquire) => {
+                            j.closed.store(true, Ordering::Release);
+                            j.wake_refiner.unpark();
+                            parker.park_timeout(Duration::from_millis(20));
+                        }
+                        _ => {
+                            self.take_refined();
+                            break;
+                        }
                     }
                 }
                 None => parker.park_timeout(Duration::from_millis(50)),
             }
+        }
+        for job in std::mem::take(&mut self.pending) {
+            self.counters.sr_unused.fetch_add(1, Ordering::Relaxed);
+            self.free_job(job);
         }
         let report = self.report();
         MapState { volume: self.volume, keyframes: self.keyframes, chunks: self.chunks, report }
@@ -82,7 +114,7 @@ impl Worker {
     fn report(&self) -> MapReport {
         let c = &self.counters;
         let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        let (integ, f, h, cap) = self.latency.lock().map_or_else(
+        let (integ, f, h, cap, sr, sr_cap) = self.latency.lock().map_or_else(
             |_| Default::default(),
             |l| {
                 (
@@ -90,9 +122,21 @@ impl Worker {
                     LatencyMs::of(&l.fuse_to_chunks_us),
                     LatencyMs::of(&l.handover_to_chunks_us),
                     LatencyMs::of(&l.capture_to_chunks_us),
+                    LatencyMs::of(&l.sr_compute_us),
+                    LatencyMs::of(&l.sr_capture_to_chunks_us),
                 )
             },
         );
+        let refiner = self.refiner_name.as_ref().map(|name| RefinerReport {
+            name: name.clone(),
+            queued: get(&c.sr_queued),
+            skipped: get(&c.sr_skipped),
+            applied: get(&c.sr_applied),
+            unused: get(&c.sr_unused),
+            failed: get(&c.sr_failed),
+            compute_ms: sr,
+            capture_to_chunks_ms: sr_cap,
+        });
         MapReport {
             handed_over: get(&c.handed_over),
             skipped: get(&c.skipped),
@@ -118,6 +162,7 @@ impl Worker {
             capture_to_chunks_ms: cap,
             yielded: get(&c.yielded),
             yielded_ms: get(&c.yielded_us) as f64 / 1e3,
+            refiner,
         }
     }
 
@@ -144,6 +189,24 @@ impl Worker {
             }
             Err(e) => tracing::warn!(keyframe = kf.id, "keyframe not kept in the map: {e}"),
         }
+        self.emit_dirty(kf.id, kf.stamp);
+        let now = Instant::now();
+        let handed = Some(kf.handed_over);
+        if let Ok(mut l) = self.latency.lock() {
+            let us = |d: Duration| (d.as_micros() as u64).max(1);
+            let _ = l.integrate_us.record(us(t_integrated - t0));
+            let _ = l.fuse_to_chunks_us.record(us(now - t0));
+            if let Some(h) = handed {
+                let _ = l.handover_to_chunks_us.record(us(now.saturating_duration_since(h)));
+            }
+            let _ = l.capture_to_chunks_us.record(us(now.saturating_duration_since(kf.stamp.t_capture)));
+        }
+        self.store_counters();
+    }
+
+    /// Re-meshes the chunks marked dirty and hands every new version to the sink, as the work
+    /// of keyframe `keyframe_id`.
+    fn emit_dirty(&mut self, keyframe_id: u32, stamp: Stamp) {
         let mut dirty = std::mem::take(&mut self.dirty);
         self.volume.take_dirty(&mut dirty);
         let mut sink = self.sink.lock().ok();
@@ -161,11 +224,11 @@ impl Worker {
             let entry = self.chunks.entry(id).or_default();
             std::mem::swap(&mut entry.mesh, &mut self.mesh);
             entry.version += 1;
-            entry.keyframe_id = kf.id;
-            entry.t_source_s = kf.stamp.t_source_s;
+            entry.keyframe_id = keyframe_id;
+            entry.t_source_s = stamp.t_source_s;
             entry.colour_slots = slots;
             if let Some(Some(s)) = sink.as_deref_mut() {
-                s(&ChunkUpdate { id, version: entry.version, keyframe_id: kf.id, stamp: kf.stamp, mesh: &entry.mesh });
+                s(&ChunkUpdate { id, version: entry.version, keyframe_id, stamp, mesh: &entry.mesh });
             }
             self.counters.chunks_emitted.fetch_add(1, Ordering::Relaxed);
             if entry.mesh.indices.is_empty() {
@@ -174,17 +237,9 @@ impl Worker {
         }
         drop(sink);
         self.dirty = dirty;
-        let now = Instant::now();
-        let handed = Some(kf.handed_over);
-        if let Ok(mut l) = self.latency.lock() {
-            let us = |d: Duration| (d.as_micros() as u64).max(1);
-            let _ = l.integrate_us.record(us(t_integrated - t0));
-            let _ = l.fuse_to_chunks_us.record(us(now - t0));
-            if let Some(h) = handed {
-                let _ = l.handover_to_chunks_us.record(us(now.saturating_duration_since(h)));
-            }
-            let _ = l.capture_to_chunks_us.record(us(now.saturating_duration_since(kf.stamp.t_capture)));
-        }
+    }
+
+    fn store_counters(&self) {
         let c = &self.counters;
         c.keyframes.store(self.keyframes.len() as u64, Ordering::Relaxed);
         c.evicted_redundant.store(self.keyframes.evicted_redundant, Ordering::Relaxed);
@@ -196,6 +251,72 @@ impl Worker {
         let (v, f) = self.chunks.values().fold((0, 0), |(v, f), e| (v + e.mesh.positions.len(), f + e.mesh.faces()));
         c.vertices.store(v as u64, Ordering::Relaxed);
         c.faces.store(f as u64, Ordering::Relaxed);
+    }
+
+    fn free_job(&self, job: Box<Job>) {
+        if let Some(j) = &self.jobs {
+            let _ = j.free.push(job);
+        }
+    }
+
+    /// Takes the refiner's results: each is applied to its keyframe, kept until the mapper
+    /// takes that keyframe, or counted as unused when the keyframe is gone.
+    fn take_refined(&mut self) {
+        let Some(jobs) = self.jobs.clone() else { return };
+        while let Some(job) = jobs.done.pop() {
+            if !job.ok {
+                self.free_job(job);
+            } else if self.last_seq.is_none_or(|l| job.seq > l) {
+                self.pending.push(job);
+            } else {
+                self.apply(job);
+            }
+        }
+    }
+
+    /// After a keyframe was taken: applies the results that were waiting for it.
+    fn apply_pending(&mut self) {
+        let Some(last) = self.last_seq else { return };
+        let mut i = 0;
+        while i < self.pending.len() {
+            if self.pending[i].seq <= last {
+                let job = self.pending.swap_remove(i);
+                self.apply(job);
+            } else {
+                i += 1;
+            }
+        }
+    }
+
+    /// Gives a refined texture to its keyframe and emits again every chunk coloured from it.
+    fn apply(&mut self, job: Box<Job>) {
+        let scale = self.jobs.as_ref().map_or(1, |j| j.scale);
+        match self.keyframes.replace_texture(job.seq, &job.output, scale) {
+            Ok(Some(slot)) => {
+                let bit = 1u128 << (slot % 128);
+                for (id, e) in &self.chunks {
+                    if e.colour_slots & bit != 0 {
+                        self.volume.mark_dirty(*id);
+                    }
+                }
+                let (id, stamp) = self.keyframes.get(slot).map_or((0, Stamp::now()), |k| (k.id, k.stamp));
+                self.emit_dirty(id, stamp);
+                self.store_counters();
+                self.counters.sr_applied.fetch_add(1, Ordering::Relaxed);
+                if let Ok(mut l) = self.latency.lock() {
+                    let us = (job.t_capture.elapsed().as_micros() as u64).max(1);
+                    let _ = l.sr_capture_to_chunks_us.record(us);
+                }
+            }
+            Ok(None) => {
+                self.counters.sr_unused.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => {
+                tracing::warn!(seq = job.seq, "refined texture not kept: {e}");
+                self.counters.sr_failed.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        self.free_job(job);
     }
 }
 
