@@ -27,6 +27,9 @@ old = 'kind = "bicubic" '
 assert s.count(old) == 1
 s = s.replace(old, f'kind = "{sys.argv[3]}" ', 1)
 s = s.replace('model = "models/omdf_sr/omdf-sr-lite-x2-248x328.onnx"', f'model = "{sys.argv[4]}"', 1)
+precision = "int8" if sys.argv[4].endswith(".int8.onnx") else "fp32"
+assert s.count('precision = "auto"') == 1
+s = s.replace('precision = "auto"', f'precision = "{precision}"', 1)
 open(sys.argv[2], "w").write(s)
 PY
 }

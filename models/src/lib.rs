@@ -55,7 +55,7 @@ pub(crate) fn guarded<T>(
         })
     })
 }
-pub use sr::{SrFrames, SrNet};
+pub use sr::{SrFrames, SrNet, precision_files};
 
 /// Why tiling could not be set up or run.
 #[derive(Debug, thiserror::Error)]

@@ -110,6 +110,19 @@ fn check_contract(model: &TypedModel, file: &Path) -> Result<Shapes, ModelError>
     Ok(Shapes { lr: lr.clone(), st: st.clone(), scale, lr_first, hr_first })
 }
 
+/// The two files of one OmDF-SR network, `(fp32, int8)`: `X.onnx` and `X.int8.onnx`, whichever
+/// of them `file` names (a name not ending in `.onnx` is both).
+pub fn precision_files(file: &Path) -> (PathBuf, PathBuf) {
+    let name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    if let Some(stem) = name.strip_suffix(".int8.onnx") {
+        (file.with_file_name(format!("{stem}.onnx")), file.to_path_buf())
+    } else if let Some(stem) = name.strip_suffix(".onnx") {
+        (file.to_path_buf(), file.with_file_name(format!("{stem}.int8.onnx")))
+    } else {
+        (file.to_path_buf(), file.to_path_buf())
+    }
+}
+
 impl SrNet {
     /// Loads, verifies, optimises and test-runs the model in `file`.
     pub fn load(file: &Path) -> Result<Self, ModelError> {
@@ -181,6 +194,19 @@ impl SrNet {
     /// The state the next frame will read.
     pub fn carried_state(&self) -> &[f32] {
         &self.carried
+    }
+
+    /// The time one tile takes (a tile of zeros, after the one the load ran); the carried state
+    /// is forgotten afterwards, as after [`SrNet::reset`].
+    pub fn time_tile(&mut self) -> Result<std::time::Duration, ModelError> {
+        let (th, tw) = self.tile;
+        let input = vec![0.0; 3 * th * tw];
+        let mut out = vec![0.0; 3 * th * tw * self.scale * self.scale];
+        let t0 = std::time::Instant::now();
+        let r = self.run_tile(&input, &mut out);
+        let took = t0.elapsed();
+        self.reset();
+        r.map(|()| took)
     }
 
     /// Forgets the previous frames (a new sequence starts).

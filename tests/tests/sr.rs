@@ -269,3 +269,54 @@ fn missing_corrupt_wrong_shape_and_wrong_scale_sr_models_fail_at_start_up_naming
     let err = start(&cfg).expect("scale mismatch refused");
     assert!(err.contains("upscales x2") && err.contains("enhancer.scale = 4"), "{err}");
 }
+
+#[test]
+fn enhancer_precision_picks_the_file_of_the_pair_and_auto_keeps_one_that_runs() {
+    let pair = |p: &str| models::precision_files(Path::new(p));
+    assert_eq!(pair("m/a.onnx"), (PathBuf::from("m/a.onnx"), PathBuf::from("m/a.int8.onnx")));
+    assert_eq!(pair("m/a.int8.onnx"), (PathBuf::from("m/a.onnx"), PathBuf::from("m/a.int8.onnx")));
+    assert_eq!(pair("m/a.bin"), (PathBuf::from("m/a.bin"), PathBuf::from("m/a.bin")));
+
+    // The name of the file the refiner ran, after a short lockstep run.
+    let ran = |precision: config::SrPrecision, model: &Path| -> Result<String, String> {
+        let mut cfg = tests::small_sim_config(160, 128);
+        cfg.pipeline.lockstep = true;
+        cfg.enhancer.kind = EnhancerKind::OmdfSr;
+        cfg.enhancer.model = model.to_path_buf();
+        cfg.enhancer.precision = precision;
+        let std = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg)).map_err(|e| e.to_string())?;
+        let mapper = std.mapping.expect("map");
+        std.builder.max_frames(Some(6)).start().expect("runs").join();
+        let state = mapper.join().expect("mapper");
+        Ok(state.report.refiner.expect("refiner").name)
+    };
+    let (fp32, int8) = (repo().join(LITE), repo().join(LITE_INT8));
+    let name = ran(config::SrPrecision::Fp32, &int8).expect("fp32 runs");
+    assert!(name.ends_with("omdf-sr-lite-x2-248x328.onnx)"), "{name}");
+    let name = ran(config::SrPrecision::Int8, &fp32).expect("int8 runs");
+    assert!(name.ends_with("omdf-sr-lite-x2-248x328.int8.onnx)"), "{name}");
+    let name = ran(config::SrPrecision::Auto, &fp32).expect("auto runs");
+    assert!(name.ends_with("248x328.onnx)") || name.ends_with("248x328.int8.onnx)"), "{name}");
+
+    // The file a precision asks for must exist; auto falls back to the named file alone.
+    let dir = tempfile::tempdir().expect("temp dir");
+    let only = dir.path().join("only.onnx");
+    std::fs::copy(&fp32, &only).expect("copy");
+    let err = ran(config::SrPrecision::Int8, &only).expect_err("no int8 file");
+    assert!(err.contains("only.int8.onnx") && err.contains("cannot read"), "{err}");
+    let name = ran_unlisted(&only);
+    assert!(name.ends_with("only.onnx)"), "{name}");
+}
+
+/// As above for an unlisted copy (allowed), with `precision = "auto"`.
+fn ran_unlisted(model: &Path) -> String {
+    let mut cfg = tests::small_sim_config(160, 128);
+    cfg.pipeline.lockstep = true;
+    cfg.enhancer.kind = EnhancerKind::OmdfSr;
+    cfg.enhancer.model = model.to_path_buf();
+    cfg.models.allow_unlisted = true;
+    let std = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("starts");
+    let mapper = std.mapping.expect("map");
+    std.builder.max_frames(Some(6)).start().expect("runs").join();
+    mapper.join().expect("mapper").report.refiner.expect("refiner").name
+}

@@ -25,6 +25,19 @@ pub enum EnhancerKind {
     OmdfSr,
 }
 
+/// Which file of the OmDF-SR network runs: `X.onnx` (fp32) or `X.int8.onnx` (int8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SrPrecision {
+    /// The one of the two files that runs a tile faster on this CPU, measured at start-up and
+    /// logged (the named file alone when the other is missing or unusable).
+    Auto,
+    /// `X.onnx`.
+    Fp32,
+    /// `X.int8.onnx`.
+    Int8,
+}
+
 /// `[enhancer]`
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -40,6 +53,11 @@ pub struct EnhancerConfig {
     /// The OmDF-SR network (ONNX, contract in models/omdf_sr/export.py), for `omdf-sr`; its
     /// scale must equal `enhancer.scale`. Default `models/omdf_sr/omdf-sr-lite-x2-248x328.onnx`.
     pub model: PathBuf,
+    /// `auto`, `fp32` or `int8`: which file of the network `enhancer.model` names (either file
+    /// of the pair `X.onnx` / `X.int8.onnx`) runs. `auto` times one tile of each at start-up and
+    /// keeps the faster (on CPUs without VNNI int8 is usually slower: every block converts back
+    /// and forth). Default `auto`.
+    pub precision: SrPrecision,
     /// Overlap of neighbouring tiles in low-resolution pixels, 0 to 32, blended seamlessly.
     /// Default 8.
     pub overlap: u32,
@@ -62,6 +80,7 @@ impl Default for EnhancerConfig {
             select: EnhanceSelect::Keyframes,
             every_nth: 1,
             model: PathBuf::from("models/omdf_sr/omdf-sr-lite-x2-248x328.onnx"),
+            precision: SrPrecision::Auto,
             overlap: 8,
             threads: 2,
             queue: 2,

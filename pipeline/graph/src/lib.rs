@@ -29,7 +29,7 @@
 //! ```
 #![forbid(unsafe_code)]
 
-use config::{DepthKind, EnhanceSelect, EnhancerKind, IntrinsicsSource};
+use config::{DepthKind, EnhanceSelect, EnhancerKind, IntrinsicsSource, SrPrecision};
 use endo_core::runner::{PipelineBuilder, PipelineError};
 use endo_core::source::FrameSource;
 use endo_odometry::{DepthError, DepthProvider};
@@ -163,11 +163,8 @@ pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> 
     let mut mapping = None;
     if cfg.map.enabled && cfg.odometry.enabled {
         let scale = if cfg.enhancer.kind == EnhancerKind::None { 1 } else { cfg.enhancer.scale };
-        let refiner: Option<Box<dyn endo_map::TextureRefiner>> = if cfg.sr_in_background() {
-            Some(Box::new(SrTextures { frames: load_sr(cfg)?, file: cfg.enhancer.model.clone() }))
-        } else {
-            None
-        };
+        let refiner: Option<Box<dyn endo_map::TextureRefiner>> =
+            if cfg.sr_in_background() { Some(Box::new(SrTextures(load_sr(cfg)?))) } else { None };
         let (stage, handle) = endo_map::mapper(cfg, w, h, scale, w as usize * h as usize, Some(load), refiner)
             .map_err(|source| PipelineError::Spawn { name: "mapper".into(), source })?;
         b = b.stage("map", rings.map.capacity, rings.map.when_full, Box::new(stage));
@@ -225,36 +222,98 @@ fn enhance_stage(cfg: &config::Config, b: PipelineBuilder, px: usize) -> Result<
     Ok(b.max_scale(e.scale).stage("enhance", ring.capacity, ring.when_full, stage))
 }
 
-/// The configured OmDF-SR network, checked against the manifest and `enhancer.scale`.
+/// The configured OmDF-SR network in the file `enhancer.precision` picks, checked against the
+/// manifest and `enhancer.scale`.
 fn load_sr(cfg: &config::Config) -> Result<models::SrFrames, GraphError> {
     let e = &cfg.enhancer;
-    let net = models::SrNet::load(&e.model).map_err(GraphError::SrModel)?;
-    check_listed(cfg, "enhancer.model", &e.model, net.verified())?;
-    if net.scale() != e.scale {
-        return Err(GraphError::SrScale { file: e.model.clone(), model_scale: net.scale(), configured: e.scale });
-    }
+    let load = |file: &Path| -> Result<models::SrNet, GraphError> {
+        let net = models::SrNet::load(file).map_err(GraphError::SrModel)?;
+        check_listed(cfg, "enhancer.model", file, net.verified())?;
+        if net.scale() != e.scale {
+            return Err(GraphError::SrScale {
+                file: file.to_path_buf(),
+                model_scale: net.scale(),
+                configured: e.scale,
+            });
+        }
+        Ok(net)
+    };
+    let (fp32, int8) = models::precision_files(&e.model);
+    let net = match e.precision {
+        SrPrecision::Fp32 => load(&fp32)?,
+        SrPrecision::Int8 => load(&int8)?,
+        SrPrecision::Auto => {
+            // The named file must load; its sibling is a candidate only when it does too.
+            let mut named = load(&e.model)?;
+            let other_file = if e.model == fp32 { &int8 } else { &fp32 };
+            let other = if other_file == &e.model || !other_file.is_file() {
+                None
+            } else {
+                match load(other_file) {
+                    Ok(n) => Some(n),
+                    Err(err) => {
+                        tracing::warn!("enhancer.precision = auto: {err}; keeping {}", e.model.display());
+                        None
+                    }
+                }
+            };
+            match other {
+                None => named,
+                Some(mut other) => {
+                    // The faster of two tiles each, taken in turn so that a change in the
+                    // machine's load falls on both.
+                    let (mut a, mut b) = (std::time::Duration::MAX, std::time::Duration::MAX);
+                    for _ in 0..2 {
+                        a = a.min(named.time_tile().map_err(GraphError::SrModel)?);
+                        b = b.min(other.time_tile().map_err(GraphError::SrModel)?);
+                    }
+                    let keep = if b < a { other } else { named };
+                    tracing::info!(
+                        vnni = cpu_has_vnni(),
+                        "enhancer.precision = auto: {:.0} ms per tile for {}, {:.0} ms for {}; running {}",
+                        a.as_secs_f64() * 1e3,
+                        e.model.display(),
+                        b.as_secs_f64() * 1e3,
+                        other_file.display(),
+                        keep.file().display(),
+                    );
+                    keep
+                }
+            }
+        }
+    };
     models::SrFrames::with_threads(net, e.overlap, e.threads as usize).map_err(GraphError::SrModel)
+}
+
+/// True when the CPU has 8-bit integer dot products (AVX-512 VNNI or AVX-VNNI), which int8
+/// networks need to beat fp32; logged beside the measured choice.
+fn cpu_has_vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512vnni") || std::arch::is_x86_feature_detected!("avxvnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// OmDF-SR as the mapper's texture refiner: keyframe textures super-resolved in a thread of
 /// their own, the DAFM state carried from keyframe to keyframe within a tracking segment.
-struct SrTextures {
-    frames: models::SrFrames,
-    file: PathBuf,
-}
+struct SrTextures(models::SrFrames);
 
 impl endo_map::TextureRefiner for SrTextures {
     fn describe(&self) -> String {
-        format!("omdf-sr x{} ({})", self.frames.net().scale(), self.file.display())
+        format!("omdf-sr x{} ({})", self.0.net().scale(), self.0.net().file().display())
     }
     fn scale(&self) -> u32 {
-        self.frames.net().scale()
+        self.0.net().scale()
     }
     fn refine(&mut self, rgb: &[u8], w: u32, h: u32, out: &mut [u8]) -> Result<(), String> {
-        self.frames.run(rgb, w, h, out).map_err(|e| e.to_string())
+        self.0.run(rgb, w, h, out).map_err(|e| e.to_string())
     }
     fn reset(&mut self) {
-        self.frames.reset();
+        self.0.reset();
     }
 }
 
