@@ -234,9 +234,13 @@ function onStatus(s) {
   $('s-drops').className = drops ? 'warn' : '';
   const enhName = l.stages && Object.keys(l.stages).find((k) => k.startsWith('enhance'));
   const enh = enhName && l.stages[enhName];
-  $('s-enhancer').textContent = enh
-    ? `${enhName.replace(/^enhance-?/, '') || 'on'} · ${fmt(enh.stage_p50_ms)} / ${fmt(enh.stage_p99_ms)} ms`
-    : 'off';
+  // OmDF-SR on keyframes runs beside the mapper, not as a stage: its own counters.
+  const r = s.enhancer;
+  $('s-enhancer').textContent = r
+    ? `omdf-sr · ${r.refined} of ${r.queued} keyframes (${r.skipped} skipped) · last ${fmt(r.last_ms, 0)} ms`
+    : enh
+      ? `${enhName.replace(/^enhance-?/, '') || 'on'} · ${fmt(enh.stage_p50_ms)} / ${fmt(enh.stage_p99_ms)} ms`
+      : 'off';
   const m = s.map;
   $('s-map').textContent = m ? `${m.chunks} chunks, ${m.fused} keyframes fused` : 'off';
   const v = s.viewer;

@@ -46,17 +46,8 @@ pub fn background_threads() -> (u64, u64) {
 /// thread runs on at its old priority.
 pub fn enter_background(what: &str) {
     let nice = background_nice();
-    if nice == 0 {
-        return;
-    }
-    match lower_this_thread(nice) {
-        Ok(()) => {
-            LOWERED.fetch_add(1, Ordering::Relaxed);
-        }
-        Err(e) => {
-            FAILED.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(thread = what, nice, "cannot lower the thread's priority: {e}");
-        }
+    if nice > 0 {
+        lower_counted(what, nice);
     }
 }
 
@@ -65,16 +56,20 @@ pub fn enter_background(what: &str) {
 /// texture refiner: a second of network per keyframe that must not slow the mapper or a
 /// frame). With `pipeline.background_nice = 0` nothing changes, as for [`enter_background`].
 pub fn enter_idle(what: &str) {
-    if background_nice() == 0 {
-        return;
+    if background_nice() > 0 {
+        lower_counted(what, MAX_NICE);
     }
-    match lower_this_thread(MAX_NICE) {
+}
+
+/// Lowers the calling thread's priority by `by`; counted, and logged when refused.
+fn lower_counted(what: &str, by: u8) {
+    match lower_this_thread(by) {
         Ok(()) => {
             LOWERED.fetch_add(1, Ordering::Relaxed);
         }
         Err(e) => {
             FAILED.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(thread = what, nice = MAX_NICE, "cannot lower the thread's priority: {e}");
+            tracing::warn!(thread = what, nice = by, "cannot lower the thread's priority: {e}");
         }
     }
 }
@@ -153,16 +148,21 @@ mod tests {
     fn a_background_thread_is_nicer_and_the_others_are_not() {
         set_background_nice(7);
         let main_before = this_thread_nice().expect("nice of this thread");
-        let (bg, other) = std::thread::scope(|s| {
+        let (bg, idle, other) = std::thread::scope(|s| {
             let bg = s.spawn(|| {
                 let before = this_thread_nice().expect("nice");
                 enter_background("test");
                 (before, this_thread_nice().expect("nice"))
             });
+            let idle = s.spawn(|| {
+                enter_idle("test");
+                this_thread_nice().expect("nice")
+            });
             let other = s.spawn(|| this_thread_nice().expect("nice"));
-            (bg.join().expect("thread"), other.join().expect("thread"))
+            (bg.join().expect("thread"), idle.join().expect("thread"), other.join().expect("thread"))
         });
         assert_eq!(bg.1, (bg.0 + 7).min(19), "the background thread lowered its own priority");
+        assert_eq!(idle, 19, "the idle thread went to the lowest priority");
         assert_eq!(other, main_before, "a thread that did not ask keeps the process's priority");
         assert_eq!(this_thread_nice().expect("nice"), main_before, "the calling thread is untouched");
         assert!(background_threads().0 >= 1);
