@@ -1013,28 +1013,22 @@ fn photo_eval_finds_true_geometry_better_than_none_and_a_constant_depth() {
         assert!(depth < 0.95 * none && depth < 0.95 * constant, "{figure}: {v}");
     }
     // A pose file that names a frame not in the folder, and a malformed line: named.
-    std::fs::write(&poses, "999999.png 0 0 0 0 0 0 1\n").expect("write");
-    let out = bin()
-        .args(["photo-eval", "--images"])
-        .arg(seq.join("rgb"))
-        .arg("--depth")
-        .arg(seq.join("depth"))
-        .arg("--poses")
-        .arg(&poses)
-        .output()
-        .expect("runs");
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("`999999.png` is not in --images"));
-    std::fs::write(&poses, "000000.png 0 0 zero 0 0 0 1\n").expect("write");
-    let out = bin()
-        .args(["photo-eval", "--images"])
-        .arg(seq.join("rgb"))
-        .arg("--depth")
-        .arg(seq.join("depth"))
-        .arg("--poses")
-        .arg(&poses)
-        .output()
-        .expect("runs");
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("gt.txt line 1"));
+    for (text, named) in [
+        ("999999.png 0 0 0 0 0 0 1\n", "`999999.png` is not in --images"),
+        ("000000.png 0 0 zero 0 0 0 1\n", "gt.txt line 1"),
+    ] {
+        std::fs::write(&poses, text).expect("write");
+        let out = bin()
+            .args(["photo-eval", "--images"])
+            .arg(seq.join("rgb"))
+            .arg("--depth")
+            .arg(seq.join("depth"))
+            .arg("--poses")
+            .arg(&poses)
+            .output()
+            .expect("runs");
+        assert_eq!(out.status.code(), Some(2), "{text}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(named), "{text}: {err}");
+    }
 }

@@ -68,19 +68,7 @@ type HrImage = (String, u32, u32, Vec<u8>);
 
 fn hr_images(args: &SrEvalArgs) -> Result<Vec<HrImage>> {
     if let Some(dir) = &args.images {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .with_context(|| format!("--images {}: cannot read the folder", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.extension()
-                    .and_then(|e| e.to_str())
-                    .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
-            })
-            .collect();
-        files.sort();
-        if files.is_empty() {
-            bail!("--images {}: no PNG or JPEG files", dir.display());
-        }
+        let files = crate::depth::frame_files(dir, "--images")?;
         let mut out = Vec::new();
         for f in files {
             let img = image::open(&f).with_context(|| format!("{}: cannot decode", f.display()))?.to_rgb8();
