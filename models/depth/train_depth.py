@@ -143,6 +143,23 @@ def metrics(net, x, y):
     return {"abs_rel": abs_rel / n, "rmse_mm": math.sqrt(sq / n), "delta_1_25": d125 / n}
 
 
+def export_onnx(net, out: Path) -> float:
+    """Writes `net` (in eval mode, on the CPU) to `out` with the appliance's contract (`rgb`
+    1x3xHxW in, `depth` out) and returns the largest difference between onnxruntime and PyTorch
+    on a random frame."""
+    probe = torch.rand(1, 3, H, W)
+    torch.onnx.export(net, probe, str(out), input_names=["rgb"], output_names=["depth"], opset_version=17,
+                      dynamo=False)
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        ref = net(probe).numpy()
+    max_diff = float(np.abs(ref - sess.run(None, {"rgb": probe.numpy()})[0]).max())
+    print(f"onnxruntime vs PyTorch max abs difference {max_diff:.2e}", flush=True)
+    return max_diff
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--train", nargs="+", required=True, help="sim-export directories to train on")
@@ -194,16 +211,7 @@ def main():
     print("final validation:", json.dumps(final), flush=True)
 
     out = Path(a.out)
-    probe = torch.rand(1, 3, H, W)
-    torch.onnx.export(net, probe, str(out), input_names=["rgb"], output_names=["depth"], opset_version=17,
-                      dynamo=False)
-    import onnxruntime as ort
-    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    with torch.no_grad():
-        ref = net(probe).numpy()
-    got = sess.run(None, {"rgb": probe.numpy()})[0]
-    max_diff = float(np.abs(ref - got).max())
-    print(f"onnxruntime vs PyTorch max abs difference {max_diff:.2e}", flush=True)
+    max_diff = export_onnx(net, out)
     report = {
         "file": out.name,
         "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),

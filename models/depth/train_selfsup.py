@@ -42,7 +42,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_depth import H, W, UNIT_MM, DepthNet, augment, load_all, loss_fn, metrics  # noqa: E402
+from train_depth import H, W, UNIT_MM, DepthNet, augment, export_onnx, load_all, loss_fn, metrics  # noqa: E402
 
 
 def load_video(paths, step):
@@ -237,16 +237,7 @@ def main():
     final = metrics(net, xv, yv)
     print("validation after:", json.dumps(final), flush=True)
     out = Path(a.out)
-    probe = torch.rand(1, 3, H, W)
-    torch.onnx.export(net, probe, str(out), input_names=["rgb"], output_names=["depth"], opset_version=17,
-                      dynamo=False)
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    with torch.no_grad():
-        ref = net(probe).numpy()
-    max_diff = float(np.abs(ref - sess.run(None, {"rgb": probe.numpy()})[0]).max())
-    print(f"onnxruntime vs PyTorch max abs difference {max_diff:.2e}", flush=True)
+    max_diff = export_onnx(net.cpu(), out)
     report = {
         "file": out.name,
         "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
