@@ -16,9 +16,18 @@
 # OpenCV in $PYTHON (default target/bench-venv/bin/python, made here from the pins of
 # models/requirements.txt: numpy and opencv-python-headless only).
 # Usage: scripts/bench-realtime.sh [S]
+#   RUNS=R (any of S, I, M, R; default SIMR) picks the runs. BASELINE=PATH, another build of
+#   endo-edge (an earlier commit's), runs R with it and with this build in turn, twice each, so a
+#   change to the real-time path is measured against its baseline in the same command.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-30}
+runs=${RUNS:-SIMR}
+baseline=${BASELINE:-}
+if [ -n "$baseline" ] && [ ! -x "$baseline" ]; then
+    echo "BASELINE=$baseline: not an executable" >&2
+    exit 2
+fi
 cargo build -q --release -p firmware-app
 bin=target/release/endo-edge
 py=target/interop-venv/bin/python
@@ -41,6 +50,7 @@ PY
 }
 
 # S: the simulator in its own process.
+if [[ $runs == *S* ]]; then
 sock="$tmp/sim.sock"
 python3 - config/sim.toml "$tmp/stream.toml" "$sock" <<'PY'
 import sys
@@ -56,11 +66,15 @@ kill -INT "$sim" 2>/dev/null || true
 wait "$sim" || true
 summary "$tmp/S.json" "run S (hil-sim in its own process, over a Unix socket)"
 grep "^hil-sim: sent" "$tmp/hil-sim.txt" | sed 's/^/  /'
+fi
 # I: in-process.
+if [[ $runs == *I* ]]; then
 RUST_LOG=warn "$bin" run --config config/sim.toml --seconds "$seconds" --stats-json "$tmp/I.json" >/dev/null 2>&1
 summary "$tmp/I.json" "run I (the simulator in-process, the default)"
+fi
 
 # M: the mapper beside tracking.
+if [[ $runs == *M* ]]; then
 sed 's/^profile = "slow-survey"/profile = "fast-pan"/' config/sim.toml >"$tmp/on10.toml"
 grep -q '^background_nice = 10' "$tmp/on10.toml"
 sed 's/^background_nice = 10/background_nice = 0/' "$tmp/on10.toml" >"$tmp/on0.toml"
@@ -85,8 +99,10 @@ for rep in (1, 2):
     print(f"run M{rep} (fast-pan, 20 s): tracking p99 map off {off:.2f} ms; map on, background at the same priority "
           f"{on0:.2f} ms ({on0 / off:.2f}x); map on, background 10 nice levels lower {on10:.2f} ms ({on10 / off:.2f}x)")
 PY
+fi
 
 # R: a replay, no simulator running; then ORB on the same frames.
+[[ $runs == *R* ]] || exit 0
 venv=target/bench-venv
 if [ -z "${PYTHON:-}" ] && [ ! -x "$venv/bin/python" ]; then
     python3 -m venv "$venv"
@@ -113,8 +129,18 @@ put("kind", '"model"', "depth")
 put("pool_frames", 20, "pipeline")
 open(sys.argv[3], "w").write(s)
 PY
-RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R.json" >/dev/null 2>&1
-summary "$tmp/R.json" "run R (replay of 20 s at 30 fps, looping, 60 s; learned depth, bicubic, map)"
+if [ -n "$baseline" ]; then
+    for rep in 1 2; do
+        RUST_LOG=warn "$baseline" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/B$rep.json" >/dev/null 2>&1
+        summary "$tmp/B$rep.json" "run R with BASELINE ($rep of 2)"
+        RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R$rep.json" >/dev/null 2>&1
+        summary "$tmp/R$rep.json" "run R with this build ($rep of 2)"
+    done
+    cp "$tmp/R2.json" "$tmp/R.json"
+else
+    RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R.json" >/dev/null 2>&1
+    summary "$tmp/R.json" "run R (replay of 20 s at 30 fps, looping, 60 s; learned depth, bicubic, map)"
+fi
 "$pyr" models/baselines/orb_time.py --frames "$tmp/seq/rgb" --json >"$tmp/orb.json"
 python3 - "$tmp/R.json" "$tmp/orb.json" <<'PY'
 import json, sys

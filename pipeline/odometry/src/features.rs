@@ -16,6 +16,12 @@
 //!
 //! A single scale is enough frame to keyframe because keyframes are renewed before the scale
 //! changes much (see the tracker).
+//!
+//! The pixel loops (luminance, smoothing, the FAST segment test on 32 pixels at a time, the
+//! orientation moments) are compiled once per instruction set by `pulp` and chosen when the
+//! detector is built: the release binary targets x86-64-v2 and runs them with AVX2 or AVX-512
+//! where the CPU has them. Every instruction set gives identical keypoints and descriptors (all
+//! integer arithmetic; tested), so results never depend on the machine.
 
 use endo_core::image::{RgbImage, luma};
 
@@ -79,6 +85,38 @@ pub struct DetectionStats {
     pub threshold: u8,
 }
 
+/// The instruction set a detector's pixel loops run with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InstructionSet {
+    /// The build's target (x86-64-v2: SSE4.2 and POPCNT), or another architecture's baseline.
+    Baseline,
+    /// x86-64-v3: AVX2, BMI2, FMA.
+    Avx2,
+    /// x86-64-v4: AVX-512 F/BW/CD/DQ/VL.
+    Avx512,
+}
+
+impl InstructionSet {
+    fn of(arch: pulp::Arch) -> Self {
+        match arch {
+            #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+            pulp::Arch::V3(_) => Self::Avx2,
+            #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+            pulp::Arch::V4(_) => Self::Avx512,
+            _ => Self::Baseline,
+        }
+    }
+
+    /// The name used in logs and statistics.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Baseline => "baseline",
+            Self::Avx2 => "avx2",
+            Self::Avx512 => "avx512",
+        }
+    }
+}
+
 /// FAST + steered BRIEF with all buffers allocated at construction.
 #[derive(Debug)]
 pub struct Detector {
@@ -93,7 +131,11 @@ pub struct Detector {
     nms: Vec<Candidate>,
     kept: Vec<Candidate>,
     pattern: Vec<[[i8; 4]; 256]>,
+    /// `pattern` as offsets into a row-major image `pattern_width` pixels wide.
+    pattern_offsets: Vec<[[isize; 2]; 256]>,
+    pattern_width: usize,
     umax: [i32; PATCH_RADIUS as usize + 1],
+    simd: pulp::Arch,
 }
 
 /// The 16 pixels of the radius-3 Bresenham circle, in order.
@@ -160,9 +202,25 @@ impl Detector {
             raw: Vec::with_capacity(MAX_CANDIDATES),
             nms: Vec::with_capacity(MAX_CANDIDATES),
             kept: Vec::with_capacity(MAX_CANDIDATES),
+            pattern_offsets: vec![[[0; 2]; 256]; ANGLE_BINS],
+            pattern_width: 0,
             pattern,
             umax,
+            simd: pulp::Arch::new(),
         }
+    }
+
+    /// The same detector restricted to the build's baseline instruction set (x86-64-v2), for
+    /// comparisons: its keypoints and descriptors are identical, only slower where the machine
+    /// has AVX2 or AVX-512.
+    pub fn baseline(mut self) -> Self {
+        self.simd = pulp::Arch::Scalar;
+        self
+    }
+
+    /// The instruction set the pixel loops were dispatched to on this machine.
+    pub fn instruction_set(&self) -> InstructionSet {
+        InstructionSet::of(self.simd)
     }
 
     /// The threshold the next detection starts from.
@@ -192,24 +250,27 @@ impl Detector {
         if w * h > self.gray.len() || (w as i32) < 2 * BORDER + 1 || (h as i32) < 2 * BORDER + 1 {
             return stats;
         }
-        self.prepare(img, w, h);
-        self.fast(w, h);
+        // The pixel loops, compiled for each instruction set pulp knows and chosen at run time:
+        // the binary targets x86-64-v2 and uses AVX2 or AVX-512 where the CPU has them.
+        let simd = self.simd;
+        simd.dispatch(Corners { det: self, img, w, h });
         stats.corners = self.nms.len();
         self.select(w, h, &allowed);
         stats.allowed = self.kept.len();
         // Adapt to the corners in the allowed region (the anchor), not the whole image.
         self.adapt(stats.allowed);
 
-        let cap = self.params.max_features.min(keypoints.capacity()).min(descriptors.capacity());
-        for i in 0..self.kept.len().min(cap) {
-            let c = self.kept[i];
-            let (x, y) = (i32::from(c.x), i32::from(c.y));
-            let (dx, dy) = self.subpixel(x, y, w);
-            let angle = self.orientation(x, y, w);
-            let d = self.describe(x, y, angle, w);
-            keypoints.push(Keypoint { x: x as f32 + dx, y: y as f32 + dy, score: f32::from(c.score), angle });
-            descriptors.push(d);
+        if self.pattern_width != w {
+            for (offs, pat) in self.pattern_offsets.iter_mut().zip(&self.pattern) {
+                for (o, p) in offs.iter_mut().zip(pat) {
+                    let at = |dx: i8, dy: i8| isize::from(dy) * w as isize + isize::from(dx);
+                    *o = [at(p[0], p[1]), at(p[2], p[3])];
+                }
+            }
+            self.pattern_width = w;
         }
+        let cap = self.params.max_features.min(keypoints.capacity()).min(descriptors.capacity());
+        simd.dispatch(Describe { det: self, w, n: self.kept.len().min(cap), keypoints, descriptors });
         // Leave the score map zeroed for the next frame.
         for c in &self.raw {
             self.score[c.y as usize * w + c.x as usize] = 0;
@@ -218,6 +279,8 @@ impl Detector {
     }
 
     /// Luminance, its 5×5 box-smoothed copy (for BRIEF) and the integral image of highlights.
+    /// Inlined into the caller's dispatched instruction set.
+    #[inline(always)]
     fn prepare(&mut self, img: &RgbImage, w: usize, h: usize) {
         for y in 0..h {
             let row = img.row(y as u32);
@@ -266,50 +329,42 @@ impl Detector {
     }
 
     /// FAST-9 with a sum-of-excess score and 3×3 non-maximum suppression into `self.raw`.
+    ///
+    /// The segment test runs on [`LANES`] pixels at a time ([`arc_flags`]); only the pixels it
+    /// flags are scored one by one. Inlined into the caller's dispatched instruction set.
+    #[inline(always)]
     fn fast(&mut self, w: usize, h: usize) {
-        let t = i16::from(self.threshold);
+        let t = self.threshold;
         let offs: [isize; 16] = CIRCLE.map(|(dx, dy)| dy as isize * w as isize + dx as isize);
         let b = BORDER as usize;
         self.raw.clear();
-        let gray = &self.gray;
+        let gray = &self.gray[..w * h];
+        let mut flags = [false; LANES];
         for y in b..h - b {
-            let row = &gray[y * w..(y + 1) * w];
-            let up = &gray[(y - 3) * w..(y - 2) * w];
-            let down = &gray[(y + 3) * w..(y + 4) * w];
-            for x in b..w - b {
-                let p = i16::from(row[x]);
-                let (hi, lo) = (p + t, p - t);
-                // A 9-pixel arc of 16 always contains pixel 0 or pixel 8 (straight above and
-                // below): most pixels are rejected by these two reads.
-                let (c0, c8) = (i16::from(up[x]), i16::from(down[x]));
-                if !(c0 > hi || c8 > hi || c0 < lo || c8 < lo) {
-                    continue;
-                }
-                let (c4, c12) = (i16::from(row[x + 3]), i16::from(row[x - 3]));
-                let nb = u8::from(c0 > hi) + u8::from(c4 > hi) + u8::from(c8 > hi) + u8::from(c12 > hi);
-                let nd = u8::from(c0 < lo) + u8::from(c4 < lo) + u8::from(c8 < lo) + u8::from(c12 < lo);
-                if nb < 2 && nd < 2 {
-                    continue;
-                }
+            let mut x = b;
+            while x < w - b {
+                let n = LANES.min(w - b - x);
                 let i = y * w + x;
-                let at = |k: usize| i16::from(gray[(i as isize + offs[k]) as usize]);
-                let (mut bright, mut dark) = (0u16, 0u16);
-                let (mut sb, mut sd) = (0u16, 0u16);
-                for k in 0..16 {
-                    let v = at(k);
-                    if v > hi {
-                        bright |= 1 << k;
-                        sb += (v - hi) as u16;
-                    } else if v < lo {
-                        dark |= 1 << k;
-                        sd += (lo - v) as u16;
+                if n == LANES {
+                    arc_flags(gray, i, &offs, t, &mut flags);
+                    if !flags.iter().any(|&f| f) {
+                        x += LANES;
+                        continue;
+                    }
+                } else {
+                    flags.fill(true);
+                }
+                for (l, &flagged) in flags.iter().enumerate().take(n) {
+                    if !flagged {
+                        continue;
+                    }
+                    let s = corner_score(gray, i + l, &offs, t);
+                    if s > 0 && self.raw.len() < MAX_CANDIDATES {
+                        self.score[i + l] = s;
+                        self.raw.push(Candidate { x: (x + l) as u16, y: y as u16, cell: 0, score: s });
                     }
                 }
-                let s = if has_arc9(bright) { sb } else { 0 }.max(if has_arc9(dark) { sd } else { 0 });
-                if s > 0 && self.raw.len() < MAX_CANDIDATES {
-                    self.score[i] = s;
-                    self.raw.push(Candidate { x: x as u16, y: y as u16, cell: 0, score: s });
-                }
+                x += n;
             }
         }
         // The score map keeps every candidate's score until detect() clears it, for the
@@ -396,20 +451,30 @@ impl Detector {
         (fit(s(-1, 0), s(1, 0)), fit(s(0, -1), s(0, 1)))
     }
 
-    /// Intensity-centroid orientation over the circular patch.
+    /// Intensity-centroid orientation over the circular patch. The moments are exact in `i32`
+    /// (at most 15 × 255 × 709 in magnitude), row by row over slices the compiler vectorises;
+    /// inlined into the caller's dispatched instruction set.
+    #[inline(always)]
     fn orientation(&self, x: i32, y: i32, w: usize) -> f32 {
-        let (mut m01, mut m10) = (0i64, 0i64);
-        let at = |dx: i32, dy: i32| i64::from(self.gray[(y + dy) as usize * w + (x + dx) as usize]);
-        for u in -PATCH_RADIUS..=PATCH_RADIUS {
-            m10 += i64::from(u) * at(u, 0);
-        }
-        for v in 1..=PATCH_RADIUS {
-            let r = self.umax[v as usize];
-            for u in -r..=r {
-                let (a, b) = (at(u, v), at(u, -v));
-                m10 += i64::from(u) * (a + b);
-                m01 += i64::from(v) * (a - b);
+        let (x, y) = (x as usize, y as usize);
+        let row = |dy: isize, r: usize| {
+            let start = (y as isize + dy) as usize * w + x - r;
+            &self.gray[start..=start + 2 * r]
+        };
+        let r = PATCH_RADIUS as usize;
+        let mut m10: i32 = row(0, r).iter().zip(-PATCH_RADIUS..).map(|(&a, u)| u * i32::from(a)).sum();
+        let mut m01 = 0i32;
+        for v in 1..=r {
+            let rv = self.umax[v] as usize;
+            let (below, above) = (row(v as isize, rv), row(-(v as isize), rv));
+            let (mut sum, mut diff) = (0i32, 0i32);
+            for ((&a, &b), u) in below.iter().zip(above).zip(-(rv as i32)..) {
+                let (a, b) = (i32::from(a), i32::from(b));
+                sum += u * (a + b);
+                diff += a - b;
             }
+            m10 += sum;
+            m01 += v as i32 * diff;
         }
         (m01 as f32).atan2(m10 as f32)
     }
@@ -418,16 +483,125 @@ impl Detector {
     fn describe(&self, x: i32, y: i32, angle: f32, w: usize) -> Descriptor {
         let turns = angle.rem_euclid(std::f32::consts::TAU) / std::f32::consts::TAU;
         let bin = ((turns * ANGLE_BINS as f32).round() as usize) % ANGLE_BINS;
-        let pat = &self.pattern[bin];
-        let at = |dx: i8, dy: i8| self.smooth[(y + i32::from(dy)) as usize * w + (x + i32::from(dx)) as usize];
+        let centre = y as isize * w as isize + x as isize;
+        let at = |o: isize| self.smooth[(centre + o) as usize];
         let mut d = [0u64; 4];
-        for (k, p) in pat.iter().enumerate() {
-            if at(p[0], p[1]) < at(p[2], p[3]) {
+        for (k, [a, b]) in self.pattern_offsets[bin].iter().enumerate() {
+            if at(*a) < at(*b) {
                 d[k / 64] |= 1 << (k % 64);
             }
         }
         d
     }
+}
+
+/// The dispatched part of detection before selection: luminance, smoothing, FAST and
+/// non-maximum suppression. (A struct rather than a closure: pulp inlines `with_simd` into each
+/// instruction set's clone, where a closure's body stays one baseline function.)
+struct Corners<'a> {
+    det: &'a mut Detector,
+    img: &'a RgbImage,
+    w: usize,
+    h: usize,
+}
+
+impl pulp::WithSimd for Corners<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        self.det.prepare(self.img, self.w, self.h);
+        self.det.fast(self.w, self.h);
+    }
+}
+
+/// The dispatched part of detection after selection: sub-pixel position, orientation and
+/// descriptor of the first `n` kept corners.
+struct Describe<'a> {
+    det: &'a Detector,
+    w: usize,
+    n: usize,
+    keypoints: &'a mut Vec<Keypoint>,
+    descriptors: &'a mut Vec<Descriptor>,
+}
+
+impl pulp::WithSimd for Describe<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let (det, w) = (self.det, self.w);
+        for c in &det.kept[..self.n] {
+            let (x, y) = (i32::from(c.x), i32::from(c.y));
+            let (dx, dy) = det.subpixel(x, y, w);
+            let angle = det.orientation(x, y, w);
+            let d = det.describe(x, y, angle, w);
+            self.keypoints.push(Keypoint { x: x as f32 + dx, y: y as f32 + dy, score: f32::from(c.score), angle });
+            self.descriptors.push(d);
+        }
+    }
+}
+
+/// Pixels the vectorised segment test handles at once: one AVX2 register of bytes, two SSE ones.
+const LANES: usize = 32;
+
+/// The FAST-9 segment test on the [`LANES`] pixels from index `i` of `gray`: `flags[l]` is set
+/// when 9 contiguous pixels of pixel `i + l`'s circle are all brighter than it by more than `t`,
+/// or all darker. Written as whole-array operations on fixed-size arrays so that the compiler
+/// vectorises it for the instruction set the caller was dispatched to; the circle of every pixel
+/// must lie inside `gray` (the caller keeps [`BORDER`] pixels from the edges).
+#[inline(always)]
+fn arc_flags(gray: &[u8], i: usize, offs: &[isize; 16], t: u8, flags: &mut [bool; LANES]) {
+    let lanes = |start: usize| -> [u8; LANES] {
+        let mut v = [0u8; LANES];
+        v.copy_from_slice(&gray[start..start + LANES]);
+        v
+    };
+    let p = lanes(i);
+    // (Loops rather than `array::map`, which is not inlined into the dispatched clone.)
+    let (mut hi, mut lo) = ([0u8; LANES], [0u8; LANES]);
+    for l in 0..LANES {
+        hi[l] = p[l].saturating_add(t);
+        lo[l] = p[l].saturating_sub(t);
+    }
+    // The longest run of circle pixels brighter (darker) than the centre by more than t,
+    // walking the circle once and 8 more steps across the wrap.
+    let (mut run_b, mut run_d) = ([0u8; LANES], [0u8; LANES]);
+    let (mut best_b, mut best_d) = ([0u8; LANES], [0u8; LANES]);
+    for step in 0..16 + 8 {
+        let c = lanes((i as isize + offs[step % 16]) as usize);
+        for l in 0..LANES {
+            let (b, d) = (if c[l] > hi[l] { 0xff } else { 0 }, if c[l] < lo[l] { 0xff } else { 0 });
+            run_b[l] = (run_b[l] + 1) & b;
+            run_d[l] = (run_d[l] + 1) & d;
+            best_b[l] = best_b[l].max(run_b[l]);
+            best_d[l] = best_d[l].max(run_d[l]);
+        }
+    }
+    for l in 0..LANES {
+        flags[l] = best_b[l].max(best_d[l]) >= 9;
+    }
+}
+
+/// FAST-9 score of pixel `i`: the summed excess over the threshold of the brighter (or darker)
+/// circle pixels when they hold a 9-pixel arc, the larger of the two; 0 when it is no corner.
+#[inline(always)]
+fn corner_score(gray: &[u8], i: usize, offs: &[isize; 16], t: u8) -> u16 {
+    let p = i16::from(gray[i]);
+    let (hi, lo) = (p + i16::from(t), p - i16::from(t));
+    let (mut bright, mut dark) = (0u16, 0u16);
+    let (mut sb, mut sd) = (0u16, 0u16);
+    for (k, &o) in offs.iter().enumerate() {
+        let v = i16::from(gray[(i as isize + o) as usize]);
+        if v > hi {
+            bright |= 1 << k;
+            sb += (v - hi) as u16;
+        } else if v < lo {
+            dark |= 1 << k;
+            sd += (lo - v) as u16;
+        }
+    }
+    if has_arc9(bright) { sb } else { 0 }.max(if has_arc9(dark) { sd } else { 0 })
 }
 
 /// 256 test pairs inside a radius-13 disc, Gaussian-distributed around the centre (σ = 31/5,
@@ -490,6 +664,67 @@ mod tests {
             }
         }
         img
+    }
+
+    /// A noisy textured image: the blob field plus pseudo-random noise of `amp` levels, so that
+    /// every threshold finds corners of both polarities, arcs across the wrap and runs of 8.
+    fn noisy(w: u32, h: u32, seed: u64, amp: u32) -> RgbImage {
+        let mut img = texture(w, h, ((seed % 13) as i32, (seed % 7) as i32));
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        for px in img.as_bytes_mut().chunks_exact_mut(3) {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let v = (u32::from(px[0]) + (state % (2 * u64::from(amp) + 1)) as u32).saturating_sub(amp).min(255);
+            px.fill(v as u8);
+        }
+        img
+    }
+
+    #[test]
+    fn the_vectorised_segment_test_finds_exactly_the_corners_of_the_pixel_by_pixel_one() {
+        let (w, h) = (181usize, 97usize); // rows that end in a partial block of lanes
+        let offs: [isize; 16] = CIRCLE.map(|(dx, dy)| dy as isize * w as isize + dx as isize);
+        let b = BORDER as usize;
+        let mut flags = [false; LANES];
+        let mut corners = 0;
+        for (seed, amp) in [(1u64, 0u32), (2, 20), (3, 60), (4, 120)] {
+            let img = noisy(w as u32, h as u32, seed, amp);
+            let gray: Vec<u8> = img.as_bytes().chunks_exact(3).map(|p| p[0]).collect();
+            for t in [MIN_THRESHOLD, 9, 20, 45, MAX_THRESHOLD] {
+                for y in b..h - b {
+                    let mut x = b;
+                    while x + LANES <= w - b {
+                        let i = y * w + x;
+                        arc_flags(&gray, i, &offs, t, &mut flags);
+                        for (l, &f) in flags.iter().enumerate() {
+                            let s = corner_score(&gray, i + l, &offs, t);
+                            assert_eq!(f, s > 0, "pixel ({}, {y}) at threshold {t}, seed {seed}", x + l);
+                            corners += usize::from(f);
+                        }
+                        x += LANES;
+                    }
+                }
+            }
+        }
+        assert!(corners > 1000, "the images should hold corners to compare: {corners}");
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_same_keypoints_and_descriptors() {
+        let mut best = Detector::new(params(), 320, 240);
+        let mut base = Detector::new(params(), 320, 240).baseline();
+        assert_eq!(base.instruction_set(), InstructionSet::Baseline);
+        let (mut ka, mut da) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        let (mut kb, mut db) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        for seed in 0..12u64 {
+            let img = noisy(320, 240, seed, (seed * 9 % 70) as u32);
+            let sa = best.detect(&img, |x, _| x > 20.0, &mut ka, &mut da);
+            let sb = base.detect(&img, |x, _| x > 20.0, &mut kb, &mut db);
+            assert_eq!(sa, sb, "seed {seed}");
+            assert!(!ka.is_empty(), "seed {seed}");
+            assert_eq!((&ka, &da), (&kb, &db), "seed {seed} on {:?}", best.instruction_set());
+        }
     }
 
     #[test]

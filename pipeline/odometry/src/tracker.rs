@@ -160,12 +160,17 @@ impl Tracker {
             present: false,
             base_inliers: 0,
         };
+        let detector = Detector::new(params, max_w, max_h);
+        tracing::info!(
+            instruction_set = detector.instruction_set().name(),
+            "keypoint detection's pixel loops dispatched"
+        );
         Self {
             cfg: cfg.clone(),
             intrinsics,
             camera,
             depth,
-            detector: Detector::new(params, max_w, max_h),
+            detector,
             matcher: Matcher::with_capacity(n),
             ransac: Ransac::with_capacity(n),
             cur: Features::with_capacity(n),
