@@ -107,7 +107,7 @@ impl InstructionSet {
         }
     }
 
-    /// The name used in logs and statistics.
+    /// The name the start-up log uses.
     pub fn name(self) -> &'static str {
         match self {
             Self::Baseline => "baseline",
