@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 seq=${1:?usage: scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]}
 shift
 models=("$@")
-[ ${#models[@]} -gt 0 ] || models=(models/depth/depth-sim-w8-160x120.onnx)
+[ ${#models[@]} -gt 0 ] || models=(models/depth/depth-sim-half16-160x120.onnx)
 py=${PYTHON:-python3}
 cargo build -q --release -p firmware-app
 bin=target/release/endo-edge

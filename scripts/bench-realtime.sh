@@ -19,11 +19,23 @@
 #   RUNS=R (any of S, I, M, R; default SIMR) picks the runs. BASELINE=PATH, another build of
 #   endo-edge (an earlier commit's), runs R with it and with this build in turn, twice each, so a
 #   change to the real-time path is measured against its baseline in the same command.
+#   BASELINE_MODEL=FILE.onnx, another depth network, does the same for the network: R with that
+#   file and with the configured one in turn, twice each (the summary lines print both's depth
+#   stage times).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-30}
 runs=${RUNS:-SIMR}
 baseline=${BASELINE:-}
+baseline_model=${BASELINE_MODEL:-}
+if [ -n "$baseline" ] && [ -n "$baseline_model" ]; then
+    echo "BASELINE and BASELINE_MODEL: give one of them" >&2
+    exit 2
+fi
+if [ -n "$baseline_model" ] && [ ! -f "$baseline_model" ]; then
+    echo "BASELINE_MODEL=$baseline_model: no such file" >&2
+    exit 2
+fi
 if [ -n "$baseline" ] && [ ! -x "$baseline" ]; then
     echo "BASELINE=$baseline: not an executable" >&2
     exit 2
@@ -43,6 +55,8 @@ s = json.load(open(sys.argv[1])); st = {x["name"]: x for x in s["stages"]}
 t = st["track"]["latency_us"]; end = s["stages"][-1]["since_capture_us"]
 m = s.get("map") or {}; c = m.get("capture_to_chunks_ms") or {}
 kf = f"; keyframe -> chunks p50 {c['p50']:.1f} p99 {c['p99']:.1f} ms" if c else ""
+d = st.get("depth", {}).get("latency_us")
+kf += f"; depth network p50 {d['p50'] / 1e3:.2f} p99 {d['p99'] / 1e3:.2f} ms" if d else ""
 print(f"{sys.argv[2]}: {s['completed']} frames, {s['completed'] / s['duration_s']:.2f} fps, {s['source']['late']} late, "
       f"{s['dropped_total']} dropped; tracking p50 {t['p50'] / 1e3:.2f} p99 {t['p99'] / 1e3:.2f} ms; "
       f"capture -> end p50 {end['p50'] / 1e3:.2f} p99 {end['p99'] / 1e3:.2f} ms{kf}")
@@ -135,6 +149,20 @@ if [ -n "$baseline" ]; then
         summary "$tmp/B$rep.json" "run R with BASELINE ($rep of 2)"
         RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R$rep.json" >/dev/null 2>&1
         summary "$tmp/R$rep.json" "run R with this build ($rep of 2)"
+    done
+    cp "$tmp/R2.json" "$tmp/R.json"
+elif [ -n "$baseline_model" ]; then
+    sed -e "s|^model = \"models/depth/[^\"]*\"|model = \"$baseline_model\"|" \
+        -e 's|^allow_unlisted = false|allow_unlisted = true|' "$tmp/replay.toml" >"$tmp/replay-base.toml"
+    if cmp -s "$tmp/replay.toml" "$tmp/replay-base.toml"; then
+        echo "BASELINE_MODEL: the replay configuration names no models/depth file to replace" >&2
+        exit 2
+    fi
+    for rep in 1 2; do
+        RUST_LOG=warn "$bin" run --config "$tmp/replay-base.toml" --seconds 60 --no-publish --stats-json "$tmp/B$rep.json" >/dev/null 2>&1
+        summary "$tmp/B$rep.json" "run R with BASELINE_MODEL ($rep of 2)"
+        RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R$rep.json" >/dev/null 2>&1
+        summary "$tmp/R$rep.json" "run R with the configured network ($rep of 2)"
     done
     cp "$tmp/R2.json" "$tmp/R.json"
 else

@@ -131,7 +131,7 @@ fn a_second_signal_exits_at_once() {
 fn an_unlisted_model_is_refused_unless_allowed() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let own = tmp.path().join("my-depth.onnx");
-    std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/depth/depth-sim-w8-160x120.onnx"), &own)
+    std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/depth/depth-sim-half16-160x120.onnx"), &own)
         .expect("copy");
     let depth =
         format!("[depth]\nkind = \"model\"\nmodel = {:?}\n[pipeline]\npool_frames = 20\n", own.display().to_string());

@@ -14,9 +14,10 @@ Contract of the exported ONNX graph (what the Rust `models::depth` loader expect
 
 Usage (CPU is enough; the shipped model took 25 minutes on 2 cores):
   python models/depth/train_depth.py --train data/depth/* --val data/depthval/* \
-      --minutes 25 --threads 2 --out models/depth/depth-sim-w8-160x120.onnx
-On a GPU machine add `--device cuda --minutes 60 --width 16` for a wider, longer-trained model
-(about 4x the multiply-adds per frame: measure it against the frame budget first).
+      --minutes 25 --threads 2 --out models/depth/depth-sim-half16-160x120.onnx
+(`--arch half --width 16`, the defaults). On a GPU machine add `--device cuda --minutes 60` for a
+longer-trained model, or `--width 24` for a wider one (about 2x the time per frame: measure it
+against the frame budget first). `--arch unet --width 8` is the earlier full-resolution network.
 """
 import argparse
 import hashlib
@@ -99,6 +100,45 @@ class DepthNet(nn.Module):
         return torch.exp(self.head(y))
 
 
+class HalfDepthNet(nn.Module):
+    """The same U-Net idea at half resolution: one full-resolution convolution averaged down, three
+    levels at 80x60,
+    40x30 and 20x15, log depth predicted at 80x60, upsampled bilinearly to 160x120 and corrected
+    there by one 3x3 convolution that also sees the input colour (edges the coarse levels blur).
+
+    About a quarter of the full-resolution network's time per frame in tract: most of that
+    network's time was its two 160x120 levels, where 8-channel 3x3 convolutions spend more on
+    gathering their inputs than on multiplying."""
+
+    def __init__(self, width=16):
+        super().__init__()
+        c = [width, width * 2, width * 4]
+        # The first convolution runs at full resolution (three input channels: tract's direct
+        # convolution, cheap) and is averaged down, rather than strided: a strided convolution
+        # sees only every other pixel, so a one-pixel camera motion changes its output (aliasing)
+        # and the depth jitters from frame to frame.
+        self.stem = nn.Sequential(nn.Conv2d(3, c[0], 3, padding=1), nn.ReLU(inplace=True))
+        self.e0 = nn.Sequential(nn.Conv2d(c[0], c[0], 3, padding=1), nn.ReLU(inplace=True))
+        self.e1 = block(c[0], c[1])
+        self.e2 = block(c[1], c[2])
+        self.d1 = block(c[2] + c[1], c[1])
+        self.d0 = block(c[1] + c[0], c[0])
+        self.head = nn.Conv2d(c[0], 1, 3, padding=1)
+        self.refine = nn.Conv2d(4, 1, 3, padding=1)
+
+    def forward(self, x):
+        x0 = self.e0(F.avg_pool2d(self.stem(x), 2))
+        x1 = self.e1(F.max_pool2d(x0, 2))
+        x2 = self.e2(F.max_pool2d(x1, 2))
+        y = self.d1(torch.cat([F.interpolate(x2, scale_factor=2.0, mode="nearest"), x1], 1))
+        y = self.d0(torch.cat([F.interpolate(y, scale_factor=2.0, mode="nearest"), x0], 1))
+        y = F.interpolate(self.head(y), scale_factor=2.0, mode="bilinear", align_corners=False)
+        return torch.exp(y + self.refine(torch.cat([y, x], 1)))
+
+
+ARCHS = {"unet": DepthNet, "half": HalfDepthNet}
+
+
 def loss_fn(pred, gt):
     """L1 on log depth where the ground truth is valid, plus a gradient-matching term."""
     valid = gt > 0
@@ -165,12 +205,15 @@ def main():
     ap.add_argument("--train", nargs="+", required=True, help="sim-export directories to train on")
     ap.add_argument("--val", nargs="+", required=True, help="held-out sim-export directories")
     ap.add_argument("--minutes", type=float, default=20.0, help="training time budget")
-    ap.add_argument("--width", type=int, default=8, help="channels of the first level")
+    ap.add_argument("--arch", choices=sorted(ARCHS), default="half",
+                    help="half: the shipped half-resolution network; unet: the earlier full-resolution one")
+    ap.add_argument("--width", type=int, default=16, help="channels of the first level")
     ap.add_argument("--batch", type=int, default=12)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true", help="continue from the checkpoint beside --out (.pt)")
     ap.add_argument("--out", required=True, help="ONNX file to write; a .json report goes beside it")
     a = ap.parse_args()
 
@@ -183,12 +226,21 @@ def main():
     print(f"loaded {xt.shape[0]} training and {xv.shape[0]} validation frames in {time.time() - t0:.1f} s",
           flush=True)
 
-    net = DepthNet(a.width).to(a.device)
+    net = ARCHS[a.arch](a.width).to(a.device)
     params = sum(p.numel() for p in net.parameters())
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
     budget = a.minutes * 60.0
-    t_start = time.time()
-    step, log = 0, []
+    out = Path(a.out)
+    ckpt = out.with_suffix(".pt")
+    step, log, done_s = 0, [], 0.0
+    if a.resume and ckpt.exists():
+        state = torch.load(ckpt, map_location=a.device)
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        step, log, done_s = state["step"], state["log"], state["seconds"]
+        gen.set_state(state["gen"])
+        print(f"resumed from {ckpt} at step {step} ({done_s:.0f} s)", flush=True)
+    t_start = time.time() - done_s
     while time.time() - t_start < budget:
         frac = (time.time() - t_start) / budget
         for g in opt.param_groups:
@@ -205,12 +257,14 @@ def main():
             entry = {"step": step, "seconds": round(time.time() - t_start, 1), "loss": round(loss.item(), 5), **m}
             log.append(entry)
             print(json.dumps(entry), flush=True)
+            if step % 500 == 0:
+                torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "step": step, "log": log,
+                            "seconds": time.time() - t_start, "gen": gen.get_state()}, ckpt)
     train_s = time.time() - t_start
     net = net.cpu().eval()
     final = metrics(net, xv, yv)
     print("final validation:", json.dumps(final), flush=True)
 
-    out = Path(a.out)
     max_diff = export_onnx(net, out)
     report = {
         "file": out.name,
@@ -218,6 +272,7 @@ def main():
         "input": {"name": "rgb", "shape": [1, 3, H, W], "range": "RGB in [0, 1]"},
         "output": {"name": "depth", "shape": [1, 1, H, W], "unit_mm": UNIT_MM, "kind": "z-depth"},
         "parameters": params,
+        "arch": a.arch,
         "width": a.width,
         "trained_on": [Path(d).name for d in a.train],
         "validated_on": [Path(d).name for d in a.val],

@@ -2,7 +2,7 @@
 """Fine-tune endo-edge's depth network on real endoscopic video by self-supervision, together with
 supervised simulator frames.
 
-Starts from the shipped `depth-sim-w8-160x120.onnx` (its weights are read from the ONNX file) and
+Starts from the shipped `depth-sim-half16-160x120.onnx` (its weights are read from the ONNX file) and
 trains on two kinds of batch in turn:
 
 - simulator frames with ground-truth depth (`endo-edge sim-export` folders): the supervised loss
@@ -26,7 +26,7 @@ Real video (public, fetched by the user; never shipped with endo-edge):
 
 Usage:
   python models/depth/train_selfsup.py --sim DIR... --val DIR... --video MP4... \
-      --init models/depth/depth-sim-w8-160x120.onnx --minutes 30 --threads 2 --out OUT.onnx
+      --init models/depth/depth-sim-half16-160x120.onnx --minutes 30 --threads 2 --out OUT.onnx
 """
 import argparse
 import hashlib
@@ -42,7 +42,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_depth import H, W, UNIT_MM, DepthNet, augment, export_onnx, load_all, loss_fn, metrics  # noqa: E402
+from train_depth import ARCHS, H, W, UNIT_MM, augment, export_onnx, load_all, loss_fn, metrics  # noqa: E402
 
 
 def load_video(paths, step):
@@ -156,6 +156,14 @@ def selfsup_loss(net, pose, target, sources, k):
     return photo + 1e-3 * smoothness(depth, target), float(m.mean())
 
 
+def net_for(path):
+    """An untrained network of the architecture of the ONNX file `path`, read from the training
+    report beside it (`arch`, `width`; a report without `arch` is the earlier full-resolution U-Net)."""
+    report = Path(path).with_suffix(".json")
+    r = json.loads(report.read_text()) if report.exists() else {}
+    return ARCHS[r.get("arch", "unet")](r.get("width", 8))
+
+
 def init_from_onnx(net, path):
     import onnx
     from onnx import numpy_helper
@@ -200,7 +208,7 @@ def main():
     k = (fx, fx * a.aspect, (W - 1) / 2, (H - 1) / 2)
     centres = np.concatenate([np.arange(s + a.gap, e - a.gap) for s, e in clips])
 
-    net, pose = DepthNet(8), PoseNet()
+    net, pose = net_for(a.init), PoseNet()
     init_from_onnx(net, a.init)
     before = metrics(net, xv, yv)
     print("validation before:", json.dumps(before), flush=True)
@@ -244,6 +252,8 @@ def main():
         "input": {"name": "rgb", "shape": [1, 3, H, W], "range": "RGB in [0, 1]"},
         "output": {"name": "depth", "shape": [1, 1, H, W], "unit_mm": UNIT_MM, "kind": "z-depth"},
         "initialised_from": Path(a.init).name,
+        "arch": next(k for k, v in ARCHS.items() if type(net) is v),
+        "width": net.e0[0].out_channels,
         "sim": [Path(d).name for d in a.sim],
         "validated_on": [Path(d).name for d in a.val],
         "video_clips": len(clips),

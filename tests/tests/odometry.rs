@@ -192,7 +192,7 @@ fn the_real_phantom_sequence_runs_through_with_the_learned_depth() {
     cfg.replay.dir = Some(dir.clone());
     cfg.replay.looping = false;
     cfg.pipeline.lockstep = true;
-    cfg.depth.model = repo().join("models/depth/depth-sim-w8-160x120.onnx");
+    cfg.depth.model = repo().join("models/depth/depth-sim-half16-160x120.onnx");
     assert_eq!(cfg.depth.kind, DepthKind::Model);
     let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
     let rows = Arc::new(Mutex::new(Vec::new()));
@@ -258,24 +258,24 @@ fn missing_corrupt_and_wrong_shape_depth_models_fail_at_start_up_naming_the_file
     assert!(err.contains("wrong-shape.onnx") && err.contains("[1, 3, H, W]"), "{err}");
 
     // The shipped model, truncated: its manifest checksum no longer matches.
-    let shipped = repo().join("models/depth/depth-sim-w8-160x120.onnx");
+    let shipped = repo().join("models/depth/depth-sim-half16-160x120.onnx");
     let bytes = std::fs::read(&shipped).expect("the shipped depth model");
     let copy_dir = dir.path().join("depth");
     std::fs::create_dir_all(&copy_dir).expect("dir");
-    let copy = copy_dir.join("depth-sim-w8-160x120.onnx");
+    let copy = copy_dir.join("depth-sim-half16-160x120.onnx");
     std::fs::write(&copy, &bytes[..bytes.len() / 2]).expect("write");
     let manifest = std::fs::read_to_string(repo().join("models/MANIFEST.toml")).expect("manifest");
     std::fs::write(dir.path().join("MANIFEST.toml"), manifest).expect("write");
     cfg.depth.model = copy;
     let err = start(&cfg).expect("truncated file refused");
-    assert!(err.contains("depth-sim-w8-160x120.onnx") && err.contains("SHA-256"), "{err}");
+    assert!(err.contains("depth-sim-half16-160x120.onnx") && err.contains("SHA-256"), "{err}");
 }
 
 #[test]
 fn the_shipped_depth_model_predicts_simulator_depth_to_within_a_fifth() {
     let cfg = sim_cfg(320, 240);
     let mut feeder = Feeder::new(&cfg);
-    let mut net = models::DepthNet::load(&repo().join("models/depth/depth-sim-w8-160x120.onnx")).expect("loads");
+    let mut net = models::DepthNet::load(&repo().join("models/depth/depth-sim-half16-160x120.onnx")).expect("loads");
     assert!(matches!(net.verified(), models::manifest::Verified::Listed(_)), "the shipped model is in the manifest");
     let mut rel = Vec::new();
     for seq in [0u64, 40, 80] {

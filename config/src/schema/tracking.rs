@@ -113,7 +113,7 @@ pub struct DepthConfig {
     /// `truth` or `model`. Default `truth`.
     pub kind: DepthKind,
     /// ONNX file of the depth network, for `model`. Default
-    /// `models/depth/depth-sim-w8-160x120.onnx`.
+    /// `models/depth/depth-sim-half16-160x120.onnx`.
     pub model: PathBuf,
     /// `depth` or `inverse-depth`. Default `depth`.
     pub output: DepthOutput,
@@ -132,7 +132,7 @@ impl Default for DepthConfig {
     fn default() -> Self {
         Self {
             kind: DepthKind::Truth,
-            model: PathBuf::from("models/depth/depth-sim-w8-160x120.onnx"),
+            model: PathBuf::from("models/depth/depth-sim-half16-160x120.onnx"),
             output: DepthOutput::Depth,
             scale_mm: 100.0,
             min_mm: 1.0,
