@@ -143,26 +143,25 @@ put("kind", '"model"', "depth")
 put("pool_frames", 20, "pipeline")
 open(sys.argv[3], "w").write(s)
 PY
+# A baseline is another build on the same configuration, or this build with another network.
+base_bin=$bin base_cfg=$tmp/replay.toml
 if [ -n "$baseline" ]; then
-    for rep in 1 2; do
-        RUST_LOG=warn "$baseline" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/B$rep.json" >/dev/null 2>&1
-        summary "$tmp/B$rep.json" "run R with BASELINE ($rep of 2)"
-        RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R$rep.json" >/dev/null 2>&1
-        summary "$tmp/R$rep.json" "run R with this build ($rep of 2)"
-    done
-    cp "$tmp/R2.json" "$tmp/R.json"
+    base_bin=$baseline base_name=BASELINE this_name="this build"
 elif [ -n "$baseline_model" ]; then
+    base_cfg=$tmp/replay-base.toml base_name=BASELINE_MODEL this_name="the configured network"
     sed -e "s|^model = \"models/depth/[^\"]*\"|model = \"$baseline_model\"|" \
-        -e 's|^allow_unlisted = false|allow_unlisted = true|' "$tmp/replay.toml" >"$tmp/replay-base.toml"
-    if cmp -s "$tmp/replay.toml" "$tmp/replay-base.toml"; then
+        -e 's|^allow_unlisted = false|allow_unlisted = true|' "$tmp/replay.toml" >"$base_cfg"
+    if cmp -s "$tmp/replay.toml" "$base_cfg"; then
         echo "BASELINE_MODEL: the replay configuration names no models/depth file to replace" >&2
         exit 2
     fi
+fi
+if [ -n "$baseline$baseline_model" ]; then
     for rep in 1 2; do
-        RUST_LOG=warn "$bin" run --config "$tmp/replay-base.toml" --seconds 60 --no-publish --stats-json "$tmp/B$rep.json" >/dev/null 2>&1
-        summary "$tmp/B$rep.json" "run R with BASELINE_MODEL ($rep of 2)"
+        RUST_LOG=warn "$base_bin" run --config "$base_cfg" --seconds 60 --no-publish --stats-json "$tmp/B$rep.json" >/dev/null 2>&1
+        summary "$tmp/B$rep.json" "run R with $base_name ($rep of 2)"
         RUST_LOG=warn "$bin" run --config "$tmp/replay.toml" --seconds 60 --no-publish --stats-json "$tmp/R$rep.json" >/dev/null 2>&1
-        summary "$tmp/R$rep.json" "run R with the configured network ($rep of 2)"
+        summary "$tmp/R$rep.json" "run R with $this_name ($rep of 2)"
     done
     cp "$tmp/R2.json" "$tmp/R.json"
 else

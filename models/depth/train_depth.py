@@ -102,13 +102,13 @@ class DepthNet(nn.Module):
 
 class HalfDepthNet(nn.Module):
     """The same U-Net idea at half resolution: one full-resolution convolution averaged down, three
-    levels at 80x60,
-    40x30 and 20x15, log depth predicted at 80x60, upsampled bilinearly to 160x120 and corrected
-    there by one 3x3 convolution that also sees the input colour (edges the coarse levels blur).
+    levels at 80x60, 40x30 and 20x15, log depth predicted at 80x60, upsampled bilinearly to 160x120
+    and corrected there by one 3x3 convolution that also sees the input colour (edges the coarse
+    levels blur).
 
-    About a quarter of the full-resolution network's time per frame in tract: most of that
-    network's time was its two 160x120 levels, where 8-channel 3x3 convolutions spend more on
-    gathering their inputs than on multiplying."""
+    In tract it takes about 0.6 of the full-resolution network's time per frame (10.5 against
+    18.3 ms on one core, BENCHMARKS.md): much of that network's time went to its 160x120 levels,
+    where 8-channel 3x3 convolutions spend more on gathering their inputs than on multiplying."""
 
     def __init__(self, width=16):
         super().__init__()
