@@ -5,8 +5,10 @@
 #        (I): frame rate, late, dropped, tracking p50/p99, capture -> end of pipeline p50/p99.
 #   M.   the mapper at full load (fast-pan profile, a keyframe every few frames) beside
 #        tracking: the same run with the map off, on with the background threads at the
-#        real-time path's priority (background_nice = 0), and on at the default (10), twice
-#        each in turn, 20 s each: tracking p99, and its ratio to the map-off run's.
+#        real-time path's priority (background_nice = 0), on at the default (10), and on with
+#        vertex colours only (mesh.texture = "vertex-colours"), twice each in turn, 20 s each:
+#        tracking p99 and its ratio to the map-off run's; keyframe -> chunks with and without
+#        texture atlases.
 #   R.   no simulator on the cores: 20 s of the slow survey exported as PNG frames
 #        (`sim-export`), replayed in real time at 30 fps, looping, for 60 s with the learned
 #        depth network, bicubic keyframes and the map: frame rate, late, dropped, tracking and
@@ -21,17 +23,25 @@
 #   change to the real-time path is measured against its baseline in the same command.
 #   BASELINE_MODEL=FILE.onnx, another depth network, does the same for the network: R with that
 #   file and with the configured one in turn, twice each (the summary lines print both's depth
-#   stage times).
+#   stage times). BASELINE_TEXTURE=vertex-colours does the same for the chunks' texture: R with
+#   that `mesh.texture` and with the configured one (atlas) in turn, twice each.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-30}
 runs=${RUNS:-SIMR}
 baseline=${BASELINE:-}
 baseline_model=${BASELINE_MODEL:-}
-if [ -n "$baseline" ] && [ -n "$baseline_model" ]; then
-    echo "BASELINE and BASELINE_MODEL: give one of them" >&2
+baseline_texture=${BASELINE_TEXTURE:-}
+given=0
+for b in "$baseline" "$baseline_model" "$baseline_texture"; do [ -z "$b" ] || given=$((given + 1)); done
+if [ "$given" -gt 1 ]; then
+    echo "BASELINE, BASELINE_MODEL and BASELINE_TEXTURE: give one of them" >&2
     exit 2
 fi
+case "$baseline_texture" in
+"" | atlas | vertex-colours) ;;
+*) echo "BASELINE_TEXTURE=$baseline_texture: atlas or vertex-colours" >&2; exit 2 ;;
+esac
 if [ -n "$baseline_model" ] && [ ! -f "$baseline_model" ]; then
     echo "BASELINE_MODEL=$baseline_model: no such file" >&2
     exit 2
@@ -55,6 +65,8 @@ s = json.load(open(sys.argv[1])); st = {x["name"]: x for x in s["stages"]}
 t = st["track"]["latency_us"]; end = s["stages"][-1]["since_capture_us"]
 m = s.get("map") or {}; c = m.get("capture_to_chunks_ms") or {}
 kf = f"; keyframe -> chunks p50 {c['p50']:.1f} p99 {c['p99']:.1f} ms" if c else ""
+a = m.get("capture_to_atlas_ms") or {}
+kf += f"; capture -> textured chunk p50 {a['p50']:.1f} p99 {a['p99']:.1f} ms ({m['atlases']} atlases)" if a.get("count") else ""
 d = st.get("depth", {}).get("latency_us")
 kf += f"; depth network p50 {d['p50'] / 1e3:.2f} p99 {d['p99'] / 1e3:.2f} ms" if d else ""
 print(f"{sys.argv[2]}: {s['completed']} frames, {s['completed'] / s['duration_s']:.2f} fps, {s['source']['late']} late, "
@@ -92,6 +104,8 @@ if [[ $runs == *M* ]]; then
 sed 's/^profile = "slow-survey"/profile = "fast-pan"/' config/sim.toml >"$tmp/on10.toml"
 grep -q '^background_nice = 10' "$tmp/on10.toml"
 sed 's/^background_nice = 10/background_nice = 0/' "$tmp/on10.toml" >"$tmp/on0.toml"
+grep -q '^texture = "atlas"' "$tmp/on10.toml"
+sed 's/^texture = "atlas"/texture = "vertex-colours"/' "$tmp/on10.toml" >"$tmp/vc.toml"
 python3 - "$tmp/on10.toml" "$tmp/off.toml" <<'PY'
 import sys
 s = open(sys.argv[1]).read()
@@ -99,7 +113,7 @@ i = s.index("[map]"); j = s.index("enabled", i); k = s.index("\n", j)
 open(sys.argv[2], "w").write(s[:j] + "enabled = false" + s[k:])
 PY
 for rep in 1 2; do
-    for c in off on0 on10; do
+    for c in off on0 on10 vc; do
         RUST_LOG=warn "$bin" run --config "$tmp/$c.toml" --seconds 20 --stats-json "$tmp/M-$c-$rep.json" >/dev/null 2>&1
     done
 done
@@ -112,6 +126,14 @@ for rep in (1, 2):
     on0 = p99(f"{tmp}/M-on0-{rep}.json"); on10 = p99(f"{tmp}/M-on10-{rep}.json")
     print(f"run M{rep} (fast-pan, 20 s): tracking p99 map off {off:.2f} ms; map on, background at the same priority "
           f"{on0:.2f} ms ({on0 / off:.2f}x); map on, background 10 nice levels lower {on10:.2f} ms ({on10 / off:.2f}x)")
+    m = lambda c: json.load(open(f"{tmp}/M-{c}-{rep}.json"))["map"]
+    vc = p99(f"{tmp}/M-vc-{rep}.json")
+    print(f"run M{rep} chunks: texture atlases (default) tracking p99 {on10:.2f} ms, keyframe -> chunks p50 "
+          f"{m('on10')['fuse_to_chunks_ms']['p50']:.1f} / p99 {m('on10')['fuse_to_chunks_ms']['p99']:.1f} ms, "
+          f"{m('on10')['fused']} keyframes fused, {m('on10')['skipped']} skipped, atlas p50 {m('on10')['atlas_ms']['p50']:.1f} ms; "
+          f"vertex colours only tracking p99 {vc:.2f} ms ({vc / off:.2f}x), keyframe -> chunks p50 "
+          f"{m('vc')['fuse_to_chunks_ms']['p50']:.1f} / p99 {m('vc')['fuse_to_chunks_ms']['p99']:.1f} ms, "
+          f"{m('vc')['fused']} fused, {m('vc')['skipped']} skipped")
 PY
 fi
 
@@ -155,8 +177,12 @@ elif [ -n "$baseline_model" ]; then
         echo "BASELINE_MODEL: the replay configuration names no models/depth file to replace" >&2
         exit 2
     fi
+elif [ -n "$baseline_texture" ]; then
+    base_cfg=$tmp/replay-base.toml base_name="mesh.texture = $baseline_texture" this_name="the configured texture"
+    sed -e "s|^texture = \"[a-z-]*\"|texture = \"$baseline_texture\"|" "$tmp/replay.toml" >"$base_cfg"
+    grep -q "^texture = \"$baseline_texture\"" "$base_cfg"
 fi
-if [ -n "$baseline$baseline_model" ]; then
+if [ -n "$baseline$baseline_model$baseline_texture" ]; then
     for rep in 1 2; do
         RUST_LOG=warn "$base_bin" run --config "$base_cfg" --seconds 60 --no-publish --stats-json "$tmp/B$rep.json" >/dev/null 2>&1
         summary "$tmp/B$rep.json" "run R with $base_name ($rep of 2)"

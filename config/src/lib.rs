@@ -202,6 +202,12 @@ mod tests {
         assert!(e.contains("`pipeline.background_nice`"), "{e}");
         let e = err("[pipeline.rings.capture]\ncapacity = 0\n");
         assert!(e.contains("`pipeline.rings.capture.capacity` = 0"), "{e}");
+        let e = err("[mesh]\natlas_max_px = 32\n");
+        assert_eq!(e, "t.toml: key `mesh.atlas_max_px` = 32 is out of range; allowed: 64 to 4096");
+        let e = err("[mesh]\natlas_quality = 101\n");
+        assert!(e.contains("`mesh.atlas_quality` = 101"), "{e}");
+        let e = err("[mesh]\ntexture = \"png\"\n");
+        assert!(e.contains("`mesh.texture`") && e.contains("vertex-colours"), "{e}");
     }
 
     #[test]

@@ -212,6 +212,8 @@ fn map_and_publish(cfg: &Config, p: &mut Problems) {
     p.range("mesh.min_depth_mm", me.min_depth_mm, 1.0, 100_000.0);
     p.range("mesh.max_depth_mm", me.max_depth_mm, me.min_depth_mm.max(1.0) + 1e-6, 100_000.0);
     p.range("mesh.depth_stride", me.depth_stride, 1, 8);
+    p.range("mesh.atlas_max_px", me.atlas_max_px, 64, 4096);
+    p.range("mesh.atlas_quality", me.atlas_quality, 50, 100);
     p.range("stats.status_interval_s", cfg.stats.status_interval_s, 0.1, 3600.0);
 
     let pb = &cfg.publish;

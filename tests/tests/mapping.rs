@@ -9,10 +9,15 @@ use nalgebra::{Isometry3, Point3};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
+/// Width and height of a chunk's texture atlas, when it has one.
+type AtlasSize = Option<(u32, u32)>;
+
 #[derive(Default)]
 struct Seen {
     /// (id, version, vertices, GLB) of every chunk update, in order.
     updates: Vec<(ChunkId, u32, usize, Vec<u8>)>,
+    /// (faces, textured faces, atlas size) of every update, in the same order.
+    faces: Vec<(usize, usize, AtlasSize)>,
 }
 
 #[derive(Default)]
@@ -34,7 +39,10 @@ fn run(cfg: &Config, frames: u64, keep_glb: bool) -> (MapState, Seen, Truth) {
         } else {
             Vec::new()
         };
-        sink_seen.lock().expect("lock").updates.push((u.id, u.version, u.mesh.positions.len(), bytes));
+        let mut seen = sink_seen.lock().expect("lock");
+        seen.updates.push((u.id, u.version, u.mesh.positions.len(), bytes));
+        let t = u.mesh.texture.as_deref();
+        seen.faces.push((u.mesh.faces(), t.map_or(0, |t| t.textured_faces()), t.map(|t| (t.width, t.height))));
     }));
     let truth: Arc<Mutex<Truth>> = Arc::default();
     let sink_truth = Arc::clone(&truth);
@@ -68,8 +76,12 @@ fn a_simulated_run_is_meshed_in_chunks_that_parse_and_match_the_truth() {
     assert!(!seen.updates.is_empty());
 
     // Versions of a chunk count up by one, and every update is a valid GLB of that chunk.
+    // With `mesh.texture = "atlas"` (the default), chunks are textured: all of a chunk's faces
+    // are in its GLB, in a textured primitive (its atlas a JPEG of the stated size) and a
+    // vertex-coloured one.
     let mut last: HashMap<ChunkId, (u32, usize)> = HashMap::new();
-    for (id, version, vertices, bytes) in &seen.updates {
+    let mut textured_updates = 0;
+    for ((id, version, vertices, bytes), &(faces, textured, atlas)) in seen.updates.iter().zip(&seen.faces) {
         let prev = last.get(id).map_or(0, |v| v.0);
         assert_eq!(*version, prev + 1, "chunk {id}");
         last.insert(*id, (*version, *vertices));
@@ -78,11 +90,27 @@ fn a_simulated_run_is_meshed_in_chunks_that_parse_and_match_the_truth() {
             let node = g.nodes().find(|n| n.mesh().is_some()).expect("a chunk node");
             assert_eq!(node.name(), Some(format!("chunk {id}").as_str()));
             let blob = g.blob.as_deref().expect("binary chunk");
-            let prim = node.mesh().and_then(|m| m.primitives().next()).expect("a primitive");
-            let n = prim.reader(|_| Some(blob)).read_positions().expect("positions").count();
-            assert_eq!(n, *vertices);
+            let prims: Vec<_> = node.mesh().expect("a mesh").primitives().collect();
+            let count = |p: &gltf::Primitive<'_>| {
+                p.reader(|_| Some(blob)).read_indices().expect("indices").into_u32().len() / 3
+            };
+            assert_eq!(prims.iter().map(count).sum::<usize>(), faces, "chunk {id} v{version}: every face once");
+            if let Some((w, h)) = atlas {
+                textured_updates += 1;
+                assert_eq!(count(&prims[0]), textured);
+                let info = prims[0].material().pbr_metallic_roughness().base_color_texture().expect("its atlas");
+                let gltf::image::Source::View { view, .. } = info.texture().source().source() else { panic!("a URI") };
+                let jpeg = &blob[view.offset()..view.offset() + view.length()];
+                let img = image::load_from_memory(jpeg).expect("the atlas decodes");
+                assert_eq!((img.width(), img.height()), (w, h));
+            }
         }
     }
+    assert!(textured_updates > 0, "no chunk was textured");
+    let (faces, textured) = state.chunks.values().fold((0, 0), |(f, t), e| {
+        (f + e.mesh.faces(), t + e.mesh.texture.as_deref().map_or(0, |t| t.textured_faces()))
+    });
+    assert!(textured * 10 >= faces * 9, "{textured} of {faces} faces textured at the end");
     // The map's chunks are the last non-empty version of each.
     let live: usize = last.values().filter(|(_, v)| *v > 0).count();
     assert_eq!(state.chunks.len(), live);

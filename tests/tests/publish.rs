@@ -49,9 +49,11 @@ fn map_ids(state: &MapState) -> BTreeSet<ChunkId> {
     state.chunk_list().iter().map(|(m, _)| m.id).collect()
 }
 
+/// Vertices and faces of the map as its GLB chunks carry them (a textured chunk's vertices are
+/// copied per primitive: `Mesh::glb_vertices`).
 fn map_size(state: &MapState) -> (usize, usize) {
     let list = state.chunk_list();
-    (list.iter().map(|(_, m)| m.positions.len()).sum(), list.iter().map(|(_, m)| m.indices.len() / 3).sum())
+    (list.iter().map(|(_, m)| m.glb_vertices()).sum(), list.iter().map(|(_, m)| m.indices.len() / 3).sum())
 }
 
 fn chunk_files(dir: &Path) -> Vec<PathBuf> {

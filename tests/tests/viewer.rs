@@ -276,6 +276,7 @@ fn pages_see_chunks_replaced_and_removed() {
         normals: vec![[0.0, 0.0, -1.0]; 3],
         colours: vec![[200, 100, 100]; 3],
         indices: vec![0, 1, 2],
+        texture: None,
     };
     let empty = Mesh::default();
     let stamp = Stamp::now();

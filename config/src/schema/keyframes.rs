@@ -148,6 +148,19 @@ pub enum MeshColour {
     Voxels,
 }
 
+/// What a chunk's GLB carries to show its surface.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MeshTexture {
+    /// A texture atlas of crops from the keyframes that see the chunk best, with UVs, so a
+    /// viewer shows the keyframes' full (super-resolved) resolution; triangles no keyframe
+    /// sees whole keep vertex colours. Needs `mesh.colour = "keyframes"`.
+    Atlas,
+    /// Vertex colours only (one colour per vertex, about one per voxel), for clients that
+    /// ignore textures and to keep chunks small.
+    VertexColours,
+}
+
 /// `[mesh]`
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -173,6 +186,14 @@ pub struct MeshConfig {
     pub depth_stride: u32,
     /// `keyframes` or `voxels`. Default `keyframes`.
     pub colour: MeshColour,
+    /// `atlas` or `vertex-colours`. Default `atlas`.
+    pub texture: MeshTexture,
+    /// Largest side of one chunk's texture atlas, 64 to 4096 texels; crops that do not fit
+    /// are downsampled by 2 until they do. Default 1024 (the ×2 texture's full resolution for a
+    /// 32 mm chunk at endoscopic distances).
+    pub atlas_max_px: u32,
+    /// JPEG quality of the atlas, 50 to 100. Default 90.
+    pub atlas_quality: u8,
 }
 
 impl Default for MeshConfig {
@@ -187,6 +208,9 @@ impl Default for MeshConfig {
             max_depth_mm: 150.0,
             depth_stride: 2,
             colour: MeshColour::Keyframes,
+            texture: MeshTexture::Atlas,
+            atlas_max_px: 1024,
+            atlas_quality: 90,
         }
     }
 }

@@ -168,6 +168,7 @@ mod tests {
             normals: vec![[0.0, 0.0, -1.0]; 3],
             colours: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255]],
             indices: vec![0, 1, 2, 2, 1, 0],
+            texture: None,
         };
         let id = ChunkId([1, -1, 3]);
         let m = chunk_marker(0, id, &mesh);

@@ -144,9 +144,11 @@ pub(crate) async fn serve(
 }
 
 /// The page's policy: its own scripts and the import map (by hash), its own socket, images
-/// from itself and the keyframes' blobs, never framed by another site.
+/// from itself and the keyframes' blobs, the chunks' atlases fetched from the blobs the page
+/// makes of them (three.js's GLTFLoader reads an embedded image through a `blob:` URL), never
+/// framed by another site.
 const CSP: &str = "default-src 'self'; script-src 'self' 'sha256-Yfqr4cbf+MX+WhaGrACxHEgnKrL69O/pvxC4OBexzww='; \
-                   connect-src 'self'; img-src 'self' blob:; style-src 'self' 'unsafe-inline'; frame-ancestors 'none'";
+                   connect-src 'self' blob:; img-src 'self' blob:; style-src 'self' 'unsafe-inline'; frame-ancestors 'none'";
 
 fn with_headers(mut r: Response, mime: &'static str) -> Response {
     let h = r.headers_mut();

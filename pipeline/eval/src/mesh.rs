@@ -365,6 +365,20 @@ impl std::fmt::Display for Figures<'_> {
             "  texture        {}x{} per keyframe, {:.1} texels per mm at the median keyframe centre depth {:.1} mm",
             run.texture.0, run.texture.1, self.texels_per_mm, run.median_depth_mm
         )?;
+        if r.atlas_ms.count > 0 {
+            writeln!(
+                f,
+                "  atlases        {} of {} faces textured, {:.1} texels per mm² ({:.1} per mm), {:.0} KiB in all, {:.1} ms p50 / {:.1} ms p99 per chunk ({} built)",
+                r.textured_faces,
+                r.faces,
+                r.atlas_texels_per_mm2,
+                r.atlas_texels_per_mm2.sqrt(),
+                r.atlas_bytes as f64 / 1024.0,
+                r.atlas_ms.p50,
+                r.atlas_ms.p99,
+                r.atlases
+            )?;
+        }
         writeln!(f, "  accuracy       {:.3} mm (mesh to truth, mean)", e.accuracy_mm)?;
         writeln!(f, "  completeness   {:.3} mm (truth to mesh, mean)", e.completeness_mm)?;
         writeln!(f, "  Chamfer        {:.3} mm", e.chamfer_mm)?;

@@ -276,6 +276,7 @@ mod tests {
             normals: vec![[0.0, 0.0, 1.0]; 4],
             colours: vec![[0; 3]; 4],
             indices: vec![0, 1, 2, 1, 3, 2],
+            texture: None,
         };
         for spacing in [0.25, 0.5, 1.0, 7.0] {
             assert_eq!(sample_count(&mesh, spacing), super::sample_surface(&mesh, spacing).len() as f64, "{spacing}");

@@ -1,11 +1,12 @@
 //! Cost of the mapper's parts on a 640×480 depth map of a curved wall: fusing one keyframe into
-//! the TSDF, meshing one chunk by surface nets, colouring a chunk from held keyframes, and
-//! encoding a chunk as GLB.
+//! the TSDF, meshing one chunk by surface nets, colouring a chunk from held keyframes,
+//! building its texture atlas, and encoding it as GLB (with vertex colours only, and textured).
 //!
-//! `cargo bench -p pipeline --bench mesh`
+//! `cargo bench -p endo-map --bench mesh`
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use endo_core::camera::CameraModel;
+use endo_map::atlas::{self, AtlasParams, AtlasScratch};
 use endo_map::encode::{ChunkMeta, glb};
 use endo_map::keyframes::{Keyframe, KeyframeMap};
 use endo_map::mapper::colour_from_keyframes;
@@ -110,13 +111,62 @@ fn mapping(c: &mut Criterion) {
     for kf in &kfs {
         map.insert(kf).expect("fits");
     }
+    let mut best = Vec::new();
     group.bench_function("colour that chunk from 8 keyframes", |b| {
-        b.iter(|| black_box(colour_from_keyframes(&mut mesh, &map, busiest, 1.0)))
+        b.iter(|| black_box(colour_from_keyframes(&mut mesh, &map, busiest, 1.0, &mut best)))
     });
-    group.bench_function("GLB of that chunk", |b| {
-        let meta = ChunkMeta { id: busiest, version: 1, keyframe_id: 0, t_source_s: 0.0 };
+    // Coloured once outside the bench too, so that the atlas below has its keyframes whichever
+    // benches a filter picks.
+    colour_from_keyframes(&mut mesh, &map, busiest, 1.0, &mut best);
+    let meta = ChunkMeta { id: busiest, version: 1, keyframe_id: 0, t_source_s: 0.0 };
+    group.bench_function("GLB of that chunk", |b| b.iter(|| black_box(glb(&[(meta, &mesh)]).map(|v| v.len()))));
+    // The default settings (1024 texels a side, JPEG 90); the keyframes' texture is noise-like,
+    // the worst case for JPEG.
+    let d = config::MeshConfig::default();
+    let params = AtlasParams { max_px: d.atlas_max_px, quality: d.atlas_quality };
+    let mut atlas_scratch = AtlasScratch::default();
+    group.bench_function("texture atlas of that chunk", |b| {
+        b.iter(|| {
+            black_box(atlas::build(&mesh, &best, &map, &params, &mut atlas_scratch).map(|t| t.map(|t| t.image.len())))
+        })
+    });
+    let plain_bytes = glb(&[(meta, &mesh)]).map_or(0, |v| v.len());
+    mesh.texture = atlas::build(&mesh, &best, &map, &params, &mut atlas_scratch).ok().flatten().map(Box::new);
+    if let Some(t) = mesh.texture.as_deref() {
+        println!(
+            "atlas {}x{}: {} of {} faces textured, {:.1} texels/mm², GLB {} bytes (vertex colours only: {})",
+            t.width,
+            t.height,
+            t.textured_faces(),
+            mesh.faces(),
+            t.texels_per_mm2(&mesh).unwrap_or(0.0),
+            glb(&[(meta, &mesh)]).map_or(0, |v| v.len()),
+            plain_bytes
+        );
+    }
+    group.bench_function("GLB of that chunk, textured", |b| {
         b.iter(|| black_box(glb(&[(meta, &mesh)]).map(|v| v.len())))
     });
+    // The JPEG encoders on that atlas: the one used (jpeg-encoder, 4:2:0) and the `image`
+    // crate's (4:4:4), on the atlas as built and on a smooth image of the same size.
+    if let Some(t) = mesh.texture.as_deref() {
+        let noisy = image::load_from_memory(&t.image).expect("the atlas decodes").to_rgb8().into_raw();
+        let (w, h) = (t.width, t.height);
+        let smooth: Vec<u8> = (0..w * h * 3).map(|i| ((i / 3 % w) / 3 + (i / 3 / w) / 4 + i % 3 * 40) as u8).collect();
+        for (what, rgb) in [("atlas", &noisy), ("smooth", &smooth)] {
+            println!(
+                "JPEG of the {what} image: jpeg-encoder 4:2:0 {} bytes, image 4:4:4 {} bytes",
+                atlas::encode_jpeg(rgb, w, h, 90).map_or(0, |v| v.len()),
+                image_jpeg(rgb, w, h).len()
+            );
+            group.bench_function(format!("JPEG of the {what} image, jpeg-encoder 4:2:0 (used)"), |b| {
+                b.iter(|| black_box(atlas::encode_jpeg(rgb, w, h, 90).map(|v| v.len())))
+            });
+            group.bench_function(format!("JPEG of the {what} image, image crate 4:4:4"), |b| {
+                b.iter(|| black_box(image_jpeg(rgb, w, h).len()))
+            });
+        }
+    }
     group.bench_function("insert a keyframe into a full map (redundancy check)", |b| {
         let mut i = 100;
         let mut kf = kfs[0].clone();
@@ -128,6 +178,15 @@ fn mapping(c: &mut Criterion) {
         })
     });
     group.finish();
+}
+
+/// `rgb` as JPEG at quality 90 with the `image` crate's encoder.
+fn image_jpeg(rgb: &[u8], w: u32, h: u32) -> Vec<u8> {
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
+        .encode(rgb, w, h, image::ExtendedColorType::Rgb8)
+        .expect("encodes");
+    out
 }
 
 criterion_group!(benches, mapping);

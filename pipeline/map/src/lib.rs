@@ -9,11 +9,13 @@
 //! - [`volume`]: the TSDF, its block budget, surface-nets meshing of chunks.
 //! - [`mapper`]: the `map` stage, which hands keyframes to a mapper thread through a small
 //!   newest-wins inbox so that fusion never holds the frame pipeline, and the mapper itself.
+//! - [`atlas`]: each chunk's texture atlas, crops of the keyframes that see it best.
 //! - [`encode`]: binary glTF (GLB) and PLY.
 //!
 //! Surface metrics against a reference live in `endo-eval`.
 #![forbid(unsafe_code)]
 
+pub mod atlas;
 pub mod encode;
 pub mod keyframes;
 pub mod mapper;

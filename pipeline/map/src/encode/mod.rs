@@ -89,6 +89,7 @@ mod tests {
             normals: vec![[0.0, 0.0, -1.0]; 4],
             colours: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9]],
             indices: vec![0, 1, 2, 0, 2, 3],
+            texture: None,
         }
     }
 
@@ -158,6 +159,126 @@ mod tests {
         }
         // The untouched file still reads.
         assert_eq!(read_glb(&tampered(|_| {})).expect("valid")[0].1.positions.len(), 4);
+    }
+
+    /// `quad()` with its first triangle textured from an 8×8 JPEG atlas.
+    fn textured_quad() -> Mesh {
+        let mut m = quad();
+        let mut jpeg = Vec::new();
+        let rgb: Vec<u8> = (0..8 * 8 * 3).map(|i| (i * 5 % 256) as u8).collect();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode(&rgb, 8, 8, image::ExtendedColorType::Rgb8)
+            .expect("jpeg");
+        m.texture = Some(Box::new(crate::atlas::ChunkTexture {
+            source: vec![0, 1, 2],
+            uvs: vec![[0.1, 0.1], [0.9, 0.1], [0.9, 0.9]],
+            indices: vec![0, 1, 2],
+            plain_source: vec![0, 2, 3],
+            plain_indices: vec![0, 1, 2],
+            image: jpeg,
+            format: crate::atlas::AtlasFormat::Jpeg,
+            width: 8,
+            height: 8,
+        }));
+        m
+    }
+
+    #[test]
+    fn a_textured_chunk_is_valid_gltf_and_reads_back_whole() {
+        let m = textured_quad();
+        let meta = ChunkMeta { id: ChunkId([0, 1, 2]), version: 3, keyframe_id: 2, t_source_s: 0.5 };
+        let bytes = glb(&[(meta, &m)]).expect("encode");
+        // What a glTF viewer sees: a textured primitive without COLOR_0 (glTF would multiply it
+        // into the texture), and a vertex-coloured one for the rest.
+        let g = gltf::Gltf::from_slice(&bytes).expect("valid glTF 2.0");
+        let blob = g.blob.as_deref().expect("BIN chunk");
+        let prims: Vec<_> = g.meshes().next().expect("mesh").primitives().collect();
+        assert_eq!(prims.len(), 2);
+        let info = prims[0].material().pbr_metallic_roughness().base_color_texture().expect("base colour texture");
+        let gltf::image::Source::View { view, mime_type } = info.texture().source().source() else { panic!("uri") };
+        assert_eq!(mime_type, "image/jpeg");
+        let t = m.texture.as_deref().expect("texture");
+        assert_eq!(&blob[view.offset()..view.offset() + view.length()], t.image.as_slice());
+        let r = prims[0].reader(|_| Some(blob));
+        let uv: Vec<[f32; 2]> = r.read_tex_coords(0).expect("uvs").into_f32().collect();
+        assert_eq!(uv, t.uvs);
+        assert!(r.read_colors(0).is_none(), "no COLOR_0 on the textured primitive");
+        assert!(prims[0].get(&gltf::Semantic::Extras("COLOR_0".into())).is_some());
+        assert!(prims[1].reader(|_| Some(blob)).read_colors(0).is_some());
+        assert!(prims[1].material().pbr_metallic_roughness().base_color_texture().is_none());
+        // Read back: the same triangles, colours and texture (vertices copied per primitive).
+        let back = read_glb(&bytes).expect("decode");
+        let (got_meta, got) = &back[0];
+        assert_eq!(*got_meta, meta);
+        assert_eq!(got.faces(), 2);
+        let gt = got.texture.as_deref().expect("texture read back");
+        assert_eq!((gt.width, gt.height, &gt.image, &gt.uvs, &gt.indices), (8, 8, &t.image, &t.uvs, &t.indices));
+        let tri = |mesh: &Mesh, src: &[u32], idx: &[u32]| -> Vec<([f32; 3], [u8; 3])> {
+            idx.iter()
+                .map(|&i| (mesh.positions[src[i as usize] as usize], mesh.colours[src[i as usize] as usize]))
+                .collect()
+        };
+        assert_eq!(
+            tri(got, &gt.source, &gt.indices),
+            tri(&m, &t.source, &t.indices),
+            "textured triangle and its colours"
+        );
+        assert_eq!(tri(got, &gt.plain_source, &gt.plain_indices), tri(&m, &t.plain_source, &t.plain_indices));
+        // Written again, it is the same file.
+        assert_eq!(glb(&[(meta, got)]).expect("encode"), bytes);
+    }
+
+    #[test]
+    fn hostile_textures_are_errors_not_panics() {
+        let meta = ChunkMeta { id: ChunkId([0, 0, 0]), version: 1, keyframe_id: 1, t_source_s: 0.0 };
+        let bytes = glb(&[(meta, &textured_quad())]).expect("encodes");
+        let g = gltf::binary::Glb::from_slice(&bytes).expect("container");
+        let json: serde_json::Value = serde_json::from_slice(&g.json).expect("json");
+        let image_view = json["images"][0]["bufferView"].as_u64().expect("image view") as usize;
+        type Change = Box<dyn Fn(&mut serde_json::Value)>;
+        let cases: Vec<(&str, &str, Change)> = vec![
+            (
+                "image past the blob",
+                "outside",
+                Box::new(move |j| j["bufferViews"][image_view]["byteLength"] = 1_000_000.into()),
+            ),
+            ("image view missing", "", Box::new(|j| j["images"][0]["bufferView"] = 99.into())),
+            ("GIF", "MIME type `image/gif`", Box::new(|j| j["images"][0]["mimeType"] = "image/gif".into())),
+            ("PNG that is a JPEG", "not a image/png", Box::new(|j| j["images"][0]["mimeType"] = "image/png".into())),
+            ("texture of a missing image", "", Box::new(|j| j["textures"][0]["source"] = 9.into())),
+            (
+                "texcoord of ints",
+                "TEXCOORD",
+                Box::new(|j| {
+                    let a = j["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"].as_u64().expect("uv") as usize;
+                    j["accessors"][a]["type"] = "SCALAR".into();
+                }),
+            ),
+            (
+                "header of a JPEG only",
+                "texture image",
+                Box::new(move |j| j["bufferViews"][image_view]["byteLength"] = 4.into()),
+            ),
+        ];
+        for (what, says, change) in &cases {
+            let mut j = json.clone();
+            change(&mut j);
+            let mut text = serde_json::to_vec(&j).expect("json");
+            while !text.len().is_multiple_of(4) {
+                text.push(b' ');
+            }
+            let out = gltf::binary::Glb {
+                header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
+                json: std::borrow::Cow::Owned(text),
+                bin: g.bin.clone(),
+            };
+            let bad = out.to_vec().expect("container");
+            match std::panic::catch_unwind(|| read_glb(&bad)) {
+                Ok(Err(e)) => assert!(e.to_string().contains(says), "{what}: {e}"),
+                Ok(Ok(_)) => panic!("{what}: accepted"),
+                Err(_) => panic!("{what}: read_glb panicked"),
+            }
+        }
     }
 
     #[test]

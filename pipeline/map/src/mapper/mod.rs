@@ -68,6 +68,16 @@ pub struct ChunkEntry {
     pub t_source_s: f64,
     /// Bit `i` set: keyframe slot `i` coloured some of its vertices.
     pub colour_slots: u128,
+    /// The stamp of that keyframe's frame.
+    pub stamp: Option<Stamp>,
+    /// Per vertex: the keyframe slot that coloured it, for the atlas.
+    pub(crate) best: Vec<u16>,
+    /// True while the chunk waits for its texture atlas.
+    pub(crate) atlas_due: bool,
+    /// True when the version subscribers have carries an atlas.
+    pub(crate) shown_textured: bool,
+    /// True when this mesh was not emitted: it waits for its atlas (`shown_textured`).
+    pub(crate) held: bool,
 }
 
 /// Everything the mapper built, returned when it stops.
@@ -234,6 +244,11 @@ pub fn mapper(
         keyframes,
         chunks: HashMap::with_capacity(1024),
         colour: cfg.mesh.colour,
+        atlas: (cfg.mesh.texture == config::MeshTexture::Atlas && cfg.mesh.colour == config::MeshColour::Keyframes)
+            .then_some(crate::atlas::AtlasParams { max_px: cfg.mesh.atlas_max_px, quality: cfg.mesh.atlas_quality }),
+        atlas_scratch: crate::atlas::AtlasScratch::default(),
+        best: Vec::with_capacity(4096),
+        atlas_queue: std::collections::VecDeque::with_capacity(1024),
         scratch: ChunkScratch::default(),
         mesh: Mesh::default(),
         dirty: Vec::with_capacity(1024),

@@ -53,6 +53,14 @@ pub struct MapCounters {
     pub sr_failed: AtomicU64,
     /// Microseconds the refiner took on the last texture.
     pub sr_last_us: AtomicU64,
+    /// Textured triangles over all chunks now (`mesh.texture = "atlas"`).
+    pub textured_faces: AtomicU64,
+    /// Bytes of texture atlases over all chunks now.
+    pub atlas_bytes: AtomicU64,
+    /// Chunk versions emitted again with their texture atlas.
+    pub atlases: AtomicU64,
+    /// Chunk atlases that could not be built (those chunks keep vertex colours).
+    pub atlas_failed: AtomicU64,
 }
 
 /// Latency histograms of the mapper, in microseconds.
@@ -70,6 +78,10 @@ pub struct MapLatency {
     pub sr_compute_us: Histogram<u64>,
     /// From a keyframe's capture to its chunks emitted again with the refined texture.
     pub sr_capture_to_chunks_us: Histogram<u64>,
+    /// Building one chunk's texture atlas (crops, packing, JPEG).
+    pub atlas_us: Histogram<u64>,
+    /// From a keyframe's capture to one of its chunks emitted again with its atlas.
+    pub capture_to_atlas_us: Histogram<u64>,
 }
 
 impl Default for MapLatency {
@@ -82,6 +94,8 @@ impl Default for MapLatency {
             capture_to_chunks_us: h(),
             sr_compute_us: h(),
             sr_capture_to_chunks_us: h(),
+            atlas_us: h(),
+            capture_to_atlas_us: h(),
         }
     }
 }
@@ -157,6 +171,20 @@ pub struct MapReport {
     pub yielded: u64,
     /// Milliseconds fusion waited for the tracker, in all.
     pub yielded_ms: f64,
+    /// Textured triangles at the end (of `faces`).
+    pub textured_faces: u64,
+    /// Bytes of the chunks' texture atlases at the end.
+    pub atlas_bytes: u64,
+    /// Atlas texels per mm² of textured surface at the end (area-weighted; 0 without atlases).
+    pub atlas_texels_per_mm2: f64,
+    /// Building one chunk's atlas (after the keyframe's chunks went out with vertex colours).
+    pub atlas_ms: LatencyMs,
+    /// Keyframe capture → one of its chunks emitted again with its atlas.
+    pub capture_to_atlas_ms: LatencyMs,
+    /// Chunk versions emitted with an atlas.
+    pub atlases: u64,
+    /// Chunk atlases that could not be built.
+    pub atlas_failed: u64,
     /// The texture refiner off the real-time path, when one ran.
     pub refiner: Option<RefinerReport>,
 }
@@ -202,6 +230,19 @@ impl std::fmt::Display for MapReport {
             "blocks {} of {} ({} evicted); keyframe to chunks p50 {:.1} ms, p99 {:.1} ms",
             self.blocks, self.max_blocks, self.blocks_evicted, self.fuse_to_chunks_ms.p50, self.fuse_to_chunks_ms.p99
         )?;
+        if self.atlas_ms.count > 0 {
+            write!(
+                f,
+                "; textured {} of {} faces, {:.1} texels/mm², atlases {:.1} MiB, p50 {:.1} ms each, capture to textured chunk p50 {:.0} ms, p99 {:.0} ms",
+                self.textured_faces,
+                self.faces,
+                self.atlas_texels_per_mm2,
+                self.atlas_bytes as f64 / f64::from(1u32 << 20),
+                self.atlas_ms.p50,
+                self.capture_to_atlas_ms.p50,
+                self.capture_to_atlas_ms.p99
+            )?;
+        }
         if self.yielded > 0 {
             write!(f, "; {} fusions waited {:.0} ms for the tracker", self.yielded, self.yielded_ms)?;
         }

@@ -6,6 +6,7 @@ use super::refine::{Job, Jobs};
 use super::{
     ChunkEntry, ChunkSink, ChunkUpdate, LatencyMs, MapCounters, MapLatency, MapReport, MapState, RefinerReport,
 };
+use crate::atlas::{self, AtlasParams, AtlasScratch};
 use crate::keyframes::{Keyframe, KeyframeMap};
 use crate::sample_texture;
 use crate::volume::{ChunkId, ChunkScratch, Mesh, Volume, chunk_bounds};
@@ -27,6 +28,13 @@ pub(crate) struct Worker {
     pub(crate) keyframes: KeyframeMap,
     pub(crate) chunks: HashMap<ChunkId, ChunkEntry>,
     pub(crate) colour: MeshColour,
+    /// Texture atlases, when `mesh.texture = "atlas"` (and colours come from keyframes).
+    pub(crate) atlas: Option<AtlasParams>,
+    pub(crate) atlas_scratch: AtlasScratch,
+    /// Per vertex of the chunk being coloured: the slot of the keyframe that coloured it.
+    pub(crate) best: Vec<u16>,
+    /// Chunks waiting for their atlas, oldest first.
+    pub(crate) atlas_queue: std::collections::VecDeque<ChunkId>,
     pub(crate) scratch: ChunkScratch,
     pub(crate) mesh: Mesh,
     pub(crate) dirty: Vec<ChunkId>,
@@ -66,9 +74,12 @@ impl Worker {
                     self.last_seq = Some(kf.stamp.seq);
                     let _ = self.inbox.free.push(kf);
                     self.apply_pending();
+                    // At least one atlas per keyframe, so that atlases progress when
+                    // keyframes come faster than the mapper takes them.
+                    self.texture_next();
                 }
                 None if self.inbox.closed.load(Ordering::Acquire) => {
-                    if !self.inbox.queue.is_empty() {
+                    if !self.inbox.queue.is_empty() || self.texture_next() {
                         continue;
                     }
                     // No keyframe can come any more: the refiner finishes what it holds.
@@ -84,7 +95,11 @@ impl Worker {
                         }
                     }
                 }
-                None => parker.park_timeout(Duration::from_millis(50)),
+                None => {
+                    if !self.texture_next() {
+                        parker.park_timeout(Duration::from_millis(50));
+                    }
+                }
             }
         }
         for job in std::mem::take(&mut self.pending) {
@@ -111,10 +126,23 @@ impl Worker {
         }
     }
 
+    /// Atlas texels per mm² over the textured triangles of every chunk held (area-weighted).
+    fn texels_per_mm2(&self) -> f64 {
+        let (mut texels, mut mm2) = (0.0, 0.0);
+        for e in self.chunks.values() {
+            let Some(t) = e.mesh.texture.as_deref() else { continue };
+            let Some(d) = t.texels_per_mm2(&e.mesh) else { continue };
+            let area = t.textured_area_mm2(&e.mesh);
+            texels += d * area;
+            mm2 += area;
+        }
+        if mm2 > 0.0 { texels / mm2 } else { 0.0 }
+    }
+
     fn report(&self) -> MapReport {
         let c = &self.counters;
         let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        let (integ, f, h, cap, sr, sr_cap) = self.latency.lock().map_or_else(
+        let (integ, f, h, cap, sr, sr_cap, atlas_ms, atlas_cap) = self.latency.lock().map_or_else(
             |_| Default::default(),
             |l| {
                 (
@@ -124,6 +152,8 @@ impl Worker {
                     LatencyMs::of(&l.capture_to_chunks_us),
                     LatencyMs::of(&l.sr_compute_us),
                     LatencyMs::of(&l.sr_capture_to_chunks_us),
+                    LatencyMs::of(&l.atlas_us),
+                    LatencyMs::of(&l.capture_to_atlas_us),
                 )
             },
         );
@@ -162,6 +192,13 @@ impl Worker {
             capture_to_chunks_ms: cap,
             yielded: get(&c.yielded),
             yielded_ms: get(&c.yielded_us) as f64 / 1e3,
+            textured_faces: get(&c.textured_faces),
+            atlas_bytes: get(&c.atlas_bytes),
+            atlas_texels_per_mm2: self.texels_per_mm2(),
+            atlas_ms,
+            capture_to_atlas_ms: atlas_cap,
+            atlases: get(&c.atlases),
+            atlas_failed: get(&c.atlas_failed),
             refiner,
         }
     }
@@ -179,7 +216,7 @@ impl Worker {
             Ok(ins) => {
                 if let Some((slot, _, _)) = ins.evicted {
                     // Chunks coloured from the evicted keyframe take colour from the others.
-                    let bit = 1u128 << slot;
+                    let bit = 1u128 << (slot % 128);
                     for (id, e) in &self.chunks {
                         if e.colour_slots & bit != 0 {
                             self.volume.mark_dirty(*id);
@@ -213,7 +250,13 @@ impl Worker {
         for &id in &dirty {
             self.volume.mesh_chunk(id, &mut self.scratch, &mut self.mesh);
             let slots = if self.colour == MeshColour::Keyframes && !self.mesh.positions.is_empty() {
-                colour_from_keyframes(&mut self.mesh, &self.keyframes, id, self.volume.params().voxel_mm)
+                colour_from_keyframes(
+                    &mut self.mesh,
+                    &self.keyframes,
+                    id,
+                    self.volume.params().voxel_mm,
+                    &mut self.best,
+                )
             } else {
                 0
             };
@@ -223,20 +266,95 @@ impl Worker {
             }
             let entry = self.chunks.entry(id).or_default();
             std::mem::swap(&mut entry.mesh, &mut self.mesh);
-            entry.version += 1;
             entry.keyframe_id = keyframe_id;
             entry.t_source_s = stamp.t_source_s;
             entry.colour_slots = slots;
-            if let Some(Some(s)) = sink.as_deref_mut() {
-                s(&ChunkUpdate { id, version: entry.version, keyframe_id, stamp, mesh: &entry.mesh });
+            entry.stamp = Some(stamp);
+            // The atlas follows once this keyframe's chunks are all out (see `texture_next`).
+            let due = self.atlas.is_some() && slots != 0 && !entry.mesh.indices.is_empty();
+            if due {
+                std::mem::swap(&mut entry.best, &mut self.best);
+                if !entry.atlas_due {
+                    self.atlas_queue.push_back(id);
+                }
             }
-            self.counters.chunks_emitted.fetch_add(1, Ordering::Relaxed);
+            entry.atlas_due = due;
+            // A chunk whose subscribers see a texture keeps showing it until the new atlas is
+            // ready (rather than falling back to vertex colours for a moment); a new chunk, or
+            // one without an atlas, goes out now.
+            entry.held = due && entry.shown_textured;
+            if !entry.held {
+                entry.version += 1;
+                entry.shown_textured = false;
+                if let Some(Some(s)) = sink.as_deref_mut() {
+                    s(&ChunkUpdate { id, version: entry.version, keyframe_id, stamp, mesh: &entry.mesh });
+                }
+                self.counters.chunks_emitted.fetch_add(1, Ordering::Relaxed);
+            }
             if entry.mesh.indices.is_empty() {
                 self.chunks.remove(&id);
             }
         }
         drop(sink);
         self.dirty = dirty;
+    }
+
+    /// Builds the texture atlas of the next chunk waiting for one and emits the chunk with it
+    /// (one version up); false when none waits. A chunk meshed again before its turn waits
+    /// once, for its newest mesh.
+    fn texture_next(&mut self) -> bool {
+        let Some(params) = self.atlas else { return false };
+        while let Some(id) = self.atlas_queue.pop_front() {
+            let Some(entry) = self.chunks.get_mut(&id) else { continue };
+            if !entry.atlas_due {
+                continue;
+            }
+            entry.atlas_due = false;
+            let t0 = Instant::now();
+            let built = atlas::build(&entry.mesh, &entry.best, &self.keyframes, &params, &mut self.atlas_scratch);
+            let us = |d: Duration| (d.as_micros() as u64).max(1);
+            let stamp = entry.stamp.unwrap_or_else(Stamp::now);
+            let textured = match built {
+                Ok(t) => t.map(|t| entry.mesh.texture = Some(Box::new(t))).is_some(),
+                Err(e) => {
+                    // The chunk keeps its vertex colours; counted and logged.
+                    self.counters.atlas_failed.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(chunk = %id, "cannot build the chunk's texture atlas: {e}");
+                    false
+                }
+            };
+            // Emitted with its atlas, or, when it was held back for one that did not come,
+            // with vertex colours.
+            if textured || entry.held {
+                entry.version += 1;
+                entry.shown_textured = textured;
+                entry.held = false;
+                if let Ok(mut sink) = self.sink.lock()
+                    && let Some(s) = sink.as_mut()
+                {
+                    s(&ChunkUpdate {
+                        id,
+                        version: entry.version,
+                        keyframe_id: entry.keyframe_id,
+                        stamp,
+                        mesh: &entry.mesh,
+                    });
+                }
+                self.counters.chunks_emitted.fetch_add(1, Ordering::Relaxed);
+                if textured {
+                    self.counters.atlases.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            if let Ok(mut l) = self.latency.lock() {
+                let _ = l.atlas_us.record(us(t0.elapsed()));
+                let _ = l.capture_to_atlas_us.record(us(stamp.t_capture.elapsed()));
+            }
+            if self.atlas_queue.is_empty() {
+                self.store_counters();
+            }
+            return true;
+        }
+        false
     }
 
     fn store_counters(&self) {
@@ -251,6 +369,13 @@ impl Worker {
         let (v, f) = self.chunks.values().fold((0, 0), |(v, f), e| (v + e.mesh.positions.len(), f + e.mesh.faces()));
         c.vertices.store(v as u64, Ordering::Relaxed);
         c.faces.store(f as u64, Ordering::Relaxed);
+        let (tf, bytes) = self
+            .chunks
+            .values()
+            .filter_map(|e| e.mesh.texture.as_deref())
+            .fold((0, 0), |(f, b), t| (f + t.textured_faces(), b + t.image.len()));
+        c.textured_faces.store(tf as u64, Ordering::Relaxed);
+        c.atlas_bytes.store(bytes as u64, Ordering::Relaxed);
     }
 
     fn free_job(&self, job: Box<Job>) {
@@ -322,8 +447,17 @@ impl Worker {
 
 /// Colours each vertex from the held keyframe that sees it best (most frontal, nearest),
 /// sampling its texture at the vertex's exact projection; vertices no keyframe sees keep the
-/// voxel colour. Returns the set of keyframe slots used, as bits.
-pub fn colour_from_keyframes(mesh: &mut Mesh, map: &KeyframeMap, id: ChunkId, voxel_mm: f32) -> u128 {
+/// voxel colour. Returns the set of keyframe slots used, as bits; `best` gets, per vertex, the
+/// slot that coloured it ([`atlas::NO_SLOT`] for none).
+pub fn colour_from_keyframes(
+    mesh: &mut Mesh,
+    map: &KeyframeMap,
+    id: ChunkId,
+    voxel_mm: f32,
+    best: &mut Vec<u16>,
+) -> u128 {
+    best.clear();
+    best.resize(mesh.positions.len(), atlas::NO_SLOT);
     let (lo, hi) = chunk_bounds(id, voxel_mm);
     let centre = Point3::new((lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0);
     let radius = 0.5 * ((hi[0] - lo[0]).powi(2) * 3.0).sqrt();
@@ -337,10 +471,10 @@ pub fn colour_from_keyframes(mesh: &mut Mesh, map: &KeyframeMap, id: ChunkId, vo
         }
     }
     let mut used = 0u128;
-    for i in 0..mesh.positions.len() {
+    for (i, slot_of) in best.iter_mut().enumerate() {
         let p = Point3::from(mesh.positions[i]);
         let nrm = Vector3::from(mesh.normals[i]);
-        let mut best: Option<(f32, usize, [u8; 3])> = None;
+        let mut best_here: Option<(f32, usize, [u8; 3])> = None;
         for &(slot, k) in &cand[..n] {
             let Some(k) = k else { continue };
             let Some((u, v, z)) = k.sees(&p) else {
@@ -353,15 +487,16 @@ pub fn colour_from_keyframes(mesh: &mut Mesh, map: &KeyframeMap, id: ChunkId, vo
                 continue;
             }
             let score = cos / z;
-            if best.is_some_and(|(b, _, _)| b >= score) {
+            if best_here.is_some_and(|(b, _, _)| b >= score) {
                 continue;
             }
             if let Some(c) = sample_texture(&k.texture, &k.mapping, u, v) {
-                best = Some((score, slot, c));
+                best_here = Some((score, slot, c));
             }
         }
-        if let Some((_, slot, c)) = best {
+        if let Some((_, slot, c)) = best_here {
             mesh.colours[i] = c;
+            *slot_of = slot as u16;
             used |= 1u128 << (slot % 128);
         }
     }

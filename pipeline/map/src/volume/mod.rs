@@ -144,21 +144,34 @@ pub struct Mesh {
     pub colours: Vec<[u8; 3]>,
     /// Triangles, counter-clockwise seen from outside, three indices each.
     pub indices: Vec<u32>,
+    /// The chunk's texture atlas, when it has one (`mesh.texture = "atlas"`); the vertex
+    /// colours above stay valid either way.
+    pub texture: Option<Box<crate::atlas::ChunkTexture>>,
 }
 
 impl Mesh {
-    /// Empties the mesh, keeping its buffers.
+    /// Empties the mesh, keeping its buffers (the texture goes).
     pub fn clear(&mut self) {
         self.positions.clear();
         self.normals.clear();
         self.colours.clear();
         self.indices.clear();
+        self.texture = None;
     }
     /// Triangles.
     pub fn faces(&self) -> usize {
         self.indices.len() / 3
     }
-    /// Appends `other`, renumbering its indices.
+    /// Vertices its GLB carries: with an atlas, the textured triangles' copies and the plain
+    /// triangles' vertices (a vertex on the border between them is in both).
+    pub fn glb_vertices(&self) -> usize {
+        match self.texture.as_deref().filter(|t| !t.indices.is_empty()) {
+            Some(t) => t.source.len() + if t.plain_indices.is_empty() { 0 } else { t.plain_source.len() },
+            None => self.positions.len(),
+        }
+    }
+    /// Appends `other`, renumbering its indices. Textures are not merged: the result keeps
+    /// its own texture, which covers only its own vertices, and `other`'s vertex colours.
     pub fn append(&mut self, other: &Mesh) {
         let base = self.positions.len() as u32;
         self.positions.extend_from_slice(&other.positions);

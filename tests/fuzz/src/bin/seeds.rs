@@ -18,10 +18,29 @@ fn main() -> std::io::Result<()> {
         normals: vec![[0.0, 0.0, -1.0]; 4],
         colours: vec![[200, 90, 80], [190, 80, 70], [180, 70, 60], [170, 60, 50]],
         indices: vec![0, 1, 2, 2, 1, 3],
+        texture: None,
     };
     let meta = ChunkMeta { id: ChunkId([1, -2, 3]), version: 4, keyframe_id: 5, t_source_s: 1.5 };
     let chunk = glb(&[(meta, &mesh)]).map_err(std::io::Error::other)?;
     put(dir, "glb", "chunk.glb", &chunk)?;
+    // The same chunk with its first triangle textured from a 4×4 atlas.
+    let rgb: Vec<u8> = (0..4 * 4 * 3).map(|i| (i * 21 % 256) as u8).collect();
+    let image = endo_map::atlas::encode_jpeg(&rgb, 4, 4, 90).map_err(std::io::Error::other)?;
+    let textured = Mesh {
+        texture: Some(Box::new(endo_map::atlas::ChunkTexture {
+            source: vec![0, 1, 2],
+            uvs: vec![[0.1, 0.1], [0.9, 0.1], [0.1, 0.9]],
+            indices: vec![0, 1, 2],
+            plain_source: vec![2, 1, 3],
+            plain_indices: vec![0, 1, 2],
+            image,
+            format: endo_map::atlas::AtlasFormat::Jpeg,
+            width: 4,
+            height: 4,
+        })),
+        ..mesh.clone()
+    };
+    put(dir, "glb", "textured-chunk.glb", &glb(&[(meta, &textured)]).map_err(std::io::Error::other)?)?;
     put(dir, "frame-stream", "two-frames", &frame_stream()?)?;
     let mut ply = Vec::new();
     write_ply(&mesh, &mut ply)?;
