@@ -96,6 +96,12 @@ fn gather<T: Copy + Default>(v: &[T], src: &[u32]) -> Vec<T> {
     src.iter().map(|&i| v.get(i as usize).copied().unwrap_or_default()).collect()
 }
 
+/// Positions, normals and colours of the mesh vertices `src` names, in that order.
+#[expect(clippy::type_complexity, reason = "the three attribute lists of one primitive")]
+fn gathered(mesh: &Mesh, src: &[u32]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<[u8; 3]>) {
+    (gather(&mesh.positions, src), gather(&mesh.normals, src), gather(&mesh.colours, src))
+}
+
 /// The vertex data of one primitive.
 struct Prim<'a> {
     positions: &'a [[f32; 3]],
@@ -243,16 +249,11 @@ fn chunk_mesh(
         }
         Some(t) => {
             let material = atlas_material(root, bin, &mut materials.sampler, meta, t);
-            let (pos, nrm, col) = (
-                gather(&mesh.positions, &t.source),
-                gather(&mesh.normals, &t.source),
-                gather(&mesh.colours, &t.source),
-            );
+            let (pos, nrm, col) = gathered(mesh, &t.source);
             let p = Prim { positions: &pos, normals: &nrm, colours: &col, indices: &t.indices, uvs: Some(&t.uvs) };
             primitives.push(primitive(root, bin, material, &p));
             if !t.plain_indices.is_empty() {
-                let s = &t.plain_source;
-                let (pos, nrm, col) = (gather(&mesh.positions, s), gather(&mesh.normals, s), gather(&mesh.colours, s));
+                let (pos, nrm, col) = gathered(mesh, &t.plain_source);
                 let p = Prim { positions: &pos, normals: &nrm, colours: &col, indices: &t.plain_indices, uvs: None };
                 primitives.push(primitive(root, bin, materials.plain, &p));
             }
@@ -426,7 +427,16 @@ fn check_layout(root: &json::Root, blob_len: usize) -> Result<(), String> {
         }
     }
     for (i, image) in root.images.iter().enumerate() {
-        let Some(v) = image.buffer_view else { continue };
+        // The gltf crate's image source unwraps both of these.
+        let Some(v) = image.buffer_view else {
+            if image.uri.is_none() {
+                return Err(format!("image {i} has neither a buffer view nor a URI"));
+            }
+            continue;
+        };
+        if image.mime_type.is_none() {
+            return Err(format!("image {i} in a buffer view has no MIME type"));
+        }
         let view = root.buffer_views.get(v.value()).ok_or_else(|| format!("image {i}: buffer view does not exist"))?;
         let off = view.byte_offset.map_or(0, |o| o.0);
         if view.buffer.value() != 0 || off.checked_add(view.byte_length.0).is_none_or(|e| e > blob_len as u64) {

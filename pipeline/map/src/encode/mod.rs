@@ -116,8 +116,13 @@ mod tests {
 
     /// A GLB of `quad()` whose JSON `change` edits, as a peer on the network could send it.
     fn tampered(change: impl Fn(&mut serde_json::Value)) -> Vec<u8> {
+        tampered_mesh(&quad(), change)
+    }
+
+    /// A GLB of `mesh` whose JSON `change` edits.
+    fn tampered_mesh(mesh: &Mesh, change: impl Fn(&mut serde_json::Value)) -> Vec<u8> {
         let meta = ChunkMeta { id: ChunkId([1, 2, 3]), version: 1, keyframe_id: 1, t_source_s: 0.0 };
-        let bytes = glb(&[(meta, &quad())]).expect("encodes");
+        let bytes = glb(&[(meta, mesh)]).expect("encodes");
         let g = gltf::binary::Glb::from_slice(&bytes).expect("container");
         let mut json: serde_json::Value = serde_json::from_slice(&g.json).expect("json");
         change(&mut json);
@@ -230,11 +235,15 @@ mod tests {
 
     #[test]
     fn hostile_textures_are_errors_not_panics() {
-        let meta = ChunkMeta { id: ChunkId([0, 0, 0]), version: 1, keyframe_id: 1, t_source_s: 0.0 };
-        let bytes = glb(&[(meta, &textured_quad())]).expect("encodes");
-        let g = gltf::binary::Glb::from_slice(&bytes).expect("container");
-        let json: serde_json::Value = serde_json::from_slice(&g.json).expect("json");
+        let m = textured_quad();
+        let json: serde_json::Value = {
+            let bytes = glb(&[(ChunkMeta { id: ChunkId([0, 0, 0]), version: 1, keyframe_id: 1, t_source_s: 0.0 }, &m)])
+                .expect("encodes");
+            let g = gltf::binary::Glb::from_slice(&bytes).expect("container");
+            serde_json::from_slice(&g.json).expect("json")
+        };
         let image_view = json["images"][0]["bufferView"].as_u64().expect("image view") as usize;
+        let uv = json["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"].as_u64().expect("uv") as usize;
         type Change = Box<dyn Fn(&mut serde_json::Value)>;
         let cases: Vec<(&str, &str, Change)> = vec![
             (
@@ -247,13 +256,20 @@ mod tests {
             ("PNG that is a JPEG", "not a image/png", Box::new(|j| j["images"][0]["mimeType"] = "image/png".into())),
             ("texture of a missing image", "", Box::new(|j| j["textures"][0]["source"] = 9.into())),
             (
-                "texcoord of ints",
-                "TEXCOORD",
+                "image without a MIME type",
+                "no MIME type",
                 Box::new(|j| {
-                    let a = j["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"].as_u64().expect("uv") as usize;
-                    j["accessors"][a]["type"] = "SCALAR".into();
+                    j["images"][0].as_object_mut().map(|o| o.remove("mimeType"));
                 }),
             ),
+            (
+                "image of nothing",
+                "neither a buffer view nor a URI",
+                Box::new(|j| {
+                    j["images"][0].as_object_mut().map(|o| o.remove("bufferView"));
+                }),
+            ),
+            ("texcoord of scalars", "TEXCOORD", Box::new(move |j| j["accessors"][uv]["type"] = "SCALAR".into())),
             (
                 "header of a JPEG only",
                 "texture image",
@@ -261,24 +277,15 @@ mod tests {
             ),
         ];
         for (what, says, change) in &cases {
-            let mut j = json.clone();
-            change(&mut j);
-            let mut text = serde_json::to_vec(&j).expect("json");
-            while !text.len().is_multiple_of(4) {
-                text.push(b' ');
-            }
-            let out = gltf::binary::Glb {
-                header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
-                json: std::borrow::Cow::Owned(text),
-                bin: g.bin.clone(),
-            };
-            let bad = out.to_vec().expect("container");
+            let bad = tampered_mesh(&m, change);
             match std::panic::catch_unwind(|| read_glb(&bad)) {
                 Ok(Err(e)) => assert!(e.to_string().contains(says), "{what}: {e}"),
                 Ok(Ok(_)) => panic!("{what}: accepted"),
                 Err(_) => panic!("{what}: read_glb panicked"),
             }
         }
+        // The untouched file still reads, with its texture.
+        assert!(read_glb(&tampered_mesh(&m, |_| {})).expect("valid")[0].1.texture.is_some());
     }
 
     #[test]
