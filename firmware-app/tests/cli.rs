@@ -433,6 +433,66 @@ fn mesh_eval_measures_the_mesh_against_the_truth() {
 }
 
 #[test]
+fn mesh_eval_views_compare_the_textured_map_with_the_true_view_of_held_out_poses() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    // Even light, a still wall and no tool: a surface point looks the same from every pose.
+    let scene = "[source]\nwidth = 320\nheight = 240\n[sim]\nflat_light = true\nbreathing = false\ntool = false\n";
+    let atlas = tmp.path().join("atlas.toml");
+    std::fs::write(&atlas, scene).expect("write");
+    let plain = tmp.path().join("plain.toml");
+    std::fs::write(&plain, format!("{scene}[mesh]\ntexture = \"vertex-colours\"\n")).expect("write");
+    let pngs = tmp.path().join("views");
+    let eval = |cfg: &Path, enhancer: &str, out: Option<&Path>| -> serde_json::Value {
+        let mut c = bin();
+        c.args(["mesh-eval", "--seconds", "8", "--profile", "fast-pan", "--poses", "gt", "--json"])
+            .args(["--enhancer", enhancer, "--views", "3", "--views-after", "1", "--config"])
+            .arg(cfg);
+        if let Some(dir) = out {
+            c.arg("--views-out").arg(dir);
+        }
+        let out = c.output().expect("runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(stdout.contains("held-out poses"), "{stdout}");
+        serde_json::from_str(stdout.lines().last().expect("a line")).expect("JSON last")
+    };
+    let mean = |j: &serde_json::Value, key: &str| -> f64 {
+        let v = j["views"].as_array().expect("views");
+        assert!(!v.is_empty(), "no view compared: {j}");
+        v.iter().map(|x| x[key].as_f64().expect("a number")).sum::<f64>() / v.len() as f64
+    };
+    let bicubic = eval(&atlas, "bicubic", Some(&pngs));
+    let none = eval(&atlas, "none", None);
+    let colours = eval(&plain, "bicubic", None);
+    // The map covers the views, and its atlases draw nearly all of it.
+    assert!(mean(&bicubic, "compared") > 0.8 && mean(&bicubic, "textured") > 0.95, "{bicubic}");
+    assert!(mean(&colours, "textured") == 0.0, "{colours}");
+    // Atlases from the x2 keyframes come closer to the x2 truth than from the x1 frames, and
+    // far closer than one colour per vertex.
+    let (b, n, c) = (mean(&bicubic, "psnr_y"), mean(&none, "psnr_y"), mean(&colours, "psnr_y"));
+    assert!(b > 30.0 && b > n && n > c + 2.0, "PSNR-Y: bicubic atlas {b}, x1 atlas {n}, vertex colours {c}");
+    assert!(mean(&bicubic, "ssim_y") > mean(&colours, "ssim_y"), "{bicubic} {colours}");
+    // Same keyframes, same geometry: only the textures differ.
+    assert_eq!(bicubic["faces"], none["faces"]);
+    let seqs: Vec<u64> = bicubic["views"].as_array().expect("views").iter().filter_map(|v| v["seq"].as_u64()).collect();
+    for s in &seqs {
+        for what in ["map", "truth"] {
+            let png = pngs.join(format!("view-{s:06}-{what}.png"));
+            let img = image::open(&png).unwrap_or_else(|e| panic!("{}: {e}", png.display()));
+            assert_eq!((img.width(), img.height()), (640, 480));
+        }
+    }
+    // The views are of the map's own chunks: with another mesh they are refused.
+    let out = bin()
+        .args(["mesh-eval", "--seconds", "1", "--views", "2", "--mesh", "x.ply", "--config"])
+        .arg(&atlas)
+        .output()
+        .expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--views"));
+}
+
+#[test]
 fn sr_eval_prints_psnr_and_ssim_per_image_and_as_json() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("hr");

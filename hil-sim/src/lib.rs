@@ -46,6 +46,7 @@ pub struct Simulator {
     noise_sigma: f32,
     fov_radius: f64,
     seed: u64,
+    flat_light: bool,
 }
 
 /// One rendered frame and its ground truth, in owned buffers.
@@ -77,16 +78,17 @@ impl Simulator {
             width,
             height,
         };
-        let rays = RayTable::new(&intrinsics, (cfg.fov_radius * f64::from(height)) as f32);
+        let rays = RayTable::with_vignetting(&intrinsics, (cfg.fov_radius * f64::from(height)) as f32, !cfg.flat_light);
         Self {
             rays,
-            scene: Scene::new(cfg.seed, cfg.breathing, cfg.tool),
+            scene: Scene::new(cfg.seed, cfg.breathing, cfg.tool).with_flat_light(cfg.flat_light),
             motion: Motion::new(cfg.profile, cfg.seed),
             intrinsics,
             fps,
             noise_sigma: cfg.noise_sigma as f32,
             fov_radius: cfg.fov_radius,
             seed: cfg.seed,
+            flat_light: cfg.flat_light,
         }
     }
 
@@ -114,7 +116,7 @@ impl Simulator {
             std::borrow::Cow::Borrowed(&self.rays)
         } else {
             let view = self.view(0, scale);
-            std::borrow::Cow::Owned(RayTable::new(&view.intrinsics, view.fov_radius_px))
+            std::borrow::Cow::Owned(RayTable::with_vignetting(&view.intrinsics, view.fov_radius_px, !self.flat_light))
         }
     }
 

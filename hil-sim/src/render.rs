@@ -21,6 +21,9 @@ pub const MAX_WIDTH: usize = 4096;
 const TOL: f32 = 1e-2;
 /// Light scattered back from the rest of the cavity.
 const AMBIENT: f32 = 0.05;
+/// The light of every surface under [`crate::Scene::with_flat_light`]: about what the lens
+/// light gives a surface facing it 60 mm away.
+const FLAT_LIGHT: f32 = 0.7;
 
 /// What to draw besides the colour image.
 pub struct Target<'a> {
@@ -96,6 +99,12 @@ pub struct RayTable {
 impl RayTable {
     /// Rays for `k`, with a field-of-view circle of `fov_radius_px` centred on the image.
     pub fn new(k: &Intrinsics, fov_radius_px: f32) -> Self {
+        Self::with_vignetting(k, fov_radius_px, true)
+    }
+
+    /// As [`RayTable::new`]; without `vignetting` every pixel inside the circle gets all the
+    /// light (the flat light of [`crate::Scene::with_flat_light`]).
+    pub fn with_vignetting(k: &Intrinsics, fov_radius_px: f32, vignetting: bool) -> Self {
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
         let (ccx, ccy) = ((k.width as f32 - 1.0) * 0.5, (k.height as f32 - 1.0) * 0.5);
         let mut rays = Vec::with_capacity(k.width as usize * k.height as usize);
@@ -107,7 +116,9 @@ impl RayTable {
                 let d = dc / dc.norm();
                 // Natural (cos⁴-like) vignetting and the optics' darker rim.
                 let off = dc.x * dc.x + dc.y * dc.y;
-                let vig = if rr < 1.0 {
+                let vig = if rr < 1.0 && !vignetting {
+                    1.0
+                } else if rr < 1.0 {
                     ((1.0 / (1.0 + off)).powi(2) * (1.0 - smoothstep(0.9, 1.0, rr) * 0.85)).max(1e-6)
                 } else {
                     0.0
@@ -123,6 +134,10 @@ impl RayTable {
 pub struct Renderer<'s> {
     scene: &'s Scene,
     tone: &'static Tone,
+    /// The lens light's weight (1, or 0 under flat light) and the flat light (0, or
+    /// [`FLAT_LIGHT`]): the wall's shading mixes them without a branch per pixel.
+    lens: f32,
+    flat: f32,
 }
 
 #[inline]
@@ -242,7 +257,8 @@ fn line(dist: f32, w: f32, fp: f32) -> f32 {
 impl<'s> Renderer<'s> {
     /// A renderer of `scene`.
     pub fn new(scene: &'s Scene) -> Self {
-        Self { scene, tone: &TONE }
+        let (lens, flat) = if scene.flat_light { (0.0, FLAT_LIGHT) } else { (1.0, 0.0) };
+        Self { scene, tone: &TONE, lens, flat }
     }
 
     /// Renders rows `y0 .. y0 + rows` of `view` into `target` (sized for those rows), with the
@@ -563,7 +579,9 @@ impl<'s> Renderer<'s> {
             spec = spec * spec;
         }
         let spec = F4::splat(4.0) * spec * e;
-        let light = e * (F4::splat(0.15) + F4::splat(0.85) * ndl) + F4::splat(AMBIENT);
+        let lens = F4::splat(self.lens);
+        let light = (e * (F4::splat(0.15) + F4::splat(0.85) * ndl) + F4::splat(AMBIENT)) * lens + F4::splat(self.flat);
+        let spec = spec * lens;
         let out: [[f32; 4]; 3] = map3(|c| (alb[c] * light + spec).to_array());
         map4(|i| [out[0][i], out[1][i], out[2][i]])
     }
@@ -629,6 +647,9 @@ impl<'s> Renderer<'s> {
         let mut sp = ndl;
         for _ in 0..shin {
             sp *= sp;
+        }
+        if self.scene.flat_light {
+            return alb.map(|c| c * FLAT_LIGHT);
         }
         let spec = ks * sp * e;
         alb.map(|c| c * (e * (0.1 + 0.9 * ndl) + AMBIENT) + spec)

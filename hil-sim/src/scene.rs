@@ -120,6 +120,8 @@ pub struct Scene {
     pub(crate) detail_tile: Vec<DetailTexel>,
     pub(crate) breathing: bool,
     pub(crate) tool: Option<Tool>,
+    /// Even light on every surface: no falloff with distance, no shading, no highlights.
+    pub(crate) flat_light: bool,
 }
 
 impl std::fmt::Debug for Scene {
@@ -203,7 +205,8 @@ impl Scene {
         let radius: Vec<f32> = wall.iter().map(|t| t.r).collect();
         let detail_tile = detail_tile(s);
         let min_wall_radius = radius.iter().copied().fold(f32::INFINITY, f32::min);
-        let mut scene = Self { seed: s, wall, radius, min_wall_radius, detail_tile, breathing, tool: None };
+        let mut scene =
+            Self { seed: s, wall, radius, min_wall_radius, detail_tile, breathing, tool: None, flat_light: false };
         if with_tool {
             let mut tool = Tool::new(s);
             // Where the shaft leaves the cavity (the wall at its largest breathing swell).
@@ -219,6 +222,14 @@ impl Scene {
             scene.tool = Some(tool);
         }
         scene
+    }
+
+    /// Lights every surface evenly (`flat`), without the lens light's falloff with distance,
+    /// its shading and its highlights: a surface point then looks the same from every pose,
+    /// which controlled texture experiments need. The default is the endoscope's light.
+    pub fn with_flat_light(mut self, flat: bool) -> Self {
+        self.flat_light = flat;
+        self
     }
 
     /// The tool, when the scene has one.

@@ -137,3 +137,46 @@ fn views_at_2x_and_4x_match_the_native_view() {
     }
     assert!(worst < 0.01, "relative depth mismatch {worst}");
 }
+
+#[test]
+fn flat_light_has_no_highlights_no_vignetting_and_keeps_the_geometry() {
+    let (lit, flat) = {
+        let mut cfg = Config::default();
+        let lit = Simulator::new(&cfg.sim, 320, 240, 30.0);
+        cfg.sim.flat_light = true;
+        (lit, Simulator::new(&cfg.sim, 320, 240, 30.0))
+    };
+    // Mean luma of the pixels within radius band [r0, r1) of the field-of-view circle.
+    let band = |f: &hil_sim::SimFrame, r0: f64, r1: f64| {
+        let k = f.intrinsics;
+        let radius = 0.55 * f64::from(k.height);
+        let (mut sum, mut n) = (0.0, 0u32);
+        for y in 0..k.height {
+            for x in 0..k.width {
+                let r = (f64::from(x) - k.cx).hypot(f64::from(y) - k.cy) / radius;
+                let i = (y * k.width + x) as usize;
+                if r >= r0 && r < r1 && f.tool_mask[i] != 255 {
+                    let p = &f.rgb[i * 3..i * 3 + 3];
+                    sum += 0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2]);
+                    n += 1;
+                }
+            }
+        }
+        sum / f64::from(n.max(1))
+    };
+    for seq in [0, 45] {
+        let (a, b) = (lit.render_frame(seq, 2), flat.render_frame(seq, 2));
+        // The same surfaces at the same depths; only the light differs.
+        assert_eq!(a.depth_mm, b.depth_mm);
+        assert_ne!(a.rgb, b.rgb);
+        let white = |f: &hil_sim::SimFrame| f.rgb.chunks_exact(3).filter(|p| p.iter().all(|&c| c >= 250)).count();
+        assert!(white(&a) > 0, "the lens light has highlights");
+        assert_eq!(white(&b), 0, "flat light has none");
+        // The rim of the circle (the optics' darker edge) is as bright as its middle under flat
+        // light, not under the lens light (measured 0.61 and 0.99 at 320x240).
+        let (lit_ratio, flat_ratio) =
+            (band(&a, 0.92, 0.99) / band(&a, 0.0, 0.4), band(&b, 0.92, 0.99) / band(&b, 0.0, 0.4));
+        assert!(lit_ratio < 0.75, "lens light: rim / middle {lit_ratio}");
+        assert!((0.9..1.1).contains(&flat_ratio), "flat light: rim / middle {flat_ratio}");
+    }
+}

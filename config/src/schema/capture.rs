@@ -99,6 +99,10 @@ pub struct SimConfig {
     pub tool: bool,
     /// Threads that render each frame, 1 to 16 (row bands). Default 2.
     pub render_threads: u32,
+    /// Light every surface evenly, without the lens light's falloff, shading and highlights
+    /// and without vignetting, so a surface point looks the same from every pose (texture experiments:
+    /// `mesh-eval --views`). Default false: the endoscope's light.
+    pub flat_light: bool,
 }
 
 impl Default for SimConfig {
@@ -112,6 +116,7 @@ impl Default for SimConfig {
             fov_radius: 0.55,
             tool: true,
             render_threads: 2,
+            flat_light: false,
         }
     }
 }

@@ -18,9 +18,11 @@ pub mod image_quality;
 pub mod mesh;
 pub mod odo;
 pub mod photo;
+pub mod render;
 pub mod sr;
 pub mod surface;
 pub mod trajectory;
+pub mod views;
 
 use endo_core::source::FrameSource;
 

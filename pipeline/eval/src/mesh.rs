@@ -89,6 +89,19 @@ pub struct MeshEvalArgs {
     /// `sim-export` of the same run) instead of the map's.
     #[arg(long)]
     mesh: Option<PathBuf>,
+    /// Also draw the textured map (its GLB) from this many held-out poses, frames midway
+    /// between keyframes, at `enhancer.scale` × the frame size, and compare with the
+    /// simulator's noise-free view of each: PSNR-Y, SSIM-Y and detail (`endo_eval::views`).
+    #[arg(long, default_value_t = 0, conflicts_with = "mesh", value_parser = clap::value_parser!(u32).range(0..=1000))]
+    views: u32,
+    /// With `--views`: the held-out poses are this many frames after a keyframe (nearly its
+    /// light and highlights, so the figures are mostly of the texture) instead of midway
+    /// between two (a new viewpoint; light, highlights and breathing have moved on).
+    #[arg(long, default_value_t = 0, requires = "views", value_parser = clap::value_parser!(u64).range(0..=1000))]
+    views_after: u64,
+    /// With `--views`: write each drawing and its truth as PNGs into this folder.
+    #[arg(long, requires = "views")]
+    views_out: Option<PathBuf>,
 }
 
 /// Spacing of the points sampled on the evaluated mesh, mm (finer than the 1 mm F-score).
@@ -154,6 +167,7 @@ fn map_run(spec: &RunSpec, collect_truth: bool) -> Result<MapRun> {
     let sink_data = Arc::clone(&collected);
     let (min_mm, max_mm) = (cfg.mesh.min_depth_mm as f32, cfg.mesh.max_depth_mm as f32);
     let scale = if cfg.enhancer.kind == EnhancerKind::None { 1.0 } else { f64::from(cfg.enhancer.scale) };
+    let background_sr = cfg.sr_in_background();
     let t0 = Instant::now();
     let report = std
         .builder
@@ -167,7 +181,9 @@ fn map_run(spec: &RunSpec, collect_truth: bool) -> Result<MapRun> {
                 return;
             }
             let tex = if f.enhanced.is_empty() { &f.pre } else { &f.enhanced };
-            c.texture = (tex.width(), tex.height());
+            // OmDF-SR on keyframes runs beside the mapper: the frame carries the plain texture.
+            let k = if background_sr { scale as u32 } else { 1 };
+            c.texture = (tex.width() * k, tex.height() * k);
             c.fx = f.truth.intrinsics.fx * scale;
             c.keyframes.push(KeyframeTruth {
                 seq: f.stamp.seq,
@@ -272,8 +288,23 @@ pub fn mesh_eval(args: MeshEvalArgs) -> Result<std::process::ExitCode> {
         EnhancerKind::Bicubic => format!("bicubic x{}", run.cfg.enhancer.scale),
         EnhancerKind::OmdfSr => format!("omdf-sr x{} ({})", run.cfg.enhancer.scale, run.cfg.enhancer.model.display()),
     };
+    let views = if args.views > 0 {
+        let glb = encode::glb(&run.state.chunk_list())?;
+        let sim =
+            hil_sim::Simulator::new(&run.cfg.sim, run.cfg.source.width, run.cfg.source.height, run.cfg.source.fps);
+        let seqs: Vec<u64> = crate::views::held_out(
+            &run.keyframes.iter().map(|k| k.seq).collect::<Vec<_>>(),
+            args.views as usize,
+            args.views_after,
+        );
+        let threads = run.cfg.sim.render_threads as usize;
+        crate::views::compare(&glb, &sim, run.cfg.enhancer.scale, &align, &seqs, threads, args.views_out.as_deref())?
+    } else {
+        Vec::new()
+    };
     let figures = Figures {
         args: &args,
+        views,
         run: &run,
         mesh: &mesh,
         e,
@@ -293,6 +324,7 @@ pub fn mesh_eval(args: MeshEvalArgs) -> Result<std::process::ExitCode> {
 /// The figures of one `mesh-eval`.
 struct Figures<'a> {
     args: &'a MeshEvalArgs,
+    views: Vec<crate::views::ViewFigures>,
     run: &'a MapRun,
     mesh: &'a endo_map::Mesh,
     e: SurfaceErrors,
@@ -335,6 +367,7 @@ impl Figures<'_> {
             "reference_points": e.reference_points,
             "mesh_samples": e.mesh_samples,
             "map": r,
+            "views": self.views,
             "wall_s": run.wall_s,
         })
     }
@@ -404,6 +437,20 @@ impl std::fmt::Display for Figures<'_> {
             r.max_blocks,
             r.blocks_evicted
         )?;
+        if !self.views.is_empty() {
+            let [psnr, ssim, detail, compared, textured] = crate::views::means(&self.views);
+            writeln!(
+                f,
+                "  views          {} held-out poses at x{}: PSNR-Y {:.2} dB, SSIM-Y {:.4}, detail {:.3} of the truth's; {:.1} % of each view compared, {:.1} % of that textured (means)",
+                self.views.len(),
+                run.cfg.enhancer.scale,
+                psnr,
+                ssim,
+                detail,
+                100.0 * compared,
+                100.0 * textured
+            )?;
+        }
         let l = &r.fuse_to_chunks_ms;
         writeln!(
             f,
