@@ -33,9 +33,13 @@ impl Texture {
         Ok(Self { width: img.width(), height: img.height(), rgb: img.into_raw() })
     }
 
-    /// Bilinear sample at atlas coordinates (0 to 1), clamped at the edges.
+    /// Bilinear sample at atlas coordinates (0 to 1), clamped at the edges; black for an empty
+    /// atlas.
     fn sample(&self, uv: [f32; 2]) -> [f32; 3] {
         let (w, h) = (self.width as usize, self.height as usize);
+        if w == 0 || h == 0 || self.rgb.len() < w * h * 3 {
+            return [0.0; 3];
+        }
         let x = (uv[0] * self.width as f32 - 0.5).clamp(0.0, (w - 1) as f32);
         let y = (uv[1] * self.height as f32 - 0.5).clamp(0.0, (h - 1) as f32);
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
