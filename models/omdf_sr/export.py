@@ -31,7 +31,7 @@ import onnxruntime as ort
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from data import bicubic_down, bicubic_up, psnr_y, sim_hr_frames  # noqa: E402
+from data import bicubic_down, bicubic_up, psnr_y, real_hr_frames, sim_hr_frames, tower_degrade  # noqa: E402
 from model import OmDFSR, count_parameters, macs_per_lr_pixel  # noqa: E402
 
 
@@ -90,12 +90,18 @@ def ssim_y(a, b, border):
     return float(structural_similarity(ya, yb, data_range=255.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False))
 
 
-def evaluate(session, frames, tile, scale, overlap, n_state, channels):
+def evaluate(session, frames, tile, scale, overlap, n_state, channels, tower_seed=None):
+    """Mean PSNR-Y / SSIM-Y of the network and of bicubic on HR frames downscaled by `scale`
+    (bicubic), or, with `tower_seed`, downscaled and then given a real tower's degradations
+    (`data.tower_degrade`, the same draws for both methods)."""
     rows = []
+    rng = np.random.default_rng(tower_seed) if tower_seed is not None else None
     for hr in frames:
         h, w = (hr.shape[0] // scale) * scale, (hr.shape[1] // scale) * scale
         hr = np.ascontiguousarray(hr[:h, :w])
         lr = bicubic_down(hr, scale)
+        if rng is not None:
+            lr = tower_degrade(lr, rng)
         sr, _ = tiled(session, lr, tile, scale, overlap, n_state, channels)
         bic = bicubic_up(lr, scale)
         rows.append({"model_psnr": psnr_y(sr, hr, scale), "bicubic_psnr": psnr_y(bic, hr, scale),
@@ -153,7 +159,9 @@ def main():
     ap.add_argument("--calib", nargs="+", required=True, help="sim-export directories for calibration (training seed)")
     ap.add_argument("--val", nargs="+", required=True, help="sim-export directories of a held-out seed")
     ap.add_argument("--val-frames", type=int, default=12)
-    ap.add_argument("--real", help="a folder of real frames (downscaled, then super-resolved)")
+    ap.add_argument("--real", nargs="+", default=[], help="folders of real frames, PNG or JPEG (downscaled, then "
+                    "super-resolved); the first is also reported as real_fp32 / real_int8")
+    ap.add_argument("--real-max", type=int, default=50, help="at most this many frames of each real folder, evenly spaced")
     ap.add_argument("--train-log", help="the training log (JSON) to summarise in the report")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--fp32-nodes", nargs="*", default=["/head/Conv", "/body_conv/Conv", "/deaf/edge/Conv", "/rec/Conv"],
@@ -232,16 +240,24 @@ def main():
     for name, se in (("fp32", sess), ("int8", sess8)):
         report[f"sim_{name}"] = evaluate(se, val, (th, tw), s, args.overlap, n, c)
         print(f"held-out sim ({len(val)} frames) {name}: {report[f'sim_{name}']}", flush=True)
-    if args.real:
-        from PIL import Image
-
-        real = [np.asarray(Image.open(f).convert("RGB")) for f in sorted(Path(args.real).glob("*.png"))]
+    report["real"] = {}
+    for i, folder in enumerate(args.real):
+        count = sum(1 for f in Path(folder).iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg"))
+        real = real_hr_frames([folder], every=max(1, -(-count // args.real_max)))
+        key = Path(folder).name
+        rows = {"folder": folder, "frames": len(real)}
         for name, se in (("fp32", sess), ("int8", sess8)):
-            report[f"real_{name}"] = evaluate(se, real, (th, tw), s, args.overlap, n, c)
-            print(f"real ({len(real)} frames) {name}: {report[f'real_{name}']}", flush=True)
+            rows[name] = evaluate(se, real, (th, tw), s, args.overlap, n, c)
+            print(f"real {key} ({len(real)} frames) {name}: {rows[name]}", flush=True)
+            if i == 0:
+                report[f"real_{name}"] = rows[name]
+        rows["fp32_tower"] = evaluate(sess, real, (th, tw), s, args.overlap, n, c, tower_seed=1)
+        print(f"real {key}, tower-degraded LR, fp32: {rows['fp32_tower']}", flush=True)
+        report["real"][key] = rows
     if args.train_log:
         log = json.loads(Path(args.train_log).read_text())
-        report["training"] = {k: log[k] for k in ("recipe", "sim_frames", "natural_images", "final") if k in log}
+        report["training"] = {k: log[k] for k in ("recipe", "sim_frames", "natural_images", "real_frames", "real_sources",
+                                                  "real_val_sources", "batch_mix", "final") if k in log}
         report["training"]["curve"] = log.get("val", [])
     Path(f"{args.out}.json").write_text(json.dumps(report, indent=1))
     print(json.dumps({k: report[k] for k in ("high_rank_transposes_fp32", "onnx_vs_pytorch_max_abs", "int8_vs_pytorch_max_abs")}))

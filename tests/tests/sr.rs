@@ -14,6 +14,8 @@ fn repo() -> PathBuf {
 const LITE: &str = "models/omdf_sr/omdf-sr-lite-x2-248x328.onnx";
 const LITE_INT8: &str = "models/omdf_sr/omdf-sr-lite-x2-248x328.int8.onnx";
 const PAPER_INT8: &str = "models/omdf_sr/omdf-sr-paper-x2-128.int8.onnx";
+const LITE_X4: &str = "models/omdf_sr/omdf-sr-lite-x4-248x328.onnx";
+const LITE_X4_INT8: &str = "models/omdf_sr/omdf-sr-lite-x4-248x328.int8.onnx";
 
 /// The smallest PSNR-Y gain over bicubic the shipped int8 paper network must keep on a fresh
 /// simulator frame: the target (its measured gain, about 7 dB on held-out frames, is in
@@ -22,18 +24,49 @@ const MARGIN_DB: f64 = 1.5;
 
 /// A clean HR simulator frame (the 2x noise-free view) of `seed`, and its bicubic-downscaled LR.
 fn sim_pair(seed: u64, seq: u64, lr_w: u32, lr_h: u32) -> (Vec<u8>, Vec<u8>) {
+    sim_pair_at(seed, seq, lr_w, lr_h, 2)
+}
+
+/// The same at `scale` (the simulator's noise-free view at `scale` × the LR size).
+fn sim_pair_at(seed: u64, seq: u64, lr_w: u32, lr_h: u32, scale: u32) -> (Vec<u8>, Vec<u8>) {
     let mut cfg = Config::default();
     cfg.sim.seed = seed;
     let sim = hil_sim::Simulator::new(&cfg.sim, lr_w, lr_h, 30.0);
-    let hr = sim.render_frame_threads(seq, 2, 2).rgb;
-    let img = image::RgbImage::from_raw(lr_w * 2, lr_h * 2, hr.clone()).expect("HR buffer");
+    let hr = sim.render_frame_threads(seq, scale, 2).rgb;
+    let img = image::RgbImage::from_raw(lr_w * scale, lr_h * scale, hr.clone()).expect("HR buffer");
     let lr = image::imageops::resize(&img, lr_w, lr_h, FilterType::CatmullRom).into_raw();
     (hr, lr)
 }
 
 fn bicubic_up(lr: &[u8], w: u32, h: u32) -> Vec<u8> {
+    bicubic_up_at(lr, w, h, 2)
+}
+
+fn bicubic_up_at(lr: &[u8], w: u32, h: u32, scale: u32) -> Vec<u8> {
     let img = image::RgbImage::from_raw(w, h, lr.to_vec()).expect("LR buffer");
-    image::imageops::resize(&img, w * 2, h * 2, FilterType::CatmullRom).into_raw()
+    image::imageops::resize(&img, w * scale, h * scale, FilterType::CatmullRom).into_raw()
+}
+
+/// Each shipped x4 network: listed in the manifest, upscales x4 in tiles, and beats bicubic x4
+/// on a freshly rendered frame by more than half its gain on held-out frames (the manifest's
+/// figure: +2.2 dB for the lite network, fp32 and int8).
+#[test]
+fn the_shipped_x4_networks_beat_bicubic_x4_on_a_freshly_rendered_frame() {
+    for (file, margin_db) in [(LITE_X4, 1.0), (LITE_X4_INT8, 1.0)] {
+        let net = SrNet::load(&repo().join(file)).expect("the shipped x4 network loads");
+        assert!(matches!(net.verified(), models::manifest::Verified::Listed(_)), "{file} is in the manifest");
+        assert_eq!(net.scale(), 4, "{file}");
+        let mut sr = SrFrames::new(net, 8);
+        // Seed 9, as above.
+        let (w, h) = (320, 240);
+        let (hr, lr) = sim_pair_at(9, 45, w, h, 4);
+        let mut out = vec![0u8; hr.len()];
+        sr.run(&lr, w, h, &mut out).expect("runs");
+        let (hw, hh) = (4 * w as usize, 4 * h as usize);
+        let model = psnr_y(&out, &hr, hw, hh, 4);
+        let bicubic = psnr_y(&bicubic_up_at(&lr, w, h, 4), &hr, hw, hh, 4);
+        assert!(model >= bicubic + margin_db, "{file}: model {model:.2} dB, bicubic {bicubic:.2} dB");
+    }
 }
 
 #[test]
@@ -158,10 +191,20 @@ fn tiles_on_two_threads_give_the_one_thread_image_and_state() {
 
 #[test]
 fn the_pipeline_super_resolves_keyframe_textures_beside_the_mapper() {
+    keyframe_textures_super_resolved_beside_the_mapper(LITE_INT8, 2);
+}
+
+#[test]
+fn the_pipeline_super_resolves_keyframe_textures_x4_with_the_x4_network() {
+    keyframe_textures_super_resolved_beside_the_mapper(LITE_X4_INT8, 4);
+}
+
+fn keyframe_textures_super_resolved_beside_the_mapper(model: &str, scale: u32) {
     let mut cfg = tests::small_sim_config(160, 128);
     cfg.pipeline.lockstep = true;
     cfg.enhancer.kind = EnhancerKind::OmdfSr;
-    cfg.enhancer.model = repo().join(LITE_INT8);
+    cfg.enhancer.model = repo().join(model);
+    cfg.enhancer.scale = scale;
     assert!(cfg.sr_in_background());
     let std = endo_graph::standard_pipeline(&cfg, tests::sim_source(&cfg)).expect("starts with the network");
     let mapper = std.mapping.expect("map");
@@ -188,11 +231,11 @@ fn the_pipeline_super_resolves_keyframe_textures_beside_the_mapper() {
     assert!(!seen.is_empty() && seen.iter().all(|k| k.3), "{seen:?}");
     let r = state.report.refiner.clone().expect("the refiner's report");
     assert!(state.report.fused >= 1 && r.applied == state.report.fused && r.queued == r.applied, "{r:?}");
-    // Every held keyframe's texture is the network's: its preprocessed image, twice as large.
+    // Every held keyframe's texture is the network's: its preprocessed image, `scale` × as large.
     for (_, k) in state.keyframes.held() {
         let &(_, pw, ph, _) = seen.iter().find(|s| s.0 == k.stamp.seq).expect("a keyframe the sink saw");
-        assert!(k.enhanced && (k.texture.width(), k.texture.height()) == (2 * pw, 2 * ph), "{}", k.id);
-        assert_eq!(k.mapping.scale, 2.0);
+        assert!(k.enhanced && (k.texture.width(), k.texture.height()) == (scale * pw, scale * ph), "{}", k.id);
+        assert_eq!(k.mapping.scale, scale as f32);
     }
 }
 
