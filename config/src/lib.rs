@@ -193,6 +193,17 @@ mod tests {
     }
 
     #[test]
+    fn surgical_look_and_its_options_are_checked() {
+        let cfg =
+            Config::from_toml_str("t.toml", "[sim]\nlook = \"surgical\"\nsmoke = 0.4\nblood = 0.2\n").expect("valid");
+        assert_eq!(cfg.sim.look, SimLook::Surgical);
+        let e = err("[sim]\nlook = \"photoreal\"\n");
+        assert!(e.contains("`sim.look`") && e.contains("classic") && e.contains("surgical"), "{e}");
+        assert_eq!(err("[sim]\nsmoke = 1.5\n"), "t.toml: key `sim.smoke` = 1.5 is out of range; allowed: 0 to 1");
+        assert!(err("[sim]\nblood = 0.6\n").contains("`sim.blood` = 0.6"));
+    }
+
+    #[test]
     fn out_of_range_names_key_value_and_range() {
         let e = err("[pipeline]\npool_frames = 1000\n");
         assert_eq!(e, "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64");

@@ -58,6 +58,8 @@ fn device_and_source(cfg: &Config, p: &mut Problems) {
     p.range("sim.noise_sigma", sim.noise_sigma, 0.0, 20.0);
     p.range("sim.fov_radius", sim.fov_radius, 0.3, 1.0);
     p.range("sim.render_threads", sim.render_threads, 1, 16);
+    p.range("sim.smoke", sim.smoke, 0.0, 1.0);
+    p.range("sim.blood", sim.blood, 0.0, 0.5);
 
     if s.kind == SourceKind::Replay && cfg.replay.dir.is_none() {
         p.push("replay.dir", &"(missing)", "a directory of PNG/JPEG frames when source.kind = \"replay\"");

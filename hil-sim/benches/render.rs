@@ -1,9 +1,11 @@
 //! Render time per simulated frame: median, p99 and max over many frames of every motion
-//! profile, on one thread and on two, and for the 2× view.
+//! profile, on one thread and on two, and for the 2× view; for the classic look, then for the
+//! surgical look (seeds 1 to 4 in turn, so its randomised scenes are all in the figure) in the
+//! same run.
 //!
-//! `cargo bench -p hil-sim --bench render`
+//! `cargo bench -p hil-sim --bench render [-- N]`
 
-use config::{Config, MotionProfile};
+use config::{Config, MotionProfile, SimLook};
 use hil_sim::{Renderer, Simulator, Target, render_parallel};
 use std::time::Instant;
 
@@ -16,14 +18,24 @@ fn summary(mut ms: Vec<f64>) -> String {
 fn main() {
     // `cargo bench` passes `--bench`; any other argument is a frame count per profile.
     let n: u64 = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(120);
-    let cfg = Config::default();
+    for look in [SimLook::Classic, SimLook::Surgical] {
+        bench_look(look, n);
+    }
+}
+
+fn bench_look(look: SimLook, n: u64) {
+    let mut cfg = Config::default();
+    cfg.sim.look = look;
     let (w, h) = (cfg.source.width, cfg.source.height);
-    println!("hil-sim render benchmark, {w}x{h}, {n} frames per profile");
+    println!("hil-sim render benchmark, {} look, {w}x{h}, {n} frames per profile", look.name());
     for threads in [1usize, 2] {
         let mut all = Vec::new();
-        for profile in MotionProfile::ALL {
+        for (k, profile) in MotionProfile::ALL.into_iter().enumerate() {
             let mut sim_cfg = cfg.sim.clone();
             sim_cfg.profile = profile;
+            if look == SimLook::Surgical {
+                sim_cfg.seed = k as u64 + 1;
+            }
             let sim = Simulator::new(&sim_cfg, w, h, cfg.source.fps);
             let renderer = Renderer::new(sim.scene());
             let px = (w * h) as usize;

@@ -25,14 +25,16 @@ pub mod noise;
 pub mod render;
 pub mod scene;
 mod source;
+pub mod surgical;
 
 pub use export::{ExportOptions, ExportSummary, export_sequence};
 pub use motion::Motion;
 pub use render::{RayTable, Renderer, Target, View};
 pub use scene::Scene;
 pub use source::SimSource;
+pub use surgical::SurgicalOptions;
 
-use config::SimConfig;
+use config::{SimConfig, SimLook};
 use endo_core::frame::Intrinsics;
 use nalgebra::Isometry3;
 
@@ -79,13 +81,22 @@ impl Simulator {
             height,
         };
         let rays = RayTable::with_vignetting(&intrinsics, (cfg.fov_radius * f64::from(height)) as f32, !cfg.flat_light);
+        let scene = match cfg.look {
+            SimLook::Classic => Scene::new(cfg.seed, cfg.breathing, cfg.tool),
+            SimLook::Surgical => {
+                let opts = SurgicalOptions { smoke: cfg.smoke as f32, blood: cfg.blood as f32 };
+                Scene::surgical(cfg.seed, cfg.breathing, cfg.tool, &opts)
+            }
+        };
+        // The surgical look draws the sensor's noise per seed around the configured level.
+        let noise_gain = scene.surgical.as_ref().map_or(1.0, |sg| sg.noise_gain);
         Self {
             rays,
-            scene: Scene::new(cfg.seed, cfg.breathing, cfg.tool).with_flat_light(cfg.flat_light),
+            scene: scene.with_flat_light(cfg.flat_light),
             motion: Motion::new(cfg.profile, cfg.seed),
             intrinsics,
             fps,
-            noise_sigma: cfg.noise_sigma as f32,
+            noise_sigma: cfg.noise_sigma as f32 * noise_gain,
             fov_radius: cfg.fov_radius,
             seed: cfg.seed,
             flat_light: cfg.flat_light,

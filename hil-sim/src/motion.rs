@@ -18,6 +18,14 @@ pub(crate) const REST_EYE: [f64; 3] = [22.0, 24.0, 0.0];
 /// Heading of the scope at rest (about world z, from +x), degrees.
 pub(crate) const REST_YAW_DEG: f64 = -32.0;
 
+/// World azimuth (radians, about z from +x, seen from the cavity's centre) of the wall point the
+/// scope looks at from its rest pose, about 80 mm ahead.
+pub(crate) fn view_azimuth() -> f64 {
+    let (f0, _) = heading(REST_YAW_DEG.to_radians(), 0.0);
+    let p = Vector3::from(REST_EYE) + f0 * 80.0;
+    p.y.atan2(p.x)
+}
+
 /// Forward and right unit vectors of a scope heading `yaw` and pitched `pitch` (radians).
 pub(crate) fn heading(yaw: f64, pitch: f64) -> (Vector3<f64>, Vector3<f64>) {
     let forward = Vector3::new(yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin());

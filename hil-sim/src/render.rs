@@ -6,7 +6,8 @@
 //! at 2× or 4× shows real finer detail rather than an interpolated copy.
 
 use crate::noise::{RowRng4, fast_atan2, hash, value2};
-use crate::scene::{DETAIL_FREQ, JAW_LEN, Scene, Tool, ToolPart};
+use crate::scene::{DETAIL_FREQ, Detail4, JAW_LEN, Scene, Tool, ToolKind, ToolPart, WallSample4};
+use crate::surgical::Surgical;
 use endo_core::frame::Intrinsics;
 use nalgebra::{Isometry3, Point3, Vector3};
 use std::f32::consts::PI;
@@ -19,6 +20,8 @@ pub const GUESS_BLOCK: u32 = 16;
 pub const MAX_WIDTH: usize = 4096;
 /// Wall distance tolerance of the ray cast, mm.
 const TOL: f32 = 1e-2;
+/// Farthest a ray is marched when the cast's iteration does not settle, mm.
+const MARCH_MAX_MM: f32 = 1000.0;
 /// Light scattered back from the rest of the cavity.
 const AMBIENT: f32 = 0.05;
 /// The light of every surface under [`crate::Scene::with_flat_light`]: about what the lens
@@ -50,6 +53,28 @@ pub struct View {
     pub noise_sigma: f32,
     /// Key of the noise pattern (the frame number): the same key gives the same noise.
     pub noise_key: u32,
+}
+
+/// Brightness of surgical smoke lit by the lens light, before the look's light gain.
+const SMOKE_VEIL: f32 = 0.45;
+/// Colour of the light a metal instrument reflects: the tissue around it.
+const METAL_SHEEN: [f32; 3] = [1.0, 0.8, 0.74];
+
+/// What the shading of four wall hits shares between the looks: the table samples, the bumped
+/// normal, the pixel footprints, the distances and the ray directions.
+#[derive(Clone, Copy)]
+struct WallGeometry4 {
+    smp: WallSample4,
+    det: Detail4,
+    phi: F4,
+    v: F4,
+    nb: [F4; 3],
+    nb_inv: F4,
+    ktp: F4,
+    ktv: F4,
+    fp: F4,
+    s: F4,
+    d: [F4; 3],
 }
 
 /// Linear light to sRGB-like 8-bit, through a table.
@@ -163,6 +188,8 @@ struct ViewSetup<'a> {
     geometry_ok: bool,
     tool_view: Option<(&'a Tool, Point3<f32>, nalgebra::Rotation3<f32>)>,
     min_wall_sq: f32,
+    /// The surgical look's light for this view: its power and the automatic exposure.
+    gain: f32,
 }
 
 /// Per-row scratch: what each pixel shows, the wall hits waiting for shading, and the distances
@@ -288,6 +315,11 @@ impl<'s> Renderer<'s> {
             }),
             // Points nearer the centre than this are inside the cavity whatever the direction.
             min_wall_sq: (self.scene.min_wall_radius * (1.0 - breath.abs())).powi(2),
+            gain: 1.0,
+        };
+        let v = match self.scene.surgical.as_ref() {
+            Some(sg) => ViewSetup { gain: sg.light_gain * self.exposure(&v, rays), ..v },
+            None => v,
         };
         let mut sc = RowScratch {
             above: [0f32; MAX_WIDTH],
@@ -351,7 +383,7 @@ impl<'s> Renderer<'s> {
                         sc.above2[x] = 0.0;
                         sc.above[x] = 0.0;
                         sc.radiance[x] =
-                            self.shade_tool(&lp, &ln, part, &d, th, th * inv * v.fp_per_mm).map(|c| c * vig);
+                            self.shade_tool(&lp, &ln, part, &d, th, th * inv * v.fp_per_mm, v.gain).map(|c| c * vig);
                         depth = th * inv;
                     }
                     None => {
@@ -403,7 +435,7 @@ impl<'s> Renderer<'s> {
                 let x = sc.wall_x[lanes[l]] as usize;
                 hits[l].s * rays.rays[y as usize * w + x][2] * v.fp_per_mm
             });
-            let out = self.shade_wall4(&dirs, &hits, v.breath, &fps);
+            let out = self.shade_wall4(&dirs, &hits, v.breath, &fps, v.gain);
             for l in 0..(walls - j).min(4) {
                 let x = sc.wall_x[j + l] as usize;
                 sc.radiance[x] = out[l].map(|c| c * sc.vigs[x]);
@@ -500,11 +532,86 @@ impl<'s> Renderer<'s> {
         }
         let (s, phi, v) = (s1.to_array(), phi.to_array(), v.to_array());
         let p = p.map(|c| c.to_array());
-        map4(|i| WallHit { s: s[i], phi: phi[i], v: v[i], p: Vector3::new(p[0][i], p[1][i], p[2][i]) })
+        let mut hits = map4(|i| WallHit { s: s[i], phi: phi[i], v: v[i], p: Vector3::new(p[0][i], p[1][i], p[2][i]) });
+        // The surgical look's organs bulge far enough that a ray can graze one and the iteration
+        // not settle: march those rays from the eye to the first crossing instead.
+        if scene.surgical.is_some() && !done.all() {
+            let open = done.to_array();
+            for (i, hit) in hits.iter_mut().enumerate() {
+                if open[i] == 0.0 {
+                    *hit = self.march_wall(o, &d[i], breath);
+                }
+            }
+        }
+        hits
+    }
+
+    /// The first crossing of the wall along `o + s d`: steps of 1 mm from the eye, then
+    /// bisection to well under the cast's tolerance.
+    fn march_wall(&self, o: &Point3<f32>, d: &Vector3<f32>, breath: f32) -> WallHit {
+        let scene = self.scene;
+        let outside = |s: f32| scene.wall_residual_at(o.coords + d * s, breath) > 0.0;
+        let (mut lo, mut hi) = (0.0f32, 1.0f32);
+        while !outside(hi) && hi < MARCH_MAX_MM {
+            lo = hi;
+            hi += 1.0;
+        }
+        for _ in 0..20 {
+            let mid = 0.5 * (lo + hi);
+            if outside(mid) { hi = mid } else { lo = mid }
+        }
+        let s = 0.5 * (lo + hi);
+        let p = o.coords + d * s;
+        let n = p.norm().max(1e-6);
+        WallHit { s, phi: fast_atan2(p.y, p.x), v: (p.z / n).clamp(-1.0, 1.0), p }
     }
 
     /// Shades four wall hits at once (SIMD lanes); the table look-ups are per lane.
-    fn shade_wall4(&self, d: &[Vector3<f32>; 4], hit: &[WallHit; 4], breath: f32, fp: &[f32; 4]) -> [[f32; 3]; 4] {
+    fn shade_wall4(
+        &self,
+        d: &[Vector3<f32>; 4],
+        hit: &[WallHit; 4],
+        breath: f32,
+        fp: &[f32; 4],
+        gain: f32,
+    ) -> [[f32; 3]; 4] {
+        let g = self.wall_geometry4(d, hit, breath, fp);
+        match self.scene.surgical.as_ref() {
+            None => self.classic_wall4(&g),
+            Some(sg) => self.surgical_wall4(sg, &g, gain),
+        }
+    }
+
+    /// The surgical look's automatic exposure for a view: the light scaled by the square of the
+    /// median distance to the wall along 25 rays over the middle of the field of view, over
+    /// 60 mm (the classic look's working distance), within 0.5 to 6, as a camera's exposure
+    /// control keeps the tissue in range when the scope looks into the depth of the cavity.
+    fn exposure(&self, v: &ViewSetup<'_>, rays: &RayTable) -> f32 {
+        if !v.geometry_ok {
+            return 1.0;
+        }
+        let (w, h) = (rays.width as usize, rays.height as usize);
+        let dirs: Vec<Vector3<f32>> = (0..25)
+            .map(|k| {
+                let (x, y) = (w * (2 + 3 * (k % 5)) / 18, h * (2 + 3 * (k / 5)) / 18);
+                let r = rays.rays[y * w + x];
+                v.rot * Vector3::new(r[0], r[1], r[2])
+            })
+            .collect();
+        let mut dist: Vec<f32> = dirs
+            .chunks(4)
+            .flat_map(|c| {
+                let d = map4(|l| c[l.min(c.len() - 1)]);
+                self.cast_wall4(&v.eye, &d, &[0.0; 4], v.breath).map(|hit| hit.s).into_iter().take(c.len())
+            })
+            .collect();
+        dist.sort_by(f32::total_cmp);
+        (dist[dist.len() / 2] / 60.0).powi(2).clamp(0.5, 6.0)
+    }
+
+    /// The wall's table samples and bumped normal at four hits.
+    #[inline]
+    fn wall_geometry4(&self, d: &[Vector3<f32>; 4], hit: &[WallHit; 4], breath: f32, fp: &[f32; 4]) -> WallGeometry4 {
         let scene = self.scene;
         let v_s = map4(|i| hit[i].v.clamp(-0.999, 0.999));
         let smp = scene.sample4(lane(|i| hit[i].phi), F4::new(v_s));
@@ -541,6 +648,14 @@ impl<'s> Renderer<'s> {
         let amp = F4::splat(0.09) * bump_w;
         let nb: [F4; 3] = map3(|c| n[c] - (x_phi[c] * ktp * b0 + x_v[c] * ktv * b1) * amp);
         let nb_inv = one / norm(&nb);
+        WallGeometry4 { smp, det, phi: lane(|i| hit[i].phi), v, nb, nb_inv, ktp, ktv, fp, s, d: [dx, dy, dz] }
+    }
+
+    /// The classic look's wall: two pinks, drawn vessels, the lens light.
+    #[inline]
+    fn classic_wall4(&self, g: &WallGeometry4) -> [[f32; 3]; 4] {
+        let WallGeometry4 { smp, det, nb, nb_inv, ktp, ktv, fp, s, d: [dx, dy, dz], .. } = *g;
+        let one = F4::splat(1.0);
 
         // Albedo: tissue tint, mottling, three calibres of vessels (contours of smooth noise
         // fields, drawn with box-filtered edges so any resolution shows them sharp).
@@ -586,6 +701,58 @@ impl<'s> Renderer<'s> {
         map4(|i| [out[0][i], out[1][i], out[2][i]])
     }
 
+    /// The surgical look's wall: the organs' materials, vessels under the surface, a broad wet
+    /// sheen beside the glints, the look's light, and smoke.
+    #[inline]
+    fn surgical_wall4(&self, sg: &Surgical, g: &WallGeometry4, gain: f32) -> [[f32; 3]; 4] {
+        let WallGeometry4 { smp, det, phi, v, nb, nb_inv, ktp, ktv, fp, s, d: [dx, dy, dz] } = *g;
+        let one = F4::splat(1.0);
+        let mat = self.scene.material4(sg, phi, v);
+        let mottle = one + F4::splat(0.12) * det.mottle;
+        let mut alb: [F4; 3] = map3(|c| mat[c] * mottle);
+        // Vessels seen through the serosa: wider, softer and bluer than drawn lines, and only
+        // where the organ lets them show (`mat[4]`).
+        let field = |k: usize| (smp.vessel[k].0, smp.vessel[k].1 * ktp, smp.vessel[k].2 * ktv);
+        let n1 = field(0);
+        let region = smoothstep4(-0.15, 0.2, smp.tint + F4::splat(0.25 * 18.0) * n1.1);
+        let c1 = line4(contour4(n1), 1.4, fp) * region;
+        let c2 = line4(contour4(field(1)), 0.5, fp) * (F4::splat(0.25) + F4::splat(0.75) * region);
+        let c3 = line4(contour4(det.capillary), 0.12, fp) * (one - smoothstep4(0.25, 0.5, fp));
+        let vis = mat[4];
+        for (cov, col) in [
+            ((c3 * F4::splat(0.25) * vis).min(one), [0.55, 0.15, 0.15]),
+            ((c2 * F4::splat(0.4) * vis).min(one), [0.42, 0.12, 0.17]),
+            ((c1 * F4::splat(0.45) * vis).min(one), [0.28, 0.10, 0.24]),
+        ] {
+            for c in 0..3 {
+                alb[c] = alb[c] + (F4::splat(col[c]) - alb[c]) * cov;
+            }
+        }
+        let ndl = (-(nb[0] * dx + nb[1] * dy + nb[2] * dz) * nb_inv).max(F4::ZERO);
+        let e = F4::splat(LIGHT * gain) / (s * s);
+        // Glints (ndl^512) and a broad wet sheen (ndl^32), by squaring.
+        let mut p32 = ndl;
+        for _ in 0..5 {
+            p32 = p32 * p32;
+        }
+        let mut p512 = p32;
+        for _ in 0..4 {
+            p512 = p512 * p512;
+        }
+        let lens = F4::splat(self.lens);
+        let spec = F4::splat(sg.spec_gain) * mat[3] * (F4::splat(4.0) * p512 + F4::splat(0.25) * p32) * e * lens;
+        let light = (e * (F4::splat(0.15) + F4::splat(0.85) * ndl) + F4::splat(AMBIENT * sg.ambient_gain)) * lens
+            + F4::splat(self.flat);
+        let mut out: [F4; 3] = map3(|c| alb[c] * light + spec);
+        if sg.smoke_per_mm > 0.0 {
+            let haze = one - (-(s * F4::splat(sg.smoke_per_mm))).exp();
+            out = map3(|c| out[c] + (F4::splat(sg.smoke_rgb[c] * SMOKE_VEIL * sg.light_gain) - out[c]) * haze);
+        }
+        let out = out.map(|c| c.to_array());
+        map4(|i| [out[0][i], out[1][i], out[2][i]])
+    }
+
+    #[allow(clippy::too_many_arguments)] // One call per tool pixel from the row loop.
     fn shade_tool(
         &self,
         lp: &Point3<f32>,
@@ -594,11 +761,15 @@ impl<'s> Renderer<'s> {
         d: &Vector3<f32>,
         s: f32,
         fp: f32,
+        gain: f32,
     ) -> [f32; 3] {
         let Some(tool) = self.scene.tool.as_ref() else { return [0.0; 3] };
         let nw = tool.world_from_tool.rotation * ln;
         let l = -d;
         let ndl = nw.dot(&l).max(0.0);
+        if let Some(sg) = self.scene.surgical.as_ref() {
+            return self.shade_metal(sg, tool, lp, ln, part, ndl, s, fp, gain);
+        }
         let e = LIGHT / (s * s);
         let seed = self.scene.seed;
         let (alb, ks, shin) = match part {
@@ -642,6 +813,8 @@ impl<'s> Renderer<'s> {
                 let c = mix3([0.16, 0.47, 0.52], [0.03, 0.05, 0.06], dark);
                 (c, 0.35, 4)
             }
+            // The classic look has no grasper; shaded as plain steel should one appear.
+            ToolPart::Jaw => ([0.4, 0.4, 0.4], 0.6, 5),
         };
         // ndl^(2^shin) by squaring.
         let mut sp = ndl;
@@ -653,5 +826,76 @@ impl<'s> Renderer<'s> {
         }
         let spec = ks * sp * e;
         alb.map(|c| c * (e * (0.1 + 0.9 * ndl) + AMBIENT) + spec)
+    }
+
+    /// The surgical look's instruments: a black insulated shaft, steel jaws and collar whose
+    /// highlights carry the tissue's colour, the stapler's cartridge in its maker's colour; the
+    /// look's light and smoke.
+    #[allow(clippy::too_many_arguments)] // One call per tool pixel from `shade_tool`.
+    fn shade_metal(
+        &self,
+        sg: &Surgical,
+        tool: &Tool,
+        lp: &Point3<f32>,
+        ln: &Vector3<f32>,
+        part: ToolPart,
+        ndl: f32,
+        s: f32,
+        fp: f32,
+        gain: f32,
+    ) -> [f32; 3] {
+        let seed = self.scene.seed;
+        let steel = |g: f32| ([g, g * 0.99, g * 0.97], 1.2, 5, true);
+        let (alb, ks, shin, metal) = match part {
+            ToolPart::Shaft => {
+                // Printed depth rings on the stapler's shaft only.
+                let x = lp.x - tool.jaw_len();
+                let ring = if tool.kind == ToolKind::Stapler {
+                    line(((x + 5.0).rem_euclid(10.0) - 5.0).abs(), 0.9, fp)
+                } else {
+                    0.0
+                };
+                let g = 0.04 + 0.7 * ring;
+                ([g, g, g], 0.45, 4, false)
+            }
+            ToolPart::Collar => steel(0.3),
+            ToolPart::Anvil => {
+                let brushed = 1.0 + 0.12 * value2(seed ^ 0xa1, lp.x * 0.2, lp.y * 6.0).0;
+                let groove = line(((lp.x / 3.0).fract() - 0.5).abs() * 3.0, 0.35, fp);
+                steel(0.35 * brushed * (1.0 - 0.6 * groove))
+            }
+            ToolPart::Cartridge => {
+                let (u, v) = if ln.z.abs() > 0.5 { (lp.x, lp.y) } else { (lp.x, lp.z) };
+                let shift = if ((v / 1.4).floor() as i32) % 2 == 0 { 0.0 } else { 1.5 };
+                let (su, sv) = ((u + shift).rem_euclid(3.0), v.rem_euclid(1.4));
+                let slot =
+                    (su > 0.4 && su < 2.6 && sv > 0.45 && sv < 0.95 && lp.x > 1.5 && lp.x < JAW_LEN - 1.0) as u32;
+                (mix3(sg.cartridge, [0.03, 0.03, 0.035], slot as f32), 0.4, 4, false)
+            }
+            ToolPart::Jaw => {
+                // Serrations across the jaw every 0.8 mm.
+                let ridge = line(((lp.x / 0.8).fract() - 0.5).abs() * 0.8, 0.25, fp);
+                steel(0.4 * (1.0 - 0.5 * ridge))
+            }
+        };
+        let mut sp = ndl;
+        for _ in 0..shin {
+            sp *= sp;
+        }
+        if self.scene.flat_light {
+            return alb.map(|c| c * FLAT_LIGHT);
+        }
+        let e = LIGHT * gain / (s * s);
+        let spec = sg.spec_gain * ks * sp * e;
+        let ambient = AMBIENT * sg.ambient_gain;
+        let out: [f32; 3] = std::array::from_fn(|c| {
+            let sheen = if metal { METAL_SHEEN[c] } else { 1.0 };
+            alb[c] * (e * (0.1 + 0.9 * ndl) + ambient) + spec * sheen
+        });
+        if sg.smoke_per_mm > 0.0 {
+            let haze = 1.0 - (-s * sg.smoke_per_mm).exp();
+            return std::array::from_fn(|c| out[c] + (sg.smoke_rgb[c] * SMOKE_VEIL * sg.light_gain - out[c]) * haze);
+        }
+        out
     }
 }

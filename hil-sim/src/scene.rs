@@ -5,8 +5,12 @@
 //! fractal noise, tabulated once over longitude `φ = atan2(u.y, u.x)` and height `v = u.z` and
 //! read back bilinearly, times a slow breathing factor. That function is the exact geometry the
 //! renderer intersects, so depth can be checked against it ([`Scene::wall_residual`]).
+//!
+//! In the surgical look ([`Scene::surgical`], module [`crate::surgical`]) the same radius also
+//! carries organs, each texel a material, and the tool is a metal stapler or grasper.
 
 use crate::noise::{fast_atan2, fbm3, perlin2, perlin2_periodic};
+use crate::surgical::{Material, Organs, Surgical, SurgicalOptions};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use std::f32::consts::PI;
 
@@ -64,10 +68,32 @@ pub(crate) struct Detail4 {
     pub mottle: wide::f32x4,
 }
 
-/// The surgical tool: a shaft, a joint collar and two jaws (anvil and staple cartridge),
-/// described in its own frame: the axis is +x from the tip at the origin, the anvil on +z.
+/// Which instrument the tool is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ToolKind {
+    /// A linear stapler: a 5 mm shaft, an anvil and a staple cartridge 30 mm long.
+    Stapler,
+    /// A grasper: a thin shaft and two serrated jaws 16 mm long, opened a little.
+    Grasper,
+}
+
+/// Grasper dimensions: jaw length, collar length and radius, shaft radius, half the jaws'
+/// opening (radians), and each jaw's box in its own frame (hinged at `x = GRASPER_JAW_LEN`).
+pub(crate) const GRASPER_JAW_LEN: f32 = 16.0;
+const GRASPER_COLLAR_LEN: f32 = 4.0;
+const GRASPER_COLLAR_R: f32 = 3.0;
+const GRASPER_SHAFT_R: f32 = 2.6;
+const GRASPER_JAW: ([f32; 3], [f32; 3]) = ([0.0, -1.5, 0.1], [GRASPER_JAW_LEN, 1.5, 2.0]);
+
+/// The surgical tool: a shaft, a joint collar and two jaws (a stapler's anvil and staple
+/// cartridge, or a grasper's two jaws), described in its own frame: the axis is +x from the tip
+/// at the origin, the anvil (upper jaw) on +z.
 #[derive(Debug, Clone)]
 pub struct Tool {
+    /// Which instrument.
+    pub kind: ToolKind,
+    /// Half the grasper's opening angle, radians (0 for the stapler).
+    pub opening: f32,
     /// Length along the axis from the tip to where the shaft leaves the cavity, plus a margin.
     pub visible_len: f32,
     /// `world_from_tool`.
@@ -87,6 +113,8 @@ pub enum ToolPart {
     Anvil,
     /// The lower jaw holding the staples.
     Cartridge,
+    /// A grasper's jaw (either).
+    Jaw,
 }
 
 /// Jaw length along the axis.
@@ -122,6 +150,8 @@ pub struct Scene {
     pub(crate) tool: Option<Tool>,
     /// Even light on every surface: no falloff with distance, no shading, no highlights.
     pub(crate) flat_light: bool,
+    /// The surgical look's materials and draws; `None` for the classic look.
+    pub(crate) surgical: Option<Surgical>,
 }
 
 impl std::fmt::Debug for Scene {
@@ -151,13 +181,27 @@ fn detail_tile(s: u32) -> Vec<DetailTexel> {
 }
 
 impl Scene {
-    /// Builds the cavity and tool for `seed` (about 0.2 s: the wall table is computed here).
+    /// Builds the cavity and tool for `seed` in the classic look (about 0.2 s: the wall table is
+    /// computed here).
     pub fn new(seed: u64, breathing: bool, with_tool: bool) -> Self {
+        Self::build(seed, breathing, with_tool, None)
+    }
+
+    /// Builds the cavity and tool for `seed` in the surgical look (module [`crate::surgical`]).
+    pub fn surgical(seed: u64, breathing: bool, with_tool: bool, opts: &SurgicalOptions) -> Self {
+        Self::build(seed, breathing, with_tool, Some(opts))
+    }
+
+    fn build(seed: u64, breathing: bool, with_tool: bool, look: Option<&SurgicalOptions>) -> Self {
         let seed = (seed ^ (seed >> 32)) as u32;
         let s = crate::noise::hash(seed);
-        // Cavity semi-axes vary a little with the seed.
+        // Cavity semi-axes vary a little with the seed; the surgical cavity is also
+        // larger (1.2 to 2×), and its organs push the wall towards the scope.
         let jitter = |k: u32| (crate::noise::hash(s ^ k) >> 8) as f32 / 16_777_216.0 - 0.5;
-        let axes = [80.0 + 8.0 * jitter(1), 64.0 + 6.0 * jitter(2), 95.0 + 8.0 * jitter(3)];
+        let scale = if look.is_some() { 1.2 + 0.8 * (jitter(20) + 0.5) } else { 1.0 };
+        let axes = [80.0 + 8.0 * jitter(1), 64.0 + 6.0 * jitter(2), 95.0 + 8.0 * jitter(3)].map(|a| a * scale);
+        let organs = look.map(|o| Organs::new(s, crate::motion::view_azimuth() as f32, o));
+        let mut material = vec![Material::default(); if organs.is_some() { MAP_W * MAP_H } else { 0 }];
         let mut raw = vec![0f32; MAP_W * MAP_H];
         let mut tint = vec![0f32; MAP_W * MAP_H];
         let mut vessel = vec![[0f32; 2]; MAP_W * MAP_H];
@@ -173,8 +217,16 @@ impl Scene {
                 let p = [u[0] * 75.0, u[1] * 75.0, u[2] * 75.0];
                 let folds =
                     9.0 * fbm3(s ^ 0xf01d, p, 1.0 / 40.0, 3, 0.5) + 2.4 * fbm3(s ^ 0x5eed, p, 1.0 / 9.0, 3, 0.55);
-                raw[j * MAP_W + i] = base + folds;
-                tint[j * MAP_W + i] = fbm3(s ^ 0x7147, p, 1.0 / 25.0, 4, 0.55);
+                let t = fbm3(s ^ 0x7147, p, 1.0 / 25.0, 4, 0.55);
+                raw[j * MAP_W + i] = match &organs {
+                    None => base + folds,
+                    Some(org) => {
+                        let (r, m) = org.at(u, base, folds, t);
+                        material[j * MAP_W + i] = m;
+                        r
+                    }
+                };
+                tint[j * MAP_W + i] = t;
                 // Vessels: zero sets of domain-warped gradient noise over the surface
                 // coordinates (φ·75 mm, v·75 mm); periods 18 mm and 6 mm.
                 let (a, b) = (phi * 75.0, v * 75.0);
@@ -205,20 +257,36 @@ impl Scene {
         let radius: Vec<f32> = wall.iter().map(|t| t.r).collect();
         let detail_tile = detail_tile(s);
         let min_wall_radius = radius.iter().copied().fold(f32::INFINITY, f32::min);
-        let mut scene =
-            Self { seed: s, wall, radius, min_wall_radius, detail_tile, breathing, tool: None, flat_light: false };
+        let surgical = look.map(|o| Surgical::new(s, o, material));
+        let mut scene = Self {
+            seed: s,
+            wall,
+            radius,
+            min_wall_radius,
+            detail_tile,
+            breathing,
+            tool: None,
+            flat_light: false,
+            surgical,
+        };
         if with_tool {
-            let mut tool = Tool::new(s);
+            // The surgical look draws a grasper for about half the seeds.
+            let kind = if look.is_some() && crate::noise::hash(s ^ 0x6a5b) & 1 == 1 {
+                ToolKind::Grasper
+            } else {
+                ToolKind::Stapler
+            };
+            let mut tool = Tool::new(s, kind);
             // Where the shaft leaves the cavity (the wall at its largest breathing swell).
-            let mut x = JAW_LEN;
-            while x < JAW_LEN + COLLAR_LEN + SHAFT_LEN {
+            let mut x = tool.jaw_len();
+            while x < tool.total_len() {
                 let p = tool.world_from_tool * Point3::new(x, 0.0, 0.0);
                 if scene.wall_residual_at(p.coords, BREATH_AMPLITUDE) > 0.0 {
                     break;
                 }
                 x += 1.0;
             }
-            tool.visible_len = (x + 3.0 * BOUND_R).min(JAW_LEN + COLLAR_LEN + SHAFT_LEN);
+            tool.visible_len = (x + 3.0 * BOUND_R).min(tool.total_len());
             scene.tool = Some(tool);
         }
         scene
@@ -230,6 +298,37 @@ impl Scene {
     pub fn with_flat_light(mut self, flat: bool) -> Self {
         self.flat_light = flat;
         self
+    }
+
+    /// Whether the scene is in the surgical look.
+    pub fn is_surgical(&self) -> bool {
+        self.surgical.is_some()
+    }
+
+    /// Bilinear sample of the surgical materials at four lanes (the surgical look only): the
+    /// albedo's three channels, the gloss and the vessels' visibility.
+    #[inline]
+    pub(crate) fn material4(&self, sg: &Surgical, phi: wide::f32x4, v: wide::f32x4) -> [wide::f32x4; 5] {
+        use wide::f32x4;
+        let (idx, tx, ty) = Self::corners4(phi, v);
+        let m = &sg.material;
+        // [corner][field][lane]
+        let mut f = [[[0f32; 4]; 5]; 4];
+        for (c, corner) in idx.iter().enumerate() {
+            for (l, &k) in corner.iter().enumerate() {
+                let t = &m[k];
+                f[c][0][l] = t.alb[0];
+                f[c][1][l] = t.alb[1];
+                f[c][2][l] = t.alb[2];
+                f[c][3][l] = t.gloss;
+                f[c][4][l] = t.vessel;
+            }
+        }
+        std::array::from_fn(|k| {
+            let [a, b, c, d] = [0, 1, 2, 3].map(|c| f32x4::new(f[c][k]));
+            let top = a + (b - a) * tx;
+            top + (c + (d - c) * tx - top) * ty
+        })
     }
 
     /// The tool, when the scene has one.
@@ -408,7 +507,7 @@ impl Scene {
 }
 
 impl Tool {
-    fn new(s: u32) -> Self {
+    fn new(s: u32, kind: ToolKind) -> Self {
         let jitter = |k: u32| (crate::noise::hash(s ^ k) >> 8) as f32 / 16_777_216.0 - 0.5;
         // Tip about 45 mm in front of the scope's rest position, a little left of centre; the
         // shaft leaves the view at its upper right, as a stapler held across the field.
@@ -422,11 +521,55 @@ impl Tool {
         let rot = UnitQuaternion::rotation_between(&Vector3::x(), &axis).unwrap_or_else(UnitQuaternion::identity);
         let roll = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.9 + 0.3 * jitter(15));
         let world_from_tool = Isometry3::from_parts(Translation3::from(tip), rot * roll);
-        Self {
-            tool_from_world: world_from_tool.inverse(),
-            world_from_tool,
-            visible_len: JAW_LEN + COLLAR_LEN + SHAFT_LEN,
+        let opening = match kind {
+            ToolKind::Stapler => 0.0,
+            ToolKind::Grasper => (8.0 + 8.0 * (jitter(16) + 0.5)).to_radians(),
+        };
+        let mut tool =
+            Self { kind, opening, tool_from_world: world_from_tool.inverse(), world_from_tool, visible_len: 0.0 };
+        tool.visible_len = tool.total_len();
+        tool
+    }
+
+    /// Length of the jaws along the axis.
+    pub fn jaw_len(&self) -> f32 {
+        match self.kind {
+            ToolKind::Stapler => JAW_LEN,
+            ToolKind::Grasper => GRASPER_JAW_LEN,
         }
+    }
+
+    /// Length of the whole tool, jaws, collar and shaft.
+    pub fn total_len(&self) -> f32 {
+        match self.kind {
+            ToolKind::Stapler => JAW_LEN + COLLAR_LEN + SHAFT_LEN,
+            ToolKind::Grasper => GRASPER_JAW_LEN + GRASPER_COLLAR_LEN + SHAFT_LEN,
+        }
+    }
+
+    /// The collar's and the shaft's radius.
+    fn radii(&self) -> (f32, f32) {
+        match self.kind {
+            ToolKind::Stapler => (COLLAR_R, SHAFT_R),
+            ToolKind::Grasper => (GRASPER_COLLAR_R, GRASPER_SHAFT_R),
+        }
+    }
+
+    /// A point or direction in tool coordinates moved into the frame of the grasper's jaw
+    /// `upper` (which is its box's frame): rotated about the hinge by minus the jaw's opening.
+    fn to_jaw(&self, upper: bool, p: &Vector3<f32>, is_point: bool) -> Vector3<f32> {
+        let a = if upper { -self.opening } else { self.opening };
+        let hinge = Vector3::new(GRASPER_JAW_LEN, 0.0, 0.0);
+        let q = if is_point { p - hinge } else { *p };
+        let (sa, ca) = a.sin_cos();
+        let r = Vector3::new(q.x * ca + q.z * sa, q.y, -q.x * sa + q.z * ca);
+        if is_point { r + hinge } else { r }
+    }
+
+    /// The box of the grasper's jaw `upper`, in the jaw's frame.
+    fn jaw_box(upper: bool) -> ([f32; 3], [f32; 3]) {
+        let (lo, hi) = GRASPER_JAW;
+        if upper { (lo, hi) } else { ([lo[0], lo[1], -hi[2]], [hi[0], hi[1], -lo[2]]) }
     }
 
     /// Nearest hit of the ray `o + t d` (world frame, `d` unit) with the tool: distance along
@@ -469,24 +612,48 @@ impl Tool {
                 best = Some((t, n, part));
             }
         };
-        take(
-            ray_cylinder_x(&lo, &ld, SHAFT_R, JAW_LEN + COLLAR_LEN, JAW_LEN + COLLAR_LEN + SHAFT_LEN),
-            ToolPart::Shaft,
-        );
-        take(ray_cylinder_x(&lo, &ld, COLLAR_R, JAW_LEN, JAW_LEN + COLLAR_LEN), ToolPart::Collar);
-        take(ray_box(&lo, &ld, ANVIL.0, ANVIL.1), ToolPart::Anvil);
-        take(ray_box(&lo, &ld, CARTRIDGE.0, CARTRIDGE.1), ToolPart::Cartridge);
+        let (collar_r, shaft_r) = self.radii();
+        let (jaw, total) = (self.jaw_len(), self.total_len());
+        let collar_end = total - SHAFT_LEN;
+        take(ray_cylinder_x(&lo, &ld, shaft_r, collar_end, total), ToolPart::Shaft);
+        take(ray_cylinder_x(&lo, &ld, collar_r, jaw, collar_end), ToolPart::Collar);
+        match self.kind {
+            ToolKind::Stapler => {
+                take(ray_box(&lo, &ld, ANVIL.0, ANVIL.1), ToolPart::Anvil);
+                take(ray_box(&lo, &ld, CARTRIDGE.0, CARTRIDGE.1), ToolPart::Cartridge);
+            }
+            ToolKind::Grasper => {
+                for upper in [true, false] {
+                    // The ray in the jaw's frame; the normal back in the tool's.
+                    let (jo, jd) = (self.to_jaw(upper, &lo.coords, true), self.to_jaw(upper, &ld, false));
+                    let (blo, bhi) = Self::jaw_box(upper);
+                    let hit =
+                        ray_box(&Point3::from(jo), &jd, blo, bhi).map(|(t, n)| (t, self.to_jaw(!upper, &n, false)));
+                    take(hit, ToolPart::Jaw);
+                }
+            }
+        }
         best.map(|(t, n, part)| (t, lo + ld * t, n, part))
     }
 
     /// Signed distance from a world point to the tool's surface (negative inside).
     pub fn distance(&self, p_world: &Point3<f32>) -> f32 {
         let p = self.tool_from_world * p_world;
-        let shaft = sd_cylinder_x(&p, SHAFT_R, JAW_LEN + COLLAR_LEN, JAW_LEN + COLLAR_LEN + SHAFT_LEN);
-        let collar = sd_cylinder_x(&p, COLLAR_R, JAW_LEN, JAW_LEN + COLLAR_LEN);
-        let anvil = sd_box(&p, ANVIL.0, ANVIL.1);
-        let cart = sd_box(&p, CARTRIDGE.0, CARTRIDGE.1);
-        shaft.min(collar).min(anvil).min(cart)
+        let (collar_r, shaft_r) = self.radii();
+        let (jaw, total) = (self.jaw_len(), self.total_len());
+        let shaft = sd_cylinder_x(&p, shaft_r, total - SHAFT_LEN, total);
+        let collar = sd_cylinder_x(&p, collar_r, jaw, total - SHAFT_LEN);
+        let jaws = match self.kind {
+            ToolKind::Stapler => sd_box(&p, ANVIL.0, ANVIL.1).min(sd_box(&p, CARTRIDGE.0, CARTRIDGE.1)),
+            ToolKind::Grasper => [true, false]
+                .map(|upper| {
+                    let (lo, hi) = Self::jaw_box(upper);
+                    sd_box(&Point3::from(self.to_jaw(upper, &p.coords, true)), lo, hi)
+                })
+                .into_iter()
+                .fold(f32::INFINITY, f32::min),
+        };
+        shaft.min(collar).min(jaws)
     }
 }
 

@@ -35,35 +35,42 @@ fn same_seed_same_frames_other_seed_other_frames() {
     assert_ne!(digest(&a.render_frame(1, 1).rgb), digest(&a.render_frame(2, 1).rgb), "frames change over time");
 }
 
+/// Back-projects every third pixel's depth of frame `seq` and measures how far the points lie
+/// from the analytic wall and tool: (wall samples, tool samples, worst wall and tool residual, mm).
+fn truth_residuals(s: &Simulator, seq: u64) -> (u32, u32, f32, f32) {
+    let f = s.render_frame(seq, 1);
+    let k = f.intrinsics;
+    let (mut wall_n, mut tool_n, mut worst_wall, mut worst_tool) = (0, 0, 0f32, 0f32);
+    for y in (0..k.height).step_by(3) {
+        for x in (0..k.width).step_by(3) {
+            let i = (y * k.width + x) as usize;
+            let z = f64::from(f.depth_mm[i]);
+            if z <= 0.0 {
+                continue;
+            }
+            assert!(z.is_finite() && z < 400.0, "depth {z} at {x},{y}");
+            let p_cam = Vector3::new((f64::from(x) - k.cx) / k.fx * z, (f64::from(y) - k.cy) / k.fy * z, z);
+            let p = f.world_from_camera * Point3::from(p_cam);
+            let pf = p.coords.cast::<f32>();
+            if f.tool_mask[i] == 255 {
+                let tool = s.scene().tool().expect("tool");
+                worst_tool = worst_tool.max(tool.distance(&Point3::from(pf)).abs());
+                tool_n += 1;
+            } else {
+                worst_wall = worst_wall.max(s.scene().wall_residual(pf, f.time_s as f32).abs());
+                wall_n += 1;
+            }
+        }
+    }
+    (wall_n, tool_n, worst_wall, worst_tool)
+}
+
 #[test]
 fn depth_back_projects_onto_the_analytic_surfaces() {
     for profile in MotionProfile::ALL {
         let s = sim(5, profile);
         for seq in [0u64, 45, 130] {
-            let f = s.render_frame(seq, 1);
-            let k = f.intrinsics;
-            let (mut wall_n, mut tool_n, mut worst_wall, mut worst_tool) = (0, 0, 0f32, 0f32);
-            for y in (0..k.height).step_by(3) {
-                for x in (0..k.width).step_by(3) {
-                    let i = (y * k.width + x) as usize;
-                    let z = f64::from(f.depth_mm[i]);
-                    if z <= 0.0 {
-                        continue;
-                    }
-                    assert!(z.is_finite() && z < 400.0, "depth {z} at {x},{y}");
-                    let p_cam = Vector3::new((f64::from(x) - k.cx) / k.fx * z, (f64::from(y) - k.cy) / k.fy * z, z);
-                    let p = f.world_from_camera * Point3::from(p_cam);
-                    let pf = p.coords.cast::<f32>();
-                    if f.tool_mask[i] == 255 {
-                        let tool = s.scene().tool().expect("tool");
-                        worst_tool = worst_tool.max(tool.distance(&Point3::from(pf)).abs());
-                        tool_n += 1;
-                    } else {
-                        worst_wall = worst_wall.max(s.scene().wall_residual(pf, f.time_s as f32).abs());
-                        wall_n += 1;
-                    }
-                }
-            }
+            let (wall_n, tool_n, worst_wall, worst_tool) = truth_residuals(&s, seq);
             assert!(wall_n > 2000, "{profile:?} {seq}: {wall_n} wall samples");
             assert!(tool_n > 50, "{profile:?} {seq}: the tool is in view ({tool_n} samples)");
             assert!(worst_wall < 0.02, "{profile:?} {seq}: wall residual {worst_wall} mm");
@@ -178,5 +185,149 @@ fn flat_light_has_no_highlights_no_vignetting_and_keeps_the_geometry() {
             (band(&a, 0.92, 0.99) / band(&a, 0.0, 0.4), band(&b, 0.92, 0.99) / band(&b, 0.0, 0.4));
         assert!(lit_ratio < 0.75, "lens light: rim / middle {lit_ratio}");
         assert!((0.9..1.1).contains(&flat_ratio), "flat light: rim / middle {flat_ratio}");
+    }
+}
+
+fn surgical(seed: u64, profile: MotionProfile, smoke: f64, blood: f64) -> Simulator {
+    let mut cfg = Config::default();
+    cfg.sim.seed = seed;
+    cfg.sim.profile = profile;
+    cfg.sim.look = config::SimLook::Surgical;
+    cfg.sim.smoke = smoke;
+    cfg.sim.blood = blood;
+    Simulator::new(&cfg.sim, 320, 240, 30.0)
+}
+
+/// Mean RGB over the pixels inside the field of view that are not the tool.
+fn mean_tissue_rgb(f: &hil_sim::SimFrame) -> [f64; 3] {
+    let (mut sum, mut n) = ([0f64; 3], 0f64);
+    for (i, p) in f.rgb.chunks_exact(3).enumerate() {
+        if f.depth_mm[i] > 0.0 && f.tool_mask[i] == 0 {
+            for c in 0..3 {
+                sum[c] += f64::from(p[c]);
+            }
+            n += 1.0;
+        }
+    }
+    sum.map(|v| v / n.max(1.0))
+}
+
+/// The share of wall pixels (every fifth row and column) whose depth is not the first crossing
+/// of the wall along their ray, found by marching from the eye in 0.25 mm steps.
+fn hidden_fraction(s: &Simulator, seq: u64) -> f64 {
+    let f = s.render_frame(seq, 1);
+    let k = f.intrinsics;
+    let eye = f.world_from_camera.translation.vector.cast::<f32>();
+    let (mut n, mut hidden) = (0u32, 0u32);
+    for y in (0..k.height).step_by(5) {
+        for x in (0..k.width).step_by(5) {
+            let i = (y * k.width + x) as usize;
+            let z = f64::from(f.depth_mm[i]);
+            if z <= 0.0 || f.tool_mask[i] != 0 {
+                continue;
+            }
+            let p_cam = Vector3::new((f64::from(x) - k.cx) / k.fx * z, (f64::from(y) - k.cy) / k.fy * z, z);
+            let p = (f.world_from_camera * Point3::from(p_cam)).coords.cast::<f32>();
+            let (dist, dir) = ((p - eye).norm(), (p - eye).normalize());
+            let first = (1..4000)
+                .map(|k| k as f32 * 0.25)
+                .find(|&t| s.scene().wall_residual(eye + dir * t, f.time_s as f32) > 0.0);
+            n += 1;
+            if first.is_none_or(|t| (t - dist).abs() > 1.0) {
+                hidden += 1;
+            }
+        }
+    }
+    f64::from(hidden) / f64::from(n.max(1))
+}
+
+#[test]
+fn surgical_look_keeps_exact_ground_truth_for_both_instruments() {
+    let mut kinds = Vec::new();
+    for seed in [1u64, 2, 3, 4, 5, 6] {
+        for profile in [MotionProfile::SlowSurvey, MotionProfile::PushIn] {
+            let s = surgical(seed, profile, 0.0, 0.0);
+            let kind = s.scene().tool().expect("tool").kind;
+            for seq in [0u64, 130] {
+                let (wall_n, tool_n, worst_wall, worst_tool) = truth_residuals(&s, seq);
+                assert!(wall_n > 2000, "seed {seed} {profile:?} {seq}: {wall_n} wall samples");
+                assert!(worst_wall < 0.02, "seed {seed} {profile:?} {seq}: wall residual {worst_wall} mm");
+                let hidden = hidden_fraction(&s, seq);
+                assert!(hidden < 0.002, "seed {seed} {profile:?} {seq}: {hidden} of pixels show a hidden surface");
+                if tool_n > 0 {
+                    kinds.push(kind);
+                    assert!(worst_tool < 0.02, "seed {seed} {kind:?} {seq}: tool residual {worst_tool} mm");
+                }
+            }
+        }
+    }
+    for kind in [hil_sim::scene::ToolKind::Stapler, hil_sim::scene::ToolKind::Grasper] {
+        assert!(kinds.contains(&kind), "{kind:?} seen in some frame: {kinds:?}");
+    }
+}
+
+#[test]
+fn surgical_look_is_deterministic_randomised_per_seed_and_deep() {
+    let a = surgical(11, MotionProfile::FastPan, 0.0, 0.0);
+    let b = surgical(11, MotionProfile::FastPan, 0.0, 0.0);
+    let fa = a.render_frame(17, 1);
+    assert_eq!(digest(&fa.rgb), digest(&b.render_frame_threads(17, 1, 3).rgb), "same seed, same bytes");
+    // Not the classic look of the same seed and pose.
+    assert_ne!(digest(&fa.rgb), digest(&sim(11, MotionProfile::FastPan).render_frame(17, 1).rgb));
+    // Over seeds the tissue's mean colour and the depth range vary (domain randomisation and
+    // organs at different distances).
+    let (mut colours, mut near, mut far) = (Vec::new(), f32::INFINITY, 0f32);
+    for seed in 1..=8u64 {
+        let s = surgical(seed, MotionProfile::SlowSurvey, 0.0, 0.0);
+        for seq in [0u64, 200] {
+            let f = s.render_frame(seq, 1);
+            colours.push(mean_tissue_rgb(&f));
+            for (&z, &m) in f.depth_mm.iter().zip(&f.tool_mask) {
+                if z > 0.0 && m == 0 {
+                    near = near.min(z);
+                    far = far.max(z);
+                }
+            }
+        }
+    }
+    let spread = |c: usize| {
+        let v: Vec<f64> = colours.iter().map(|m| m[c]).collect();
+        v.iter().copied().fold(f64::MIN, f64::max) - v.iter().copied().fold(f64::MAX, f64::min)
+    };
+    for c in 0..3 {
+        assert!(spread(c) > 15.0, "channel {c}: mean tissue colour spread {:.1} over seeds", spread(c));
+    }
+    assert!(near < 40.0 && far > 120.0, "tissue depth over seeds {near:.0}..{far:.0} mm");
+}
+
+#[test]
+fn smoke_veils_the_far_tissue_and_blood_darkens_it() {
+    let (clear, smoky, bloody) = (
+        surgical(4, MotionProfile::SlowSurvey, 0.0, 0.0),
+        surgical(4, MotionProfile::SlowSurvey, 1.0, 0.0),
+        surgical(4, MotionProfile::SlowSurvey, 0.0, 0.4),
+    );
+    for seq in [0u64, 90] {
+        let (c, s, b) = (clear.render_frame(seq, 1), smoky.render_frame(seq, 1), bloody.render_frame(seq, 1));
+        // The geometry is the same; only the medium and the surface differ.
+        assert_eq!(c.depth_mm, s.depth_mm);
+        assert_eq!(c.depth_mm, b.depth_mm);
+        // Smoke lowers the contrast: the spread of luma inside the view shrinks.
+        let luma_sd = |f: &hil_sim::SimFrame| {
+            let v: Vec<f64> = f
+                .rgb
+                .chunks_exact(3)
+                .zip(&f.depth_mm)
+                .filter(|(_, z)| **z > 0.0)
+                .map(|(p, _)| 0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2]))
+                .collect();
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+        };
+        assert!(luma_sd(&s) < 0.8 * luma_sd(&c), "smoke: luma sd {:.1} against {:.1}", luma_sd(&s), luma_sd(&c));
+        // Blood: darker and redder tissue.
+        let (mc, mb) = (mean_tissue_rgb(&c), mean_tissue_rgb(&b));
+        assert!(mb[1] < 0.85 * mc[1], "blood darkens green: {mb:?} against {mc:?}");
+        assert!(mb[0] / mb[1].max(1.0) > mc[0] / mc[1].max(1.0), "blood is redder: {mb:?} against {mc:?}");
     }
 }

@@ -78,6 +78,30 @@ impl std::str::FromStr for MotionProfile {
     }
 }
 
+/// How the simulated scene looks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SimLook {
+    /// One pink cavity wall with drawn vessels and a stapler with a coloured cartridge: the look
+    /// every simulator figure before the surgical look was measured on.
+    Classic,
+    /// Surgery: several organs (liver, gallbladder, fat, bowel) with their own geometry and
+    /// materials in a cavity whose depth spans about 20 to 200 mm, vessels under the surface,
+    /// metal instruments (a stapler or a grasper), and the look randomised per seed (colours,
+    /// light power, gloss, noise), so a network trained on many seeds does not learn one look.
+    Surgical,
+}
+
+impl SimLook {
+    /// The look's name as written in the config and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Classic => "classic",
+            Self::Surgical => "surgical",
+        }
+    }
+}
+
 /// `[sim]`
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -103,6 +127,14 @@ pub struct SimConfig {
     /// and without vignetting, so a surface point looks the same from every pose (texture experiments:
     /// `mesh-eval --views`). Default false: the endoscope's light.
     pub flat_light: bool,
+    /// `classic` or `surgical` (see [`SimLook`]). Default `classic`.
+    pub look: SimLook,
+    /// Surgical look only: density of surgical smoke, 0 (none) to 1 (dense); the haze grows with
+    /// distance and scatters the lens light back. Default 0.
+    pub smoke: f64,
+    /// Surgical look only: share of the tissue covered by blood, 0 to 0.5 (dark, glossy
+    /// patches). Default 0.
+    pub blood: f64,
 }
 
 impl Default for SimConfig {
@@ -117,6 +149,9 @@ impl Default for SimConfig {
             tool: true,
             render_threads: 2,
             flat_light: false,
+            look: SimLook::Classic,
+            smoke: 0.0,
+            blood: 0.0,
         }
     }
 }
