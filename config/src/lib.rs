@@ -201,6 +201,14 @@ mod tests {
         assert!(e.contains("`sim.look`") && e.contains("classic") && e.contains("surgical"), "{e}");
         assert_eq!(err("[sim]\nsmoke = 1.5\n"), "t.toml: key `sim.smoke` = 1.5 is out of range; allowed: 0 to 1");
         assert!(err("[sim]\nblood = 0.6\n").contains("`sim.blood` = 0.6"));
+        let cfg = Config::from_toml_str("t.toml", "[sim]\nlens_k1 = -0.3\nlens_k2 = 0.05\n").expect("valid");
+        assert_eq!((cfg.sim.lens_k1, cfg.sim.lens_k2), (-0.3, 0.05));
+        assert_eq!(
+            err("[sim]\nlens_k1 = -0.8\n"),
+            "t.toml: key `sim.lens_k1` = -0.8 is out of range; allowed: -0.5 to 0.5"
+        );
+        assert!(err("[sim]\nlens_k2 = 0.6\n").contains("`sim.lens_k2` = 0.6"));
+        assert!(err("[sim]\nmotion_blur = 1.5\n").contains("`sim.motion_blur` = 1.5"));
     }
 
     #[test]

@@ -60,6 +60,9 @@ fn device_and_source(cfg: &Config, p: &mut Problems) {
     p.range("sim.render_threads", sim.render_threads, 1, 16);
     p.range("sim.smoke", sim.smoke, 0.0, 1.0);
     p.range("sim.blood", sim.blood, 0.0, 0.5);
+    p.range("sim.lens_k1", sim.lens_k1, -0.5, 0.5);
+    p.range("sim.lens_k2", sim.lens_k2, -0.5, 0.5);
+    p.range("sim.motion_blur", sim.motion_blur, 0.0, 1.0);
 
     if s.kind == SourceKind::Replay && cfg.replay.dir.is_none() {
         p.push("replay.dir", &"(missing)", "a directory of PNG/JPEG frames when source.kind = \"replay\"");

@@ -8,7 +8,7 @@
 //!   hr2/000000.png        the same view at 2× (clean, no sensor noise); hr4/ likewise at 4×
 //!   groundtruth.txt       TUM trajectory: t tx ty tz qx qy qz qw, world_from_camera, millimetres
 //!   rgb.txt, depth.txt    TUM-style file lists (t path)
-//!   intrinsics.json       fx fy cx cy width height for native, 2× and 4×, depth unit, fps, seed
+//!   intrinsics.json       fx fy cx cy width height and lens distortion for native, 2× and 4×, depth unit, fps, seed
 //!   camera_o3d.json       Open3D PinholeCameraIntrinsic
 //!   cameras.txt           COLMAP cameras.txt (PINHOLE)
 //! ```
@@ -183,11 +183,13 @@ fn write_metadata(sim: &Simulator, opts: &ExportOptions) -> Result<(), ExportErr
         .map(|s| {
             let ks = k.scaled(s);
             serde_json::json!({"scale": s, "dir": if s == 1 { "rgb".to_string() } else { format!("hr{s}") },
-                "fx": ks.fx, "fy": ks.fy, "cx": ks.cx, "cy": ks.cy, "width": ks.width, "height": ks.height})
+                "fx": ks.fx, "fy": ks.fy, "cx": ks.cx, "cy": ks.cy, "width": ks.width, "height": ks.height,
+                "distortion": ks.distortion})
         })
         .collect();
     let meta = serde_json::json!({
         "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height,
+        "distortion": k.distortion, "distortion_model": "OpenCV k1 k2 p1 p2 k3",
         "depth_unit_mm": DEPTH_UNIT_MM, "depth_scale_per_metre": 1000.0 / DEPTH_UNIT_MM,
         "pose_unit": "mm", "pose_convention": "world_from_camera, OpenCV axes",
         "fps": sim.fps(), "frames": opts.frames, "profile": sim.motion().profile().name(),

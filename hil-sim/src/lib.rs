@@ -29,7 +29,7 @@ pub mod surgical;
 
 pub use export::{ExportOptions, ExportSummary, export_sequence};
 pub use motion::Motion;
-pub use render::{RayTable, Renderer, Target, View};
+pub use render::{MAX_SHUTTER_SAMPLES, RayTable, Renderer, Shutter, Target, View};
 pub use scene::Scene;
 pub use source::SimSource;
 pub use surgical::SurgicalOptions;
@@ -49,6 +49,8 @@ pub struct Simulator {
     fov_radius: f64,
     seed: u64,
     flat_light: bool,
+    /// Share of the frame interval the shutter is open (0: instant).
+    motion_blur: f64,
 }
 
 /// One rendered frame and its ground truth, in owned buffers.
@@ -68,6 +70,12 @@ pub struct SimFrame {
     pub time_s: f64,
 }
 
+/// The simulated lens's distortion, `[k1, k2, p1, p2, k3]` (OpenCV's model): the radial
+/// `sim.lens_k1` and `sim.lens_k2`, no tangential part. Every frame's intrinsics carry it.
+pub fn lens_distortion(cfg: &SimConfig) -> [f64; 5] {
+    [cfg.lens_k1, cfg.lens_k2, 0.0, 0.0, 0.0]
+}
+
 impl Simulator {
     /// A simulator producing `width × height` frames at `fps`.
     pub fn new(cfg: &SimConfig, width: u32, height: u32, fps: f64) -> Self {
@@ -79,6 +87,7 @@ impl Simulator {
             cy: (f64::from(height) - 1.0) / 2.0,
             width,
             height,
+            distortion: lens_distortion(cfg),
         };
         let rays = RayTable::with_vignetting(&intrinsics, (cfg.fov_radius * f64::from(height)) as f32, !cfg.flat_light);
         let scene = match cfg.look {
@@ -92,7 +101,7 @@ impl Simulator {
         let noise_gain = scene.surgical.as_ref().map_or(1.0, |sg| sg.noise_gain);
         Self {
             rays,
-            scene: scene.with_flat_light(cfg.flat_light),
+            scene: scene.with_flat_light(cfg.flat_light).with_tool_motion(cfg.tool_moves),
             motion: Motion::new(cfg.profile, cfg.seed),
             intrinsics,
             fps,
@@ -100,6 +109,7 @@ impl Simulator {
             fov_radius: cfg.fov_radius,
             seed: cfg.seed,
             flat_light: cfg.flat_light,
+            motion_blur: cfg.motion_blur,
         }
     }
 
@@ -145,7 +155,19 @@ impl Simulator {
     pub fn view(&self, seq: u64, scale: u32) -> View {
         let t = self.time_of(seq);
         let intrinsics = if scale == 1 { self.intrinsics } else { self.intrinsics.scaled(scale) };
+        let open_s = self.motion_blur / self.fps;
+        let shutter = (scale == 1 && open_s > 0.0).then(|| {
+            let (from, to) = (t - open_s / 2.0, t + open_s / 2.0);
+            // Enough sub-exposures that the image moves about a pixel between two of them:
+            // the sweep in pixels from the rotation and from the eye's travel seen at a near
+            // 30 mm, over the whole exposure.
+            let (a, b) = (self.motion.pose(from), self.motion.pose(to));
+            let d = a.inverse() * b;
+            let px = self.intrinsics.fx * (d.rotation.angle() + d.translation.vector.norm() / 30.0);
+            Shutter::sampled(px.ceil() as usize + 1, t, open_s, |s| self.motion.pose(s))
+        });
         View {
+            shutter,
             intrinsics,
             world_from_camera: self.motion.pose(t),
             time_s: t,

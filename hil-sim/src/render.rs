@@ -53,6 +53,38 @@ pub struct View {
     pub noise_sigma: f32,
     /// Key of the noise pattern (the frame number): the same key gives the same noise.
     pub noise_key: u32,
+    /// Motion blur: where the open shutter is sampled. `None`: an instant exposure.
+    pub shutter: Option<Shutter>,
+}
+
+/// Most sub-exposures of a blurred frame.
+pub const MAX_SHUTTER_SAMPLES: usize = 15;
+
+/// The sub-exposures of a blurred frame: poses and scene times in order, an odd number of them,
+/// the middle one the frame's own `world_from_camera` at `time_s`. The image is their mean
+/// radiance; depth and mask are the middle one's.
+#[derive(Debug, Clone, Copy)]
+pub struct Shutter {
+    samples: [(Isometry3<f64>, f64); MAX_SHUTTER_SAMPLES],
+    n: usize,
+}
+
+impl Shutter {
+    /// `n` sub-exposures (made odd, 3 to [`MAX_SHUTTER_SAMPLES`]) evenly over an exposure of
+    /// `open_s` seconds centred on `mid_s` (the middle one exactly at `mid_s`).
+    pub fn sampled(n: usize, mid_s: f64, open_s: f64, pose: impl Fn(f64) -> Isometry3<f64>) -> Self {
+        let n = (n | 1).clamp(3, MAX_SHUTTER_SAMPLES);
+        let samples = std::array::from_fn(|i| {
+            let t = mid_s + open_s * (i.min(n - 1) as f64 / (n - 1) as f64 - 0.5);
+            (pose(t), t)
+        });
+        Self { samples, n }
+    }
+
+    /// The sub-exposures, in order.
+    pub fn samples(&self) -> &[(Isometry3<f64>, f64)] {
+        &self.samples[..self.n]
+    }
 }
 
 /// Brightness of surgical smoke lit by the lens light, before the look's light gain.
@@ -113,7 +145,9 @@ struct WallHit {
 
 /// The camera rays of one image geometry, computed once and reused for every frame: the unit
 /// direction in the camera frame (its z is the ratio of z-depth to distance) and the vignetting
-/// factor, 0 outside the field-of-view circle.
+/// factor, 0 outside the field-of-view circle. With lens distortion in the intrinsics each
+/// pixel's ray is the undistorted one (so the image is the distorted lens's); a pixel that no
+/// ray reaches (beyond where a strong barrel's polynomial folds back) is outside the view.
 #[derive(Clone)]
 pub struct RayTable {
     width: u32,
@@ -130,14 +164,27 @@ impl RayTable {
     /// As [`RayTable::new`]; without `vignetting` every pixel inside the circle gets all the
     /// light (the flat light of [`crate::Scene::with_flat_light`]).
     pub fn with_vignetting(k: &Intrinsics, fov_radius_px: f32, vignetting: bool) -> Self {
+        let camera = endo_core::camera::CameraModel::from_intrinsics(k);
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
         let (ccx, ccy) = ((k.width as f32 - 1.0) * 0.5, (k.height as f32 - 1.0) * 0.5);
         let mut rays = Vec::with_capacity(k.width as usize * k.height as usize);
         for y in 0..k.height {
             for x in 0..k.width {
                 let (px, py) = (x as f32, y as f32);
-                let rr = ((px - ccx).powi(2) + (py - ccy).powi(2)).sqrt() / fov_radius_px;
-                let dc = Vector3::new((px - cx) / fx, (py - cy) / fy, 1.0);
+                let mut rr = ((px - ccx).powi(2) + (py - ccy).powi(2)).sqrt() / fov_radius_px;
+                let dc = if camera.is_distorted() {
+                    let (nx, ny) = camera.undistort(f64::from(x), f64::from(y));
+                    // The fixed-point inversion converges wherever the lens maps a ray to this
+                    // pixel; elsewhere its answer does not project back, and the pixel sees
+                    // nothing.
+                    let back = camera.project_normalised(nx, ny);
+                    if (back.x - f64::from(x)).abs() + (back.y - f64::from(y)).abs() > 1e-3 {
+                        rr = f32::INFINITY;
+                    }
+                    Vector3::new(nx as f32, ny as f32, 1.0)
+                } else {
+                    Vector3::new((px - cx) / fx, (py - cy) / fy, 1.0)
+                };
                 let d = dc / dc.norm();
                 // Natural (cos⁴-like) vignetting and the optics' darker rim.
                 let off = dc.x * dc.x + dc.y * dc.y;
@@ -186,7 +233,9 @@ struct ViewSetup<'a> {
     breath: f32,
     fp_per_mm: f32,
     geometry_ok: bool,
-    tool_view: Option<(&'a Tool, Point3<f32>, nalgebra::Rotation3<f32>)>,
+    /// The tool where it is in this view, the eye in its frame and `tool_from_camera`.
+    tool_view: Option<(Tool, Point3<f32>, nalgebra::Rotation3<f32>)>,
+    _scene: std::marker::PhantomData<&'a Scene>,
     min_wall_sq: f32,
     /// The surgical look's light for this view: its power and the automatic exposure.
     gain: f32,
@@ -297,30 +346,15 @@ impl<'s> Renderer<'s> {
             target.rgb.fill(0);
             return;
         }
-        let rot = view.world_from_camera.rotation.cast::<f32>().to_rotation_matrix();
-        let eye: Point3<f32> = view.world_from_camera.translation.vector.cast::<f32>().into();
-        let breath = self.scene.breath_phase(view.time_s as f32);
-        let v = ViewSetup {
-            w: k.width as usize,
-            rot,
-            eye,
-            breath,
-            fp_per_mm: 1.0 / k.fx as f32,
-            geometry_ok: rays.width == k.width && rays.height == k.height,
-            // The tool's frame: eye and ray rotation precomputed once per view.
-            tool_view: self.scene.tool.as_ref().map(|tl| {
-                let eye_local = tl.tool_from_world * eye;
-                let tool_from_camera = tl.tool_from_world.rotation.to_rotation_matrix() * rot;
-                (tl, eye_local, tool_from_camera)
-            }),
-            // Points nearer the centre than this are inside the cavity whatever the direction.
-            min_wall_sq: (self.scene.min_wall_radius * (1.0 - breath.abs())).powi(2),
-            gain: 1.0,
-        };
+        let v = self.setup(view, rays, &view.world_from_camera, view.time_s, 1.0);
         let v = match self.scene.surgical.as_ref() {
             Some(sg) => ViewSetup { gain: sg.light_gain * self.exposure(&v, rays), ..v },
             None => v,
         };
+        if let Some(shutter) = &view.shutter {
+            self.render_rows_blurred(view, rays, y0, rows, target, &v, shutter);
+            return;
+        }
         let mut sc = RowScratch {
             above: [0f32; MAX_WIDTH],
             above2: [0f32; MAX_WIDTH],
@@ -342,6 +376,98 @@ impl<'s> Renderer<'s> {
             let walls = self.geometry_pass(&v, rays, y, row, target, &mut sc);
             self.wall_pass(&v, rays, y, row, walls, target, &mut sc);
             self.tone_pass(view, row, v.w, &mut rng, target, &sc);
+        }
+    }
+
+    /// What every row of a view at `pose` and scene time `time_s` shares, with the light `gain`.
+    fn setup(&self, view: &View, rays: &RayTable, pose: &Isometry3<f64>, time_s: f64, gain: f32) -> ViewSetup<'s> {
+        let k = &view.intrinsics;
+        let rot = pose.rotation.cast::<f32>().to_rotation_matrix();
+        let eye: Point3<f32> = pose.translation.vector.cast::<f32>().into();
+        let breath = self.scene.breath_phase(time_s as f32);
+        ViewSetup {
+            w: k.width as usize,
+            rot,
+            eye,
+            breath,
+            fp_per_mm: 1.0 / k.fx as f32,
+            geometry_ok: rays.width == k.width && rays.height == k.height,
+            // The tool's frame: eye and ray rotation precomputed once per view.
+            tool_view: self.scene.tool.as_ref().map(|tl| {
+                let tl = tl.at(time_s as f32);
+                let eye_local = tl.tool_from_world * eye;
+                let tool_from_camera = tl.tool_from_world.rotation.to_rotation_matrix() * rot;
+                (tl, eye_local, tool_from_camera)
+            }),
+            // Points nearer the centre than this are inside the cavity whatever the direction.
+            min_wall_sq: (self.scene.min_wall_radius * (1.0 - breath.abs())).powi(2),
+            gain,
+            _scene: std::marker::PhantomData,
+        }
+    }
+
+    /// [`Renderer::render_rows`] with the shutter open over `shutter`: each row is cast and
+    /// shaded from every sub-exposure's pose (each with its own row-to-row guesses), its mean
+    /// radiance toned once (one sensor read, one noise draw); depth and mask are the middle
+    /// sub-exposure's, which is the frame's pose. `mid` is the frame's own setup (its light
+    /// gain, the automatic exposure included, holds for the whole exposure).
+    #[allow(clippy::too_many_arguments)] // The arguments of `render_rows`, and what it derived.
+    fn render_rows_blurred(
+        &self,
+        view: &View,
+        rays: &RayTable,
+        y0: u32,
+        rows: u32,
+        target: &mut Target<'_>,
+        mid: &ViewSetup<'_>,
+        shutter: &Shutter,
+    ) {
+        let subs: Vec<ViewSetup<'_>> =
+            shutter.samples().iter().map(|(p, t)| self.setup(view, rays, p, *t, mid.gain)).collect();
+        let middle = subs.len() / 2;
+        let mut sc = Box::new(RowScratch {
+            above: [0f32; MAX_WIDTH],
+            above2: [0f32; MAX_WIDTH],
+            radiance: [[0f32; 3]; MAX_WIDTH],
+            vigs: [0f32; MAX_WIDTH],
+            wall_x: [0u16; MAX_WIDTH],
+            wall_guess: [0f32; MAX_WIDTH],
+            wall_dir: [Vector3::<f32>::zeros(); MAX_WIDTH],
+        });
+        let w = mid.w;
+        // Each sub-exposure's guesses from the rows above, swapped into the scratch for its pass.
+        let mut guesses = vec![(vec![0f32; w], vec![0f32; w]); subs.len()];
+        let mut sum = vec![[0f32; 3]; w];
+        let inv = 1.0 / subs.len() as f32;
+        for row in 0..rows {
+            let y = y0 + row;
+            if y.is_multiple_of(GUESS_BLOCK) {
+                for (a, b) in &mut guesses {
+                    a.fill(0.0);
+                    b.fill(0.0);
+                }
+            }
+            sum.fill([0.0; 3]);
+            for (i, v) in subs.iter().enumerate() {
+                sc.above[..w].copy_from_slice(&guesses[i].0);
+                sc.above2[..w].copy_from_slice(&guesses[i].1);
+                let mut none = Target { rgb: &mut [], depth: None, mask: None };
+                let t = if i == middle { &mut *target } else { &mut none };
+                let walls = self.geometry_pass(v, rays, y, row, t, &mut sc);
+                self.wall_pass(v, rays, y, row, walls, t, &mut sc);
+                guesses[i].0.copy_from_slice(&sc.above[..w]);
+                guesses[i].1.copy_from_slice(&sc.above2[..w]);
+                for (s, (r, &vig)) in sum.iter_mut().zip(sc.radiance[..w].iter().zip(&sc.vigs[..w])) {
+                    if vig > 0.0 {
+                        for c in 0..3 {
+                            s[c] += r[c] * inv;
+                        }
+                    }
+                }
+            }
+            sc.radiance[..w].copy_from_slice(&sum);
+            let mut rng = RowRng4::new(view.noise_key ^ hash(y));
+            self.tone_pass(view, row, w, &mut rng, target, &sc);
         }
     }
 
@@ -383,7 +509,7 @@ impl<'s> Renderer<'s> {
                         sc.above2[x] = 0.0;
                         sc.above[x] = 0.0;
                         sc.radiance[x] =
-                            self.shade_tool(&lp, &ln, part, &d, th, th * inv * v.fp_per_mm, v.gain).map(|c| c * vig);
+                            self.shade_tool(&lp, &ln, part, &d, th, th * inv * v.fp_per_mm, v).map(|c| c * vig);
                         depth = th * inv;
                     }
                     None => {
@@ -761,9 +887,10 @@ impl<'s> Renderer<'s> {
         d: &Vector3<f32>,
         s: f32,
         fp: f32,
-        gain: f32,
+        v: &ViewSetup<'_>,
     ) -> [f32; 3] {
-        let Some(tool) = self.scene.tool.as_ref() else { return [0.0; 3] };
+        let Some((tool, _, _)) = v.tool_view.as_ref() else { return [0.0; 3] };
+        let gain = v.gain;
         let nw = tool.world_from_tool.rotation * ln;
         let l = -d;
         let ndl = nw.dot(&l).max(0.0);

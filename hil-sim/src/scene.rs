@@ -100,6 +100,26 @@ pub struct Tool {
     pub world_from_tool: Isometry3<f32>,
     /// `tool_from_world`.
     pub tool_from_world: Isometry3<f32>,
+    /// Where along the axis the shaft leaves the cavity: the pivot of a moving tool.
+    pub entry_len: f32,
+    /// How the tool moves (`None`: held still).
+    pub motion: Option<ToolMotion>,
+}
+
+/// A tool worked by the surgeon: it slides along its shaft, out towards the edge of the view and
+/// back in, and pivots about where it enters the cavity (the trocar), on two unrelated periods.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ToolMotion {
+    /// Farthest the tip is drawn back along the shaft, mm.
+    pub slide_mm: f32,
+    /// Period of the slide, s.
+    pub slide_period_s: f32,
+    /// Largest pivot angle each way, radians.
+    pub sway_rad: f32,
+    /// Period of the pivot, s.
+    pub sway_period_s: f32,
+    /// Phases of the slide and the pivot, radians.
+    pub phase: [f32; 2],
 }
 
 /// Parts of the tool, for texturing.
@@ -286,10 +306,32 @@ impl Scene {
                 }
                 x += 1.0;
             }
+            tool.entry_len = x;
             tool.visible_len = (x + 3.0 * BOUND_R).min(tool.total_len());
             scene.tool = Some(tool);
         }
         scene
+    }
+
+    /// Sets the tool moving (`moves`): it slides 0 to 30 mm back along its shaft and in again
+    /// on a 6–8 s cycle, and pivots ±5–8° about where it enters the cavity on another, with
+    /// periods and phases drawn from the seed. Without a tool nothing changes.
+    pub fn with_tool_motion(mut self, moves: bool) -> Self {
+        let s = self.seed;
+        if let Some(tool) = self.tool.as_mut() {
+            let u = |k: u32| (crate::noise::hash(s ^ k) >> 8) as f32 / 16_777_216.0;
+            tool.motion = moves.then(|| ToolMotion {
+                slide_mm: 30.0,
+                slide_period_s: 6.0 + 2.0 * u(0x7101),
+                sway_rad: (5.0 + 3.0 * u(0x7102)).to_radians(),
+                sway_period_s: 3.5 + 1.5 * u(0x7103),
+                phase: [std::f32::consts::TAU * u(0x7104), std::f32::consts::TAU * u(0x7105)],
+            });
+            // Drawn back, more of the shaft is inside the cavity.
+            let extra = if moves { 30.0 } else { 0.0 };
+            tool.visible_len = (tool.entry_len + extra + 3.0 * BOUND_R).min(tool.total_len());
+        }
+        self
     }
 
     /// Lights every surface evenly (`flat`), without the lens light's falloff with distance,
@@ -525,8 +567,15 @@ impl Tool {
             ToolKind::Stapler => 0.0,
             ToolKind::Grasper => (8.0 + 8.0 * (jitter(16) + 0.5)).to_radians(),
         };
-        let mut tool =
-            Self { kind, opening, tool_from_world: world_from_tool.inverse(), world_from_tool, visible_len: 0.0 };
+        let mut tool = Self {
+            kind,
+            opening,
+            tool_from_world: world_from_tool.inverse(),
+            world_from_tool,
+            visible_len: 0.0,
+            entry_len: 0.0,
+            motion: None,
+        };
         tool.visible_len = tool.total_len();
         tool
     }
@@ -634,6 +683,23 @@ impl Tool {
             }
         }
         best.map(|(t, n, part)| (t, lo + ld * t, n, part))
+    }
+
+    /// The tool where it is at scene time `t`: itself when held still; a moving tool drawn back
+    /// along its shaft and pivoted about its entry point (see [`ToolMotion`]).
+    pub fn at(&self, t: f32) -> Tool {
+        let Some(m) = self.motion else { return self.clone() };
+        let tau = std::f32::consts::TAU;
+        let back = m.slide_mm * (0.5 - 0.5 * (tau * t / m.slide_period_s + m.phase[0]).cos());
+        let angle = m.sway_rad * (tau * t / m.sway_period_s + m.phase[1]).sin();
+        // In the tool's own frame: pivot about the entry point (the jaws swing across the view,
+        // about the anvil's axis +z), then slide back along +x.
+        let pivot = Vector3::new(self.entry_len, 0.0, 0.0);
+        let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle);
+        let local = Isometry3::from_parts(Translation3::from(pivot - rot * pivot), rot)
+            * Isometry3::translation(back, 0.0, 0.0);
+        let world_from_tool = self.world_from_tool * local;
+        Tool { world_from_tool, tool_from_world: world_from_tool.inverse(), ..self.clone() }
     }
 
     /// Signed distance from a world point to the tool's surface (negative inside).

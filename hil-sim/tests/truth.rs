@@ -1,8 +1,9 @@
 //! The simulator is deterministic, and its ground truth agrees with its geometry.
 
 use config::{Config, MotionProfile};
+use endo_core::camera::CameraModel;
 use hil_sim::Simulator;
-use nalgebra::{Point3, Vector3};
+use nalgebra::Point3;
 use std::hash::{DefaultHasher, Hash, Hasher};
 
 fn sim(seed: u64, profile: MotionProfile) -> Simulator {
@@ -39,6 +40,11 @@ fn same_seed_same_frames_other_seed_other_frames() {
 /// from the analytic wall and tool: (wall samples, tool samples, worst wall and tool residual, mm).
 fn truth_residuals(s: &Simulator, seq: u64) -> (u32, u32, f32, f32) {
     let f = s.render_frame(seq, 1);
+    truth_residuals_through(s, &f, &CameraModel::from_intrinsics(&f.intrinsics))
+}
+
+/// As [`truth_residuals`], for a rendered frame, lifting its pixels through `camera`.
+fn truth_residuals_through(s: &Simulator, f: &hil_sim::SimFrame, camera: &CameraModel) -> (u32, u32, f32, f32) {
     let k = f.intrinsics;
     let (mut wall_n, mut tool_n, mut worst_wall, mut worst_tool) = (0, 0, 0f32, 0f32);
     for y in (0..k.height).step_by(3) {
@@ -49,12 +55,11 @@ fn truth_residuals(s: &Simulator, seq: u64) -> (u32, u32, f32, f32) {
                 continue;
             }
             assert!(z.is_finite() && z < 400.0, "depth {z} at {x},{y}");
-            let p_cam = Vector3::new((f64::from(x) - k.cx) / k.fx * z, (f64::from(y) - k.cy) / k.fy * z, z);
-            let p = f.world_from_camera * Point3::from(p_cam);
+            let p = f.world_from_camera * camera.lift(f64::from(x), f64::from(y), z);
             let pf = p.coords.cast::<f32>();
             if f.tool_mask[i] == 255 {
                 let tool = s.scene().tool().expect("tool");
-                worst_tool = worst_tool.max(tool.distance(&Point3::from(pf)).abs());
+                worst_tool = worst_tool.max(tool.at(f.time_s as f32).distance(&Point3::from(pf)).abs());
                 tool_n += 1;
             } else {
                 worst_wall = worst_wall.max(s.scene().wall_residual(pf, f.time_s as f32).abs());
@@ -75,6 +80,40 @@ fn depth_back_projects_onto_the_analytic_surfaces() {
             assert!(tool_n > 50, "{profile:?} {seq}: the tool is in view ({tool_n} samples)");
             assert!(worst_wall < 0.02, "{profile:?} {seq}: wall residual {worst_wall} mm");
             assert!(worst_tool < 0.02, "{profile:?} {seq}: tool residual {worst_tool} mm");
+        }
+    }
+}
+
+#[test]
+fn a_distorted_lens_keeps_exact_ground_truth_through_its_own_model() {
+    for (look, k1, k2) in [(config::SimLook::Classic, -0.3, 0.05), (config::SimLook::Surgical, -0.2, 0.0)] {
+        let mut cfg = Config::default();
+        cfg.sim.seed = 5;
+        cfg.sim.look = look;
+        (cfg.sim.lens_k1, cfg.sim.lens_k2) = (k1, k2);
+        let s = Simulator::new(&cfg.sim, 320, 240, 30.0);
+        assert_eq!(s.intrinsics().distortion, [k1, k2, 0.0, 0.0, 0.0], "the frames carry the lens");
+        let pinhole =
+            Simulator::new(&config::SimConfig { lens_k1: 0.0, lens_k2: 0.0, ..cfg.sim.clone() }, 320, 240, 30.0);
+        for seq in [0u64, 130] {
+            let f = s.render_frame(seq, 1);
+            let (wall_n, tool_n, worst_wall, worst_tool) = truth_residuals(&s, seq);
+            assert!(wall_n > 2000, "{look:?} {seq}: {wall_n} wall samples");
+            assert!(worst_wall < 0.02, "{look:?} {seq}: wall residual {worst_wall} mm through the lens model");
+            if tool_n > 0 {
+                assert!(worst_tool < 0.02, "{look:?} {seq}: tool residual {worst_tool} mm");
+            }
+            // Lifted as if the lens were a pinhole, the same depth misses the wall by far: the
+            // image really is distorted, and a tracker must undistort it.
+            let ideal = CameraModel { distortion: [0.0; 5], ..CameraModel::from_intrinsics(&f.intrinsics) };
+            let (_, _, wrong, _) = truth_residuals_through(&s, &f, &ideal);
+            assert!(wrong > 1.0, "{look:?} {seq}: a pinhole lift is off by only {wrong} mm");
+            // The field-of-view circle is the optics', the same with and without the lens
+            // (within the pixels near the rim that a strong barrel cannot reach).
+            let inside = |f: &hil_sim::SimFrame| f.depth_mm.iter().filter(|&&d| d > 0.0).count();
+            let p = pinhole.render_frame(seq, 1);
+            let (a, b) = (inside(&f), inside(&p));
+            assert!(a.abs_diff(b) * 20 < b, "{look:?} {seq}: {a} pixels see the scene, {b} through a pinhole");
         }
     }
 }
@@ -226,8 +265,8 @@ fn hidden_fraction(s: &Simulator, seq: u64) -> f64 {
             if z <= 0.0 || f.tool_mask[i] != 0 {
                 continue;
             }
-            let p_cam = Vector3::new((f64::from(x) - k.cx) / k.fx * z, (f64::from(y) - k.cy) / k.fy * z, z);
-            let p = (f.world_from_camera * Point3::from(p_cam)).coords.cast::<f32>();
+            let p_cam = CameraModel::from_intrinsics(&k).lift(f64::from(x), f64::from(y), z);
+            let p = (f.world_from_camera * p_cam).coords.cast::<f32>();
             let (dist, dir) = ((p - eye).norm(), (p - eye).normalize());
             let first = (1..4000)
                 .map(|k| k as f32 * 0.25)
@@ -329,5 +368,96 @@ fn smoke_veils_the_far_tissue_and_blood_darkens_it() {
         let (mc, mb) = (mean_tissue_rgb(&c), mean_tissue_rgb(&b));
         assert!(mb[1] < 0.85 * mc[1], "blood darkens green: {mb:?} against {mc:?}");
         assert!(mb[0] / mb[1].max(1.0) > mc[0] / mc[1].max(1.0), "blood is redder: {mb:?} against {mc:?}");
+    }
+}
+
+/// Mean absolute difference between horizontal neighbours inside the view, off the tool.
+fn sharpness(f: &hil_sim::SimFrame) -> f64 {
+    let w = f.intrinsics.width as usize;
+    let (mut sum, mut n) = (0f64, 0f64);
+    for (i, px) in f.rgb.chunks_exact(3).enumerate() {
+        let j = i + 1;
+        if j % w == 0 || f.depth_mm[i] <= 0.0 || f.depth_mm[j] <= 0.0 || f.tool_mask[i] != 0 || f.tool_mask[j] != 0 {
+            continue;
+        }
+        let q = &f.rgb[j * 3..j * 3 + 3];
+        sum += (0..3).map(|c| f64::from(px[c].abs_diff(q[c]))).sum::<f64>();
+        n += 3.0;
+    }
+    sum / n.max(1.0)
+}
+
+#[test]
+fn motion_blur_smears_the_image_and_keeps_the_frames_instant_as_truth() {
+    let make = |blur: f64| {
+        let mut cfg = Config::default();
+        cfg.sim.seed = 3;
+        cfg.sim.profile = MotionProfile::FastPan;
+        cfg.sim.noise_sigma = 0.0;
+        cfg.sim.motion_blur = blur;
+        Simulator::new(&cfg.sim, 320, 240, 30.0)
+    };
+    let (sharp, blurred) = (make(0.0), make(1.0));
+    let mut ratios = Vec::new();
+    for seq in [10u64, 40, 75] {
+        let (a, b) = (sharp.render_frame(seq, 1), blurred.render_frame(seq, 1));
+        assert_eq!(a.depth_mm, b.depth_mm, "frame {seq}: depth is the frame's instant");
+        assert_eq!(a.tool_mask, b.tool_mask, "frame {seq}: so is the tool mask");
+        assert_eq!(a.world_from_camera, b.world_from_camera);
+        // The same light: the mean colour moves by little, the detail by much.
+        let (ma, mb) = (mean_tissue_rgb(&a), mean_tissue_rgb(&b));
+        for c in 0..3 {
+            assert!((ma[c] - mb[c]).abs() < 4.0, "frame {seq}: mean {ma:?} became {mb:?}");
+        }
+        ratios.push(sharpness(&b) / sharpness(&a));
+        // Rendering on several threads gives the same bytes, blurred too.
+        assert_eq!(digest(&b.rgb), digest(&blurred.render_frame_threads(seq, 1, 3).rgb), "frame {seq}");
+        // The 2× view is the sharp ground truth.
+        assert_eq!(digest(&sharp.render_frame(seq, 2).rgb), digest(&blurred.render_frame(seq, 2).rgb));
+    }
+    // The pan's speed varies (frame 10 is near a turn): every frame loses detail, the fast
+    // ones much.
+    let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+    assert!(ratios.iter().all(|&r| r < 0.97) && mean < 0.85, "neighbour differences, blurred / sharp: {ratios:?}");
+}
+
+#[test]
+fn a_moving_tool_slides_and_pivots_with_exact_ground_truth() {
+    for look in [config::SimLook::Classic, config::SimLook::Surgical] {
+        let mut cfg = Config::default();
+        cfg.sim.seed = 4;
+        cfg.sim.look = look;
+        cfg.sim.tool_moves = true;
+        let s = Simulator::new(&cfg.sim, 320, 240, 30.0);
+        let tool = s.scene().tool().expect("tool");
+        assert!(tool.motion.is_some());
+        let still = Simulator::new(&config::SimConfig { tool_moves: false, ..cfg.sim.clone() }, 320, 240, 30.0);
+        let mut seen = Vec::new();
+        for seq in (0u64..240).step_by(12) {
+            let (wall_n, tool_n, worst_wall, worst_tool) = truth_residuals(&s, seq);
+            assert!(wall_n > 1500, "{look:?} {seq}: {wall_n} wall samples");
+            assert!(worst_wall < 0.02, "{look:?} {seq}: wall residual {worst_wall} mm");
+            assert!(
+                tool_n == 0 || worst_tool < 0.02,
+                "{look:?} {seq}: tool residual {worst_tool} mm at the frame's time"
+            );
+            let f = s.render_frame(seq, 1);
+            seen.push(f.tool_mask.iter().filter(|&&m| m == 255).count());
+            // The wall is the same scene: where neither image shows the tool, depth agrees.
+            let g = still.render_frame(seq, 1);
+            // (Within the cast's tolerance: each pixel's cast starts from the rows above.)
+            let worst = (0..f.depth_mm.len())
+                .filter(|&i| f.tool_mask[i] == 0 && g.tool_mask[i] == 0 && f.depth_mm[i] > 0.0)
+                .map(|i| (f.depth_mm[i] - g.depth_mm[i]).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 0.05, "{look:?} {seq}: the wall moved by {worst} mm with the tool");
+        }
+        // Drawn back towards the edge of the view and pushed in again: the tool's share of the
+        // image changes by far over the cycle, and its pose in the world does.
+        let (lo, hi) = (seen.iter().min().copied().unwrap_or(0), seen.iter().max().copied().unwrap_or(0));
+        assert!(hi > 2 * lo + 200, "{look:?}: tool pixels over a cycle {seen:?}");
+        let (a, b) = (tool.at(0.0).world_from_tool, tool.at(2.5).world_from_tool);
+        let moved = (a.inverse() * b).translation.vector.norm();
+        assert!(moved > 3.0, "{look:?}: the tool moved {moved} mm in 2.5 s");
     }
 }

@@ -69,6 +69,43 @@ fn ground_truth_depth_tracks_a_short_survey_within_a_millimetre_or_two() {
 }
 
 #[test]
+fn a_distorted_lens_is_undistorted_with_the_coefficients_its_frames_carry() {
+    // A fast pan sweeps the tissue across the image, from the centre to the rim, where a barrel
+    // lens bends it most; a wrong lens model shows there as drift.
+    let mut cfg = sim_cfg(320, 240);
+    cfg.sim.profile = config::MotionProfile::FastPan;
+    (cfg.sim.lens_k1, cfg.sim.lens_k2) = (-0.35, 0.05);
+    let carried = errors(&run_sim(&cfg, 120));
+    // The same lens taken for a pinhole: the intrinsics the simulator reports, without its
+    // distortion, given in `[camera]`.
+    let k = hil_sim::Simulator::new(&cfg.sim, 320, 240, cfg.source.fps).intrinsics();
+    let mut pinhole = cfg.clone();
+    pinhole.camera.intrinsics = config::IntrinsicsSource::Config;
+    (pinhole.camera.fx, pinhole.camera.fy, pinhole.camera.cx, pinhole.camera.cy) = (k.fx, k.fy, k.cx, k.cy);
+    let ignored = errors(&run_sim(&pinhole, 120));
+    eprintln!("lens carried: {carried:?}\nlens ignored: {ignored:?}");
+    assert!(carried.ate_rmse_mm < 1.0, "ATE through the lens model {carried:?}");
+    assert!(
+        ignored.ate_rmse_mm > 2.0 * carried.ate_rmse_mm,
+        "ignoring the distortion should cost accuracy: {} mm against {} mm",
+        ignored.ate_rmse_mm,
+        carried.ate_rmse_mm
+    );
+}
+
+#[test]
+fn a_moving_tool_does_not_carry_the_camera_with_it() {
+    // The tool slides and pivots across the view; RANSAC must keep to the tissue.
+    let mut cfg = sim_cfg(320, 240);
+    cfg.sim.tool_moves = true;
+    let rows = run_sim(&cfg, 150);
+    let tracked = rows.iter().filter(|r| r.1.has_pose()).count();
+    assert!(tracked >= 145, "tracked {tracked} of 150 frames");
+    let e = errors(&rows);
+    assert!(e.ate_rmse_mm < 1.0, "ATE with a moving tool {e:?}");
+}
+
+#[test]
 fn anchored_mode_uses_only_the_tool_and_still_tracks() {
     let mut cfg = sim_cfg(320, 240);
     cfg.odometry.anchor = AnchorMode::ToolMask;

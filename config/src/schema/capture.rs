@@ -119,8 +119,12 @@ pub struct SimConfig {
     /// Radius of the circular field of view as a fraction of the image height, 0.3 to 1.0.
     /// Default 0.55 (the circle is clipped slightly at the top and bottom).
     pub fov_radius: f64,
-    /// Render the surgical tool held still in view. Default true.
+    /// Render the surgical tool in view. Default true.
     pub tool: bool,
+    /// The tool moves: it slides back along its shaft towards the edge of the view and in again,
+    /// and pivots about where it enters the cavity (periods and phases per seed). Default false:
+    /// held still, a rigid part of the scene (anchored odometry needs that).
+    pub tool_moves: bool,
     /// Threads that render each frame, 1 to 16 (row bands). Default 2.
     pub render_threads: u32,
     /// Light every surface evenly, without the lens light's falloff, shading and highlights
@@ -135,6 +139,18 @@ pub struct SimConfig {
     /// Surgical look only: share of the tissue covered by blood, 0 to 0.5 (dark, glossy
     /// patches). Default 0.
     pub blood: f64,
+    /// Radial lens distortion k1 of the simulated lens (OpenCV's model, on normalised image
+    /// coordinates), -0.5 to 0.5; negative is barrel distortion, as in endoscopes. The frames
+    /// carry it with their intrinsics, so `camera.intrinsics = "source"` undistorts with it.
+    /// Default 0 (a pinhole).
+    pub lens_k1: f64,
+    /// Radial lens distortion k2, -0.5 to 0.5. Default 0.
+    pub lens_k2: f64,
+    /// Motion blur: the share of the frame interval the shutter is open, 0 to 1, sampled at 5
+    /// poses along the camera's path (so it costs 5 renders a frame). Native frames only; the
+    /// 2× and 4× views stay sharp, like their noise-free ground truth. Depth, mask and pose are
+    /// the frame's own instant, the middle of the exposure. Default 0 (an instant exposure).
+    pub motion_blur: f64,
 }
 
 impl Default for SimConfig {
@@ -147,11 +163,15 @@ impl Default for SimConfig {
             noise_sigma: 2.0,
             fov_radius: 0.55,
             tool: true,
+            tool_moves: false,
             render_threads: 2,
             flat_light: false,
             look: SimLook::Classic,
             smoke: 0.0,
             blood: 0.0,
+            lens_k1: 0.0,
+            lens_k2: 0.0,
+            motion_blur: 0.0,
         }
     }
 }

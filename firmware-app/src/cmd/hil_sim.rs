@@ -64,7 +64,14 @@ pub fn hil_sim(args: HilSimArgs) -> Result<ExitCode> {
     let _remove = RemoveOnDrop(args.socket.clone());
     let (w, h, fps) = (cfg.source.width, cfg.source.height, cfg.source.fps);
     let mut source = endo_eval::sim_source(&cfg);
-    let header = StreamHeader { source: source.name().to_string(), width: w, height: h, fps, ground_truth: true };
+    let header = StreamHeader {
+        source: source.name().to_string(),
+        width: w,
+        height: h,
+        fps,
+        ground_truth: true,
+        distortion: hil_sim::lens_distortion(&cfg.sim),
+    };
     println!(
         "hil-sim: serving {w}×{h} {} on {} ({})",
         if args.lockstep { "in lockstep".to_string() } else { format!("at {fps} fps") },

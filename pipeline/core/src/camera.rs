@@ -20,9 +20,10 @@ pub struct CameraModel {
 }
 
 impl CameraModel {
-    /// An undistorted pinhole camera.
-    pub fn pinhole(k: &Intrinsics) -> Self {
-        Self { fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy, distortion: [0.0; 5] }
+    /// The camera a source reports with its frames (`intrinsics = "source"`), lens distortion
+    /// included.
+    pub fn from_intrinsics(k: &Intrinsics) -> Self {
+        Self { fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy, distortion: k.distortion }
     }
 
     /// The camera of `[camera]` in the config (`intrinsics = "config"`).

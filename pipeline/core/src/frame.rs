@@ -4,7 +4,8 @@ use crate::image::{RgbImage, touched_empty};
 use nalgebra::Isometry3;
 use std::time::Instant;
 
-/// Pinhole intrinsics in pixels (OpenCV convention: pixel centres at integer coordinates).
+/// Intrinsics in pixels (OpenCV convention: pixel centres at integer coordinates), with the
+/// lens's distortion in OpenCV's radial-tangential model (see [`crate::camera::CameraModel`]).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Intrinsics {
     /// Focal length along x.
@@ -19,6 +20,10 @@ pub struct Intrinsics {
     pub width: u32,
     /// Image height.
     pub height: u32,
+    /// `[k1, k2, p1, p2, k3]` on normalised image coordinates, OpenCV order; all zero for a
+    /// pinhole. Unchanged by scaling and cropping (they do not change normalised coordinates).
+    #[serde(default)]
+    pub distortion: [f64; 5],
 }
 
 impl Intrinsics {
@@ -32,6 +37,7 @@ impl Intrinsics {
             cy: (self.cy + 0.5) * k - 0.5,
             width: self.width * s,
             height: self.height * s,
+            distortion: self.distortion,
         }
     }
     /// The intrinsics of a crop whose top-left pixel is `(x0, y0)` of this image.
@@ -61,7 +67,7 @@ impl GroundTruth {
         Self {
             valid: false,
             world_from_camera: Isometry3::identity(),
-            intrinsics: Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, width: 0, height: 0 },
+            intrinsics: Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, width: 0, height: 0, distortion: [0.0; 5] },
             depth_mm: touched_empty(max_pixels, 0.0),
             tool_mask: touched_empty(max_pixels, 0),
         }

@@ -9,8 +9,10 @@
 //! | 8 | magic `ENDOFS01` |
 //! | 4, 4 | width, height (pixels, 1 to 4096) |
 //! | 8 | nominal frame rate (f64, fps; 0 = unknown) |
-//! | 4 | flags: bit 0 = frames carry ground truth |
+//! | 4 | flags: bit 0 = frames carry ground truth; bit 1 = the lens distortion follows the name |
 //! | 2 + n | source name, UTF-8, n ≤ 255 |
+//! | 8 × 5 | with flag bit 1 only: lens distortion k1, k2, p1, p2, k3 (f64, OpenCV's model; the |
+//! |  | lens of every frame, whose intrinsics carry it) |
 //!
 //! then frames, each a [`FRAME_HEADER_LEN`]-byte header followed by the RGB8 pixels (row-major),
 //! and with ground truth the depth (f32 millimetres, 0 = none) and the tool mask (u8):
@@ -67,6 +69,9 @@ pub struct StreamHeader {
     pub fps: f64,
     /// Frames carry ground truth (pose, intrinsics, depth, tool mask).
     pub ground_truth: bool,
+    /// The lens distortion of every frame (`[k1, k2, p1, p2, k3]`; all zero for a pinhole,
+    /// and then not written).
+    pub distortion: [f64; 5],
 }
 
 impl StreamHeader {
@@ -80,14 +85,20 @@ impl StreamHeader {
     pub fn write_to(&self, w: &mut impl Write) -> io::Result<()> {
         let name = self.source.as_bytes();
         let name = &name[..name.len().min(255)];
-        let mut b = Vec::with_capacity(30 + name.len());
+        let lens = self.distortion.iter().any(|&d| d != 0.0);
+        let mut b = Vec::with_capacity(30 + name.len() + 40);
         b.extend_from_slice(MAGIC);
         b.extend_from_slice(&self.width.to_le_bytes());
         b.extend_from_slice(&self.height.to_le_bytes());
         b.extend_from_slice(&self.fps.to_le_bytes());
-        b.extend_from_slice(&u32::from(self.ground_truth).to_le_bytes());
+        b.extend_from_slice(&(u32::from(self.ground_truth) | u32::from(lens) << 1).to_le_bytes());
         b.extend_from_slice(&(name.len() as u16).to_le_bytes());
         b.extend_from_slice(name);
+        if lens {
+            for d in self.distortion {
+                b.extend_from_slice(&d.to_le_bytes());
+            }
+        }
         w.write_all(&b)
     }
 
@@ -109,7 +120,7 @@ impl StreamHeader {
         if !(fps.is_finite() && (0.0..=1000.0).contains(&fps)) {
             return Err(StreamError::Invalid(format!("frame rate {fps} is outside 0 to 1000")));
         }
-        if flags & !1 != 0 {
+        if flags & !3 != 0 {
             return Err(StreamError::Invalid(format!("unknown flags {flags:#x}")));
         }
         if n > 255 {
@@ -119,7 +130,22 @@ impl StreamHeader {
         r.read_exact(&mut name).map_err(eof_is_invalid)?;
         let source =
             String::from_utf8(name).map_err(|_| StreamError::Invalid("the source name is not UTF-8".into()))?;
-        Ok(Self { source, width, height, fps, ground_truth: flags & 1 == 1 })
+        let mut distortion = [0.0; 5];
+        if flags & 2 != 0 {
+            let mut d = [0u8; 40];
+            r.read_exact(&mut d).map_err(eof_is_invalid)?;
+            for (i, v) in distortion.iter_mut().enumerate() {
+                *v = le_f64(&d[8 * i..8 * i + 8]);
+            }
+            // The ranges of `[camera]`'s coefficients: beyond them the model is no lens.
+            let limits = [2.0, 2.0, 0.5, 0.5, 2.0];
+            if distortion.iter().zip(limits).any(|(v, l)| !(v.is_finite() && v.abs() <= l)) {
+                return Err(StreamError::Invalid(format!(
+                    "lens distortion {distortion:?} is outside k1, k2, k3 in -2 to 2 and p1, p2 in -0.5 to 0.5"
+                )));
+            }
+        }
+        Ok(Self { source, width, height, fps, ground_truth: flags & 1 == 1, distortion })
     }
 }
 
@@ -263,7 +289,7 @@ pub fn read_frame(
         }
         truth.world_from_camera =
             Isometry3::from_parts(Translation3::new(tx, ty, tz), UnitQuaternion::from_quaternion(q));
-        truth.intrinsics = Intrinsics { fx, fy, cx, cy, width: w, height: hh };
+        truth.intrinsics = Intrinsics { fx, fy, cx, cy, width: w, height: hh, distortion: h.distortion };
         truth.valid = true;
     }
     Ok(Some(FrameInfo { seq, t_capture_ns }))
@@ -300,7 +326,14 @@ mod tests {
     use super::*;
 
     fn header(truth: bool) -> StreamHeader {
-        StreamHeader { source: "test".into(), width: 5, height: 3, fps: 30.0, ground_truth: truth }
+        StreamHeader {
+            source: "test".into(),
+            width: 5,
+            height: 3,
+            fps: 30.0,
+            ground_truth: truth,
+            distortion: [0.0; 5],
+        }
     }
 
     fn frame(h: &StreamHeader) -> Frame {
@@ -312,7 +345,8 @@ mod tests {
         let px = (h.width * h.height) as usize;
         f.truth.depth_mm = (0..px).map(|i| 10.0 + i as f32).collect();
         f.truth.tool_mask = (0..px).map(|i| if i % 2 == 0 { 255 } else { 0 }).collect();
-        f.truth.intrinsics = Intrinsics { fx: 4.0, fy: 4.5, cx: 2.5, cy: 1.5, width: h.width, height: h.height };
+        f.truth.intrinsics =
+            Intrinsics { fx: 4.0, fy: 4.5, cx: 2.5, cy: 1.5, width: h.width, height: h.height, distortion: [0.0; 5] };
         f.truth.world_from_camera =
             Isometry3::new(nalgebra::Vector3::new(1.0, -2.0, 3.0), nalgebra::Vector3::new(0.1, 0.2, -0.3));
         f.truth.valid = true;
@@ -361,6 +395,37 @@ mod tests {
             }
             assert!(read_frame(&mut r, &h, &mut b, &mut scratch).expect("clean end").is_none());
         }
+    }
+
+    #[test]
+    fn the_lens_distortion_travels_in_the_header_and_reaches_every_frame() {
+        let lens = [-0.28, 0.07, 0.001, -0.002, 0.0];
+        let h = StreamHeader { distortion: lens, ..header(true) };
+        let mut a = frame(&h);
+        a.truth.intrinsics.distortion = lens;
+        let bytes = stream(&h, &[&a]);
+        let mut r = bytes.as_slice();
+        let read = StreamHeader::read_from(&mut r).expect("header");
+        assert_eq!(read, h);
+        let mut b = Frame::with_capacity(5, 3, 1, true);
+        read_frame(&mut r, &read, &mut b, &mut Vec::new()).expect("frame").expect("not ended");
+        assert_eq!(b.truth.intrinsics, a.truth.intrinsics);
+        // A pinhole stream writes no coefficients: the header is as long as before.
+        let mut plain = Vec::new();
+        header(true).write_to(&mut plain).expect("header");
+        let mut with = Vec::new();
+        h.write_to(&mut with).expect("header");
+        assert_eq!(with.len(), plain.len() + 40);
+        // Coefficients that are no lens, and a header cut inside them, are refused.
+        let k1 = plain.len();
+        let mut bad = with.clone();
+        bad[k1..k1 + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+        let e = StreamHeader::read_from(&mut bad.as_slice()).expect_err("NaN k1");
+        assert!(matches!(&e, StreamError::Invalid(m) if m.contains("lens distortion")), "{e}");
+        bad[k1..k1 + 8].copy_from_slice(&3.5f64.to_le_bytes());
+        assert!(StreamHeader::read_from(&mut bad.as_slice()).is_err());
+        let e = StreamHeader::read_from(&mut &with[..with.len() - 3]).expect_err("cut");
+        assert!(matches!(&e, StreamError::Invalid(m) if m.contains("header")), "{e}");
     }
 
     #[test]

@@ -200,7 +200,15 @@ mod tests {
     use endo_map::atlas::{AtlasFormat, ChunkTexture};
 
     fn pinhole(w: u32, h: u32, f: f64) -> Intrinsics {
-        Intrinsics { fx: f, fy: f, cx: (f64::from(w) - 1.0) / 2.0, cy: (f64::from(h) - 1.0) / 2.0, width: w, height: h }
+        Intrinsics {
+            fx: f,
+            fy: f,
+            cx: (f64::from(w) - 1.0) / 2.0,
+            cy: (f64::from(h) - 1.0) / 2.0,
+            width: w,
+            height: h,
+            distortion: [0.0; 5],
+        }
     }
 
     /// A square `side` mm across, `z` mm in front of the camera, facing it: two triangles.

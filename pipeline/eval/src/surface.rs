@@ -217,6 +217,7 @@ pub fn truth_surface(
     let (ccx, ccy, r) = (c.cx + c.x0 as f32, c.cy + c.y0 as f32, c.radius);
     let pose = t.world_from_camera.cast::<f32>();
     let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+    let camera = endo_core::camera::CameraModel::from_intrinsics(k);
     for y in (0..h).step_by(step.max(1)) {
         for x in (0..w).step_by(step.max(1)) {
             let d = t.depth_mm.get(y * w + x).copied().unwrap_or(0.0);
@@ -227,7 +228,12 @@ pub fn truth_surface(
             if r > 0.0 && (u - ccx).powi(2) + (v - ccy).powi(2) > r * r {
                 continue;
             }
-            out.push(pose * Point3::new((u - cx) / fx * d, (v - cy) / fy * d, d));
+            let p = if camera.is_distorted() {
+                camera.lift(f64::from(u), f64::from(v), f64::from(d)).cast::<f32>()
+            } else {
+                Point3::new((u - cx) / fx * d, (v - cy) / fy * d, d)
+            };
+            out.push(pose * p);
         }
     }
 }

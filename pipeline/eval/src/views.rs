@@ -72,6 +72,11 @@ pub fn compare(
     threads: usize,
     out: Option<&Path>,
 ) -> Result<Vec<ViewFigures>> {
+    if sim.intrinsics().distortion.iter().any(|&d| d != 0.0) {
+        anyhow::bail!(
+            "the views are drawn through a pinhole; set sim.lens_k1 = sim.lens_k2 = 0 for `mesh-eval --views`"
+        );
+    }
     let chunks = encode::read_glb(glb).context("the map's GLB does not read back")?;
     let mut atlases = Vec::with_capacity(chunks.len());
     for (meta, mesh) in &chunks {

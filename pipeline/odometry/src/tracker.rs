@@ -220,7 +220,7 @@ impl Tracker {
                     "camera.intrinsics = \"source\" but this source gives no intrinsics; set camera.intrinsics = \"config\" and fx, fy, cx, cy".into(),
                 ));
             }
-            self.camera = CameraModel::pinhole(&frame.truth.intrinsics);
+            self.camera = CameraModel::from_intrinsics(&frame.truth.intrinsics);
         }
         self.depth.prepare(frame).map_err(|e| err(e.to_string()))?;
         let crop = frame.crop;

@@ -56,7 +56,7 @@ impl Drop for MapStage {
 fn fill(kf: &mut Keyframe, frame: &Frame, s: &Sources, first_truth: Option<&nalgebra::Isometry3<f64>>) -> bool {
     let (rw, rh) = (frame.raw.width(), frame.raw.height());
     let camera = match s.intrinsics {
-        IntrinsicsSource::Source if frame.truth.valid => CameraModel::pinhole(&frame.truth.intrinsics),
+        IntrinsicsSource::Source if frame.truth.valid => CameraModel::from_intrinsics(&frame.truth.intrinsics),
         IntrinsicsSource::Source => return false,
         // `fov` was resolved to `config` values when the pipeline was built.
         IntrinsicsSource::Config | IntrinsicsSource::Fov => s.camera,

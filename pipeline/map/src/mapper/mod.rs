@@ -296,7 +296,8 @@ mod tests {
         f.raw.set_size(w, h).expect("fits");
         f.pre.set_size(w, h).expect("fits");
         f.truth.valid = true;
-        f.truth.intrinsics = Intrinsics { fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5, width: w, height: h };
+        f.truth.intrinsics =
+            Intrinsics { fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5, width: w, height: h, distortion: [0.0; 5] };
         f.truth.depth_mm.resize((w * h) as usize, depth);
         f.pose.state = TrackState::Tracking;
         f.pose.keyframe = true;

@@ -41,7 +41,8 @@ fn main() -> std::io::Result<()> {
         ..mesh.clone()
     };
     put(dir, "glb", "textured-chunk.glb", &glb(&[(meta, &textured)]).map_err(std::io::Error::other)?)?;
-    put(dir, "frame-stream", "two-frames", &frame_stream()?)?;
+    put(dir, "frame-stream", "two-frames", &frame_stream([0.0; 5])?)?;
+    put(dir, "frame-stream", "two-frames-lens", &frame_stream([-0.3, 0.05, 0.001, -0.002, 0.0])?)?;
     let mut ply = Vec::new();
     write_ply(&mesh, &mut ply)?;
     put(dir, "ply", "binary.ply", &ply)?;
@@ -118,16 +119,17 @@ fn main() -> std::io::Result<()> {
     Ok(())
 }
 
-/// A 4 × 3 frame stream with ground truth and two frames, as `endo-edge hil-sim` writes it.
-fn frame_stream() -> std::io::Result<Vec<u8>> {
+/// A 4 × 3 frame stream with ground truth and two frames, as `endo-edge hil-sim` writes it, for
+/// a lens with `distortion`.
+fn frame_stream(distortion: [f64; 5]) -> std::io::Result<Vec<u8>> {
     use endo_core::frame_stream::{StreamHeader, encode_frame};
-    let h = StreamHeader { source: "seed".into(), width: 4, height: 3, fps: 30.0, ground_truth: true };
+    let h = StreamHeader { source: "seed".into(), width: 4, height: 3, fps: 30.0, ground_truth: true, distortion };
     let mut f = endo_core::frame::Frame::with_capacity(4, 3, 1, true);
     f.raw.set_size(4, 3).map_err(std::io::Error::other)?;
     f.raw.as_bytes_mut().iter_mut().enumerate().for_each(|(i, b)| *b = (i * 9) as u8);
     f.truth.depth_mm = (0..12).map(|i| 40.0 + i as f32).collect();
     f.truth.tool_mask = (0..12).map(|i| if i < 4 { 255 } else { 0 }).collect();
-    f.truth.intrinsics = endo_core::frame::Intrinsics { fx: 3.0, fy: 3.0, cx: 2.0, cy: 1.5, width: 4, height: 3 };
+    f.truth.intrinsics = endo_core::frame::Intrinsics { fx: 3.0, fy: 3.0, cx: 2.0, cy: 1.5, width: 4, height: 3, distortion };
     let mut out = Vec::new();
     h.write_to(&mut out)?;
     let mut buf = Vec::new();
