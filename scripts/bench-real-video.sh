@@ -10,8 +10,9 @@
 #     - `endo-edge photo-eval --gap 3` on the same run;
 #   the real phantom frames (../shared/data): tracked fraction and `photo-eval --gap 3`.
 # Needs numpy and pillow in $PYTHON (default python3; models/requirements.txt pins them).
-# Usage: scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]
-#        (default: the shipped depth network; name your own exports to compare them in one run)
+# Usage: [BASE_CONFIG=FILE] scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]
+#        (default: the shipped depth network; name your own exports to compare them in one run;
+#        BASE_CONFIG, default config/replay-real.toml, is the configuration both replays start from)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seq=${1:?usage: scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]}
@@ -19,6 +20,7 @@ shift
 models=("$@")
 [ ${#models[@]} -gt 0 ] || models=(models/depth/depth-sim-half16-160x120.onnx)
 py=${PYTHON:-python3}
+base=${BASE_CONFIG:-config/replay-real.toml}
 cargo build -q --release -p firmware-app
 bin=target/release/endo-edge
 tmp=$(mktemp -d)
@@ -35,8 +37,8 @@ for model in "${models[@]}"; do
     echo "== $name"
     sed -e "s|^intrinsics = \"fov\".*|intrinsics = \"config\"\nfx = $f\nfy = $f\ncx = $cx\ncy = $cy|" \
         -e 's|^hfov_deg.*||' -e "s|^kind = \"model\"|kind = \"model\"\nmodel = \"$model\"|" \
-        config/replay-real.toml > "$tmp/sinus.toml"
-    sed -e "s|^kind = \"model\"|kind = \"model\"\nmodel = \"$model\"|" config/replay-real.toml > "$tmp/phantom.toml"
+        "$base" > "$tmp/sinus.toml"
+    sed -e "s|^kind = \"model\"|kind = \"model\"\nmodel = \"$model\"|" "$base" > "$tmp/phantom.toml"
     # Your own exports are not in models/MANIFEST.toml: allowed here, with the loader's warning.
     printf '\n[models]\nallow_unlisted = true\n' | tee -a "$tmp/sinus.toml" >> "$tmp/phantom.toml"
     "$bin" depth --config "$tmp/sinus.toml" --images "$tmp/frames" --out "$tmp/depth-$name" | sed 's/^/sinus /'

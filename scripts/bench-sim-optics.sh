@@ -5,9 +5,11 @@
 # same lens taken for a pinhole (its fx, fy, cx, cy in `[camera]`, no distortion); then
 # `mesh-eval` (true depth and poses) for the three, and odometry and render time with motion
 # blur on the fast pan; and odometry with a moving tool (unanchored, and anchored on it). Prints
-# one JSON line per run and Markdown tables at the end.
+# one JSON line per run and Markdown tables at the end. Part `instruments`: the tracker with and
+# without `odometry.exclude_instruments` on a moving tool in both looks, and on the real phantom
+# frames (`config/replay-real.toml`, which has no instruments: what the colour test costs there).
 #
-#   [PARTS="lens mesh blur export tool"] scripts/bench-sim-optics.sh [SECONDS] [K1] [OUT_DIR]
+#   [PARTS="lens mesh blur export tool instruments"] scripts/bench-sim-optics.sh [SECONDS] [K1] [OUT_DIR]
 #
 # Defaults: all parts, 10 s, k1 = -0.3. Not run by CI.
 set -euo pipefail
@@ -33,7 +35,11 @@ variant lens-as-pinhole -e "s/^lens_k1 = 0.0 /lens_k1 = $K1 /" -e 's/^intrinsics
   -e "s/^fx = 0.0 /fx = $fx /" -e "s/^fy = 0.0/fy = $fx/" -e "s/^cx = 0.0/cx = $cx/" -e "s/^cy = 0.0/cy = $cy/"
 variant blur -e 's/^motion_blur = 0.0 /motion_blur = 1.0 /'
 variant tool -e 's/^tool_moves = false /tool_moves = true /'
-PARTS="${PARTS:-lens mesh blur export tool}"
+variant tool-excl -e 's/^tool_moves = false /tool_moves = true /' -e 's/^exclude_instruments = false /exclude_instruments = true /'
+variant surgical-tool -e 's/^tool_moves = false /tool_moves = true /' -e 's/^look = "classic" /look = "surgical" /'
+variant surgical-tool-excl -e 's/^tool_moves = false /tool_moves = true /' -e 's/^look = "classic" /look = "surgical" /' \
+  -e 's/^exclude_instruments = false /exclude_instruments = true /'
+PARTS="${PARTS:-lens mesh blur export tool instruments}"
 part() { [[ " $PARTS " == *" $1 "* ]]; }
 RESULTS="$OUT/results.jsonl"
 : > "$RESULTS"
@@ -58,6 +64,20 @@ if part tool; then
   done
   odo pinhole "pinhole, tool still, anchored on it" slow-survey --anchored
   odo tool "pinhole, tool moving, anchored on it" slow-survey --anchored
+fi
+if part instruments; then
+  for profile in slow-survey fast-pan; do
+    for v in tool tool-excl surgical-tool surgical-tool-excl; do odo "$v" "$v" "$profile"; done
+  done
+  for excl in false true; do
+    if grep -q '^\[odometry\]' config/replay-real.toml; then
+      sed "/^\[odometry\]/a exclude_instruments = $excl" config/replay-real.toml > "$OUT/replay-real-$excl.toml"
+    else
+      { cat config/replay-real.toml; printf '\n[odometry]\nexclude_instruments = %s\n' "$excl"; } > "$OUT/replay-real-$excl.toml"
+    fi
+    line=$($BIN run --config "$OUT/replay-real-$excl.toml" --lockstep --no-publish 2>&1 | grep -E "^tracking:" | tail -n 1)
+    echo "{\"lens\":\"phantom, exclude_instruments = $excl\",\"run\":\"replay\",\"line\":\"${line//\"/}\"}" | tee -a "$RESULTS"
+  done
 fi
 if part mesh; then
   for v in pinhole lens lens-as-pinhole; do
@@ -87,6 +107,9 @@ print("|---|---|---|---|")
 for r in rows:
     if r["run"] == "mesh":
         print(f"| {r['lens']} | {r['chamfer_mm']:.3f} | {r['fscore_1mm']:.3f} | {r['faces']} |")
+for r in rows:
+    if r["run"] == "replay":
+        print(f"{r['lens']}: {r['line']}")
 print("\n| export, fast pan, 2 threads | ms per frame |")
 print("|---|---|")
 for r in rows:

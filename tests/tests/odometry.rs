@@ -335,3 +335,47 @@ fn the_shipped_depth_model_predicts_simulator_depth_to_within_a_fifth() {
     let median = rel[rel.len() / 2];
     assert!(rel.len() > 300 && median < 0.2, "median relative depth error {median} over {} pixels", rel.len());
 }
+
+/// Per-pixel agreement of the colour test with the simulator's tool mask inside the view, over
+/// both looks and several seeds: (share of tool pixels found, share of tissue pixels taken for
+/// an instrument).
+fn instrument_colour_agreement(look: config::SimLook) -> (f64, f64) {
+    use endo_core::image::luma;
+    let (mut tool, mut found, mut tissue, mut wrong) = (0u64, 0u64, 0u64, 0u64);
+    for seed in 1..=6u64 {
+        let mut cfg = Config::default();
+        cfg.sim.seed = seed;
+        cfg.sim.look = look;
+        cfg.sim.tool_moves = true;
+        let sim = hil_sim::Simulator::new(&cfg.sim, 320, 240, 30.0);
+        for seq in [0u64, 50, 100, 150] {
+            let f = sim.render_frame(seq, 1);
+            for (i, px) in f.rgb.chunks_exact(3).enumerate() {
+                if f.depth_mm[i] <= 0.0 {
+                    continue;
+                }
+                let y = luma(px[0], px[1], px[2]);
+                let like =
+                    endo_odometry::features::instrument_like(px[0], px[1], px[2], y, cfg.odometry.specular_level);
+                if f.tool_mask[i] == 255 {
+                    tool += 1;
+                    found += u64::from(like);
+                } else {
+                    tissue += 1;
+                    wrong += u64::from(like);
+                }
+            }
+        }
+    }
+    (found as f64 / tool.max(1) as f64, wrong as f64 / tissue.max(1) as f64)
+}
+
+#[test]
+fn instruments_are_told_from_tissue_by_colour() {
+    for look in [config::SimLook::Classic, config::SimLook::Surgical] {
+        let (recall, false_alarm) = instrument_colour_agreement(look);
+        eprintln!("{look:?}: {recall:.3} of tool pixels found, {false_alarm:.4} of tissue pixels taken");
+        assert!(recall > 0.6, "{look:?}: {recall} of the tool's pixels look like an instrument");
+        assert!(false_alarm < 0.05, "{look:?}: {false_alarm} of the tissue looks like an instrument");
+    }
+}

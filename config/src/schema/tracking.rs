@@ -196,6 +196,11 @@ pub struct OdometryConfig {
     /// Luminance at or above which a pixel is a specular highlight; keypoints within 6 pixels
     /// of one are discarded, 128 to 255. Default 235.
     pub specular_level: u8,
+    /// Drop keypoints on instruments found by colour (grey or black steel, or hues tissue does
+    /// not have), a classical instrument segmentation for video without a tool mask: a
+    /// keypoint is dropped when half or more of the 11×11 pixels around it whose colour can be
+    /// told (neither too dark nor a highlight) look like an instrument. Default false.
+    pub exclude_instruments: bool,
     /// Lowe's ratio test: best distance below this fraction of the second best, 0.5 to 1.
     /// Default 0.8.
     pub ratio: f64,
@@ -240,6 +245,7 @@ impl Default for OdometryConfig {
             fast_threshold: 12,
             grid_cell: 32,
             specular_level: 235,
+            exclude_instruments: false,
             ratio: 0.8,
             max_hamming: 64,
             search_radius_px: 40.0,

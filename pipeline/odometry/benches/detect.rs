@@ -37,6 +37,7 @@ fn main() {
         fast_threshold: o.fast_threshold,
         grid_cell: o.grid_cell,
         specular_level: o.specular_level,
+        instruments: o.exclude_instruments,
     };
     let mut best = Detector::new(params, w, h);
     let mut base = Detector::new(params, w, h).baseline();

@@ -12,7 +12,12 @@
 //! - *low texture*: the threshold drops towards [`MIN_THRESHOLD`]; what is left is judged by
 //!   matching and RANSAC, and a frame without enough support is reported as lost;
 //! - *the scope's round field of view*: corners whose descriptor patch leaves the circle are
-//!   discarded (the dark border's edge is not anatomy).
+//!   discarded (the dark border's edge is not anatomy);
+//! - *instruments* (with [`DetectorParams::instruments`]): corners whose surroundings are mostly
+//!   instrument-coloured are discarded, a classical segmentation by colour: tissue is red-
+//!   dominant and saturated (pink mucosa, dark red liver, yellow fat), while instruments are
+//!   grey or black steel and plastic, or coloured in hues tissue does not have (green to blue
+//!   cartridges and insulation). Instruments move on their own, so they are not the scene.
 //!
 //! A single scale is enough frame to keyframe because keyframes are renewed before the scale
 //! changes much (see the tracker).
@@ -29,6 +34,28 @@ use endo_core::image::{RgbImage, luma};
 pub const PATCH_RADIUS: i32 = 15;
 /// Corners within this many pixels of a specular highlight are discarded.
 pub const SPECULAR_GUARD: i32 = 6;
+/// Half the side of the box around a corner whose pixels decide whether it is on an instrument.
+pub const INSTRUMENT_GUARD: i32 = 5;
+/// Pixels darker than this (luminance) are too dark to tell tissue from an instrument by colour.
+pub const INSTRUMENT_MIN_LUMA: u8 = 24;
+
+/// Whether a pixel's colour can tell tissue from an instrument: neither too dark nor a
+/// highlight (luminance `y` in [`INSTRUMENT_MIN_LUMA`] to `specular_level`).
+#[inline(always)]
+pub fn colour_decides(y: u8, specular_level: u8) -> bool {
+    y >= INSTRUMENT_MIN_LUMA && y < specular_level
+}
+
+/// True for a pixel that looks like an instrument rather than tissue: its colour decides
+/// ([`colour_decides`]), and it is either grey (saturation below 1/5) or of a hue tissue does
+/// not have (green or blue clearly above red; olive and yellow tissue, where green comes close
+/// to red, is not).
+#[inline(always)]
+pub fn instrument_like(r: u8, g: u8, b: u8, y: u8, specular_level: u8) -> bool {
+    let (hi, lo) = (r.max(g).max(b), r.min(g).min(b));
+    colour_decides(y, specular_level)
+        && (u16::from(hi - lo) * 5 < u16::from(hi) || u16::from(g.max(b)) > u16::from(r) + 12)
+}
 /// The FAST threshold never adapts below this (8-bit levels), above sensor noise.
 pub const MIN_THRESHOLD: u8 = 5;
 /// The FAST threshold never adapts above this.
@@ -64,6 +91,8 @@ pub struct DetectorParams {
     pub grid_cell: u32,
     /// Luminance of a specular highlight.
     pub specular_level: u8,
+    /// Drop corners on instrument-coloured surroundings ([`instrument_like`]).
+    pub instruments: bool,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -127,6 +156,10 @@ pub struct Detector {
     tmp: Vec<u16>,
     score: Vec<u16>,
     specular: Vec<u32>,
+    /// Integral images of instrument-like pixels and of pixels whose colour decides (with
+    /// [`DetectorParams::instruments`]).
+    instrument: Vec<u32>,
+    decided: Vec<u32>,
     raw: Vec<Candidate>,
     nms: Vec<Candidate>,
     kept: Vec<Candidate>,
@@ -199,6 +232,12 @@ impl Detector {
             tmp: vec![0; px],
             score: vec![0; px],
             specular: vec![0; (max_w as usize + 1) * (max_h as usize + 1)],
+            instrument: if params.instruments {
+                vec![0; (max_w as usize + 1) * (max_h as usize + 1)]
+            } else {
+                Vec::new()
+            },
+            decided: if params.instruments { vec![0; (max_w as usize + 1) * (max_h as usize + 1)] } else { Vec::new() },
             raw: Vec::with_capacity(MAX_CANDIDATES),
             nms: Vec::with_capacity(MAX_CANDIDATES),
             kept: Vec::with_capacity(MAX_CANDIDATES),
@@ -326,6 +365,23 @@ impl Detector {
                 self.specular[(y + 1) * iw + x + 1] = self.specular[y * iw + x + 1] + run;
             }
         }
+        if self.params.instruments {
+            self.instrument[..iw].fill(0);
+            self.decided[..iw].fill(0);
+            for y in 0..h {
+                let row = img.row(y as u32);
+                let (mut run, mut known) = (0u32, 0u32);
+                self.instrument[(y + 1) * iw] = 0;
+                self.decided[(y + 1) * iw] = 0;
+                for (x, px) in row.chunks_exact(3).enumerate().take(w) {
+                    let luma = self.gray[y * w + x];
+                    run += u32::from(instrument_like(px[0], px[1], px[2], luma, level));
+                    known += u32::from(colour_decides(luma, level));
+                    self.instrument[(y + 1) * iw + x + 1] = self.instrument[y * iw + x + 1] + run;
+                    self.decided[(y + 1) * iw + x + 1] = self.decided[y * iw + x + 1] + known;
+                }
+            }
+        }
     }
 
     /// FAST-9 with a sum-of-excess score and 3×3 non-maximum suppression into `self.raw`.
@@ -382,19 +438,29 @@ impl Detector {
         }
     }
 
-    /// Filters corners by region and highlights and keeps the strongest of each grid cell.
+    /// Filters corners by region, highlights and instruments and keeps the strongest of each
+    /// grid cell.
     fn select(&mut self, w: usize, h: usize, allowed: &impl Fn(f32, f32) -> bool) {
         let cell = self.params.grid_cell.max(1) as usize;
         let cols = w.div_ceil(cell);
         let iw = w + 1;
-        let g = SPECULAR_GUARD as usize;
+        let boxed = |v: &[u32], x: usize, y: usize, g: usize| {
+            let (x0, y0, x1, y1) = (x.saturating_sub(g), y.saturating_sub(g), (x + g + 1).min(w), (y + g + 1).min(h));
+            (v[y1 * iw + x1] + v[y0 * iw + x0] - v[y0 * iw + x1] - v[y1 * iw + x0], (x1 - x0) * (y1 - y0))
+        };
         self.kept.clear();
         for c in &self.nms {
             let (x, y) = (c.x as usize, c.y as usize);
-            let (x0, y0, x1, y1) = (x.saturating_sub(g), y.saturating_sub(g), (x + g + 1).min(w), (y + g + 1).min(h));
-            let sp = &self.specular;
-            let highlights = sp[y1 * iw + x1] + sp[y0 * iw + x0] - sp[y0 * iw + x1] - sp[y1 * iw + x0];
-            if highlights == 0 && allowed(x as f32, y as f32) {
+            let (highlights, _) = boxed(&self.specular, x, y, SPECULAR_GUARD as usize);
+            // On an instrument: of the pixels around the corner whose colour decides, half or
+            // more are instrument-coloured. A box mostly too dark or too bright to tell keeps its
+            // corner only when what can be told is tissue.
+            let on_instrument = self.params.instruments && {
+                let (n, _) = boxed(&self.instrument, x, y, INSTRUMENT_GUARD as usize);
+                let (known, _) = boxed(&self.decided, x, y, INSTRUMENT_GUARD as usize);
+                known > 0 && 2 * n >= known
+            };
+            if highlights == 0 && !on_instrument && allowed(x as f32, y as f32) {
                 self.kept.push(Candidate { cell: ((y / cell) * cols + x / cell) as u32, ..*c });
             }
         }
@@ -645,7 +711,7 @@ mod tests {
     use super::*;
 
     fn params() -> DetectorParams {
-        DetectorParams { max_features: 300, fast_threshold: 12, grid_cell: 32, specular_level: 235 }
+        DetectorParams { max_features: 300, fast_threshold: 12, grid_cell: 32, specular_level: 235, instruments: false }
     }
 
     /// A textured test image: a smooth random field of blobs.
@@ -774,6 +840,42 @@ mod tests {
         // The square covers 100..140; the guard is 6 px, sub-pixel offsets up to 0.5 px.
         let near = kp.iter().filter(|k| k.x > 94.5 && k.x < 145.5 && k.y > 94.5 && k.y < 145.5).count();
         assert_eq!(near, 0, "no keypoint next to the highlight");
+    }
+
+    #[test]
+    fn instrument_coloured_surroundings_exclude_keypoints_when_asked() {
+        // The same texture, tinted as tissue (pink) on the left, as steel (grey) in the middle
+        // and as a cartridge (teal) on the right.
+        let mut img = texture(330, 240, (0, 0));
+        for (i, px) in img.as_bytes_mut().chunks_exact_mut(3).enumerate() {
+            let (x, g) = (i % 330, f32::from(px[0]));
+            let tint = match x {
+                0..110 => [1.0, 0.62, 0.55],
+                110..220 => [0.96, 0.97, 1.0],
+                _ => [0.35, 0.95, 0.85],
+            };
+            for c in 0..3 {
+                px[c] = (g * tint[c]).min(255.0) as u8;
+            }
+        }
+        let (mut kp, mut ds) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        let mut keep = Detector::new(params(), 330, 240);
+        keep.detect(&img, |_, _| true, &mut kp, &mut ds);
+        let thirds =
+            |kp: &[Keypoint]| [0.0, 110.0, 220.0].map(|x0| kp.iter().filter(|k| k.x >= x0 && k.x < x0 + 110.0).count());
+        let all = thirds(&kp);
+        assert!(all.iter().all(|&n| n > 20), "keypoints everywhere without the test: {all:?}");
+        let mut drop = Detector::new(DetectorParams { instruments: true, ..params() }, 330, 240);
+        drop.detect(&img, |_, _| true, &mut kp, &mut ds);
+        let some = thirds(&kp);
+        assert!(some[0] > 20, "the tissue keeps its keypoints: {some:?}");
+        // Within the guard of the tissue's edge a corner's box is mostly tissue; beyond, none.
+        let deep = kp.iter().filter(|k| k.x > 110.0 + INSTRUMENT_GUARD as f32 + 1.0).count();
+        let where_: Vec<_> = kp.iter().filter(|k| k.x > 116.0).map(|k| (k.x as i32, k.y as i32)).collect();
+        assert_eq!(deep, 0, "no keypoint on the instruments: {some:?} {where_:?}");
+        assert!(instrument_like(40, 42, 45, 41, 235) && instrument_like(60, 200, 170, 150, 235));
+        assert!(!instrument_like(200, 110, 100, 135, 235) && !instrument_like(150, 140, 60, 135, 235));
+        assert!(!instrument_like(10, 10, 10, 10, 235) && !instrument_like(250, 250, 250, 250, 235), "dark and glare");
     }
 
     #[test]

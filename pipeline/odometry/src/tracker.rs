@@ -151,6 +151,7 @@ impl Tracker {
             fast_threshold: cfg.fast_threshold,
             grid_cell: cfg.grid_cell,
             specular_level: cfg.specular_level,
+            instruments: cfg.exclude_instruments,
         };
         let reference = || Reference {
             feats: Features::with_capacity(n),
