@@ -254,6 +254,20 @@ struct RowScratch {
     wall_dir: [Vector3<f32>; MAX_WIDTH],
 }
 
+impl RowScratch {
+    fn new() -> Self {
+        RowScratch {
+            above: [0f32; MAX_WIDTH],
+            above2: [0f32; MAX_WIDTH],
+            radiance: [[0f32; 3]; MAX_WIDTH],
+            vigs: [0f32; MAX_WIDTH],
+            wall_x: [0u16; MAX_WIDTH],
+            wall_guess: [0f32; MAX_WIDTH],
+            wall_dir: [Vector3::<f32>::zeros(); MAX_WIDTH],
+        }
+    }
+}
+
 /// `[f(0), f(1), f(2), f(3)]`, inlined (array `map` is not, in these loops).
 #[inline(always)]
 fn map4<T>(f: impl Fn(usize) -> T) -> [T; 4] {
@@ -355,15 +369,7 @@ impl<'s> Renderer<'s> {
             self.render_rows_blurred(view, rays, y0, rows, target, &v, shutter);
             return;
         }
-        let mut sc = RowScratch {
-            above: [0f32; MAX_WIDTH],
-            above2: [0f32; MAX_WIDTH],
-            radiance: [[0f32; 3]; MAX_WIDTH],
-            vigs: [0f32; MAX_WIDTH],
-            wall_x: [0u16; MAX_WIDTH],
-            wall_guess: [0f32; MAX_WIDTH],
-            wall_dir: [Vector3::<f32>::zeros(); MAX_WIDTH],
-        };
+        let mut sc = RowScratch::new();
         for row in 0..rows {
             let y = y0 + row;
             if y.is_multiple_of(GUESS_BLOCK) {
@@ -425,15 +431,7 @@ impl<'s> Renderer<'s> {
         let subs: Vec<ViewSetup<'_>> =
             shutter.samples().iter().map(|(p, t)| self.setup(view, rays, p, *t, mid.gain)).collect();
         let middle = subs.len() / 2;
-        let mut sc = Box::new(RowScratch {
-            above: [0f32; MAX_WIDTH],
-            above2: [0f32; MAX_WIDTH],
-            radiance: [[0f32; 3]; MAX_WIDTH],
-            vigs: [0f32; MAX_WIDTH],
-            wall_x: [0u16; MAX_WIDTH],
-            wall_guess: [0f32; MAX_WIDTH],
-            wall_dir: [Vector3::<f32>::zeros(); MAX_WIDTH],
-        });
+        let mut sc = Box::new(RowScratch::new());
         let w = mid.w;
         // Each sub-exposure's guesses from the rows above, swapped into the scratch for its pass.
         let mut guesses = vec![(vec![0f32; w], vec![0f32; w]); subs.len()];
