@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Depth, tracking and geometry on real video, for each depth network given, in one command:
+# Depth, tracking and geometry on real video, for each depth estimator given, in one command:
 #   sinus endoscopy with structure from motion (DenseDescriptorLearning-Pytorch at c50cbf1,
 #   models/MANIFEST.toml; fetch it yourself and pass its sequence folder):
 #     - `endo-edge depth` -> AbsRel at the SfM points after per-frame median scaling, beside a
@@ -10,15 +10,17 @@
 #     - `endo-edge photo-eval --gap 3` on the same run;
 #   the real phantom frames (../shared/data): tracked fraction and `photo-eval --gap 3`.
 # Needs numpy and pillow in $PYTHON (default python3; models/requirements.txt pins them).
-# Usage: [BASE_CONFIG=FILE] scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]
-#        (default: the shipped depth network; name your own exports to compare them in one run;
-#        BASE_CONFIG, default config/replay-real.toml, is the configuration both replays start from)
+# Usage: [BASE_CONFIG=FILE] scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [shading|MODEL.onnx ...]
+#        (default: `shading`, the light's fall-off of BASE_CONFIG's [depth], then the shipped depth
+#        network; name your own exports to compare them in one run; BASE_CONFIG, default
+#        config/replay-real.toml, is the configuration every replay starts from: a network
+#        replaces its `[depth] kind` with "model" and nothing else)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seq=${1:?usage: scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]}
 shift
 models=("$@")
-[ ${#models[@]} -gt 0 ] || models=(models/depth/depth-sim-half16-160x120.onnx)
+[ ${#models[@]} -gt 0 ] || models=(shading models/depth/depth-sim-half16-160x120.onnx)
 py=${PYTHON:-python3}
 base=${BASE_CONFIG:-config/replay-real.toml}
 cargo build -q --release -p firmware-app
@@ -33,12 +35,18 @@ read -r f cx cy < <(head -3 "$seq/camera_intrinsics_per_view" | tr '\n' ' '; ech
 phantom=../shared/data/phantom-bowel-320x240
 
 for model in "${models[@]}"; do
-    name=$(basename "$model" .onnx)
+    if [ "$model" = shading ]; then
+        name=shading
+        depth_sed=(-e "s|^kind = \"model\".*|kind = \"shading\"|")   # the [depth] table's kinds
+    else
+        name=$(basename "$model" .onnx)
+        depth_sed=(-e "s#^kind = \"\(shading\|model\)\".*#kind = \"model\"\nmodel = \"$model\"#")
+    fi
     echo "== $name"
     sed -e "s|^intrinsics = \"fov\".*|intrinsics = \"config\"\nfx = $f\nfy = $f\ncx = $cx\ncy = $cy|" \
-        -e 's|^hfov_deg.*||' -e "s|^kind = \"model\"|kind = \"model\"\nmodel = \"$model\"|" \
-        "$base" > "$tmp/sinus.toml"
-    sed -e "s|^kind = \"model\"|kind = \"model\"\nmodel = \"$model\"|" "$base" > "$tmp/phantom.toml"
+        -e 's|^hfov_deg.*||' "${depth_sed[@]}" "$base" > "$tmp/sinus.toml"
+    sed "${depth_sed[@]}" "$base" > "$tmp/phantom.toml"
+    grep -A1 '^\[depth\]' "$tmp/phantom.toml" | tail -n 1 | sed 's/^/config: /'
     # Your own exports are not in models/MANIFEST.toml: allowed here, with the loader's warning.
     printf '\n[models]\nallow_unlisted = true\n' | tee -a "$tmp/sinus.toml" >> "$tmp/phantom.toml"
     "$bin" depth --config "$tmp/sinus.toml" --images "$tmp/frames" --out "$tmp/depth-$name" | sed 's/^/sinus /'

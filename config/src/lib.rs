@@ -212,6 +212,24 @@ mod tests {
     }
 
     #[test]
+    fn shading_depth_and_its_settings_are_checked() {
+        let cfg = Config::from_toml_str(
+            "t.toml",
+            "[pipeline]\npool_frames = 20\n[depth]\nkind = \"shading\"\nshading_exponent = 0.3\n",
+        )
+        .expect("valid");
+        assert_eq!((cfg.depth.kind, cfg.depth.shading_exponent), (DepthKind::Shading, 0.3));
+        assert!(cfg.depth.kind.has_stage() && DepthKind::Model.has_stage() && !DepthKind::Truth.has_stage());
+        assert_eq!(
+            err("[depth]\nshading_exponent = 0\n"),
+            "t.toml: key `depth.shading_exponent` = 0 is out of range; allowed: 0.01 to 1"
+        );
+        assert!(err("[depth]\nshading_blur = 0.5\n").contains("`depth.shading_blur` = 0.5"));
+        let e = err("[depth]\nkind = \"sfs\"\n");
+        assert!(e.contains("`depth.kind`") && e.contains("shading"), "{e}");
+    }
+
+    #[test]
     fn out_of_range_names_key_value_and_range() {
         let e = err("[pipeline]\npool_frames = 1000\n");
         assert_eq!(e, "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64");

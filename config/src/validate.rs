@@ -91,7 +91,7 @@ fn pipeline(cfg: &Config, p: &mut Problems) {
     let odo = cfg.odometry.enabled;
     let parts = [
         (true, pl.rings.capture.capacity),
-        (odo && cfg.depth.kind == DepthKind::Model, pl.rings.depth.capacity),
+        (odo && cfg.depth.kind.has_stage(), pl.rings.depth.capacity),
         (odo, pl.rings.track.capacity),
         (cfg.enhancer.kind != EnhancerKind::None, pl.rings.enhance.capacity),
         (odo && cfg.map.enabled, pl.rings.map.capacity),
@@ -167,6 +167,8 @@ fn odometry(cfg: &Config, p: &mut Problems) {
     p.range("depth.min_mm", d.min_mm, 0.0, 100_000.0);
     p.range("depth.max_mm", d.max_mm, d.min_mm.max(0.0) + 1e-6, 1_000_000.0);
     p.range("depth.model_rel_error", d.model_rel_error, 0.0, 0.5);
+    p.range("depth.shading_exponent", d.shading_exponent, 0.01, 1.0);
+    p.range("depth.shading_blur", d.shading_blur, 0.0, 0.2);
     let o = &cfg.odometry;
     p.range("odometry.max_features", o.max_features, 32, MAX_FEATURES);
     p.range("odometry.fast_threshold", o.fast_threshold, 3, 80);

@@ -900,8 +900,6 @@ fn phantom_dir() -> PathBuf {
 fn depth_writes_one_map_per_frame_and_names_a_missing_or_corrupt_model() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let out_dir = tmp.path().join("depth");
-    let out = bin().args(["depth", "--images"]).arg(phantom_dir()).arg("--out").arg(&out_dir).output().expect("runs");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let mut frames: Vec<String> = std::fs::read_dir(phantom_dir())
         .expect("phantom")
         .filter_map(|e| e.ok()?.file_name().into_string().ok())
@@ -909,14 +907,38 @@ fn depth_writes_one_map_per_frame_and_names_a_missing_or_corrupt_model() {
         .collect();
     frames.sort();
     assert_eq!(frames.len(), 50);
-    for name in &frames {
-        let img = image::open(out_dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let image::DynamicImage::ImageLuma16(d) = img else { panic!("{name}: not 16-bit grey") };
-        assert_eq!(d.dimensions(), (320, 240), "{name}");
-        // The phantom is lit to its edges (no scope border): the field of view is the frame.
-        let valid: Vec<f64> = d.as_raw().iter().filter(|&&v| v > 0).map(|&v| f64::from(v) / 100.0).collect();
-        assert!(valid.len() as f64 > 0.9 * 320.0 * 240.0, "{name}: {} pixels with depth", valid.len());
-        assert!(valid.iter().all(|&mm| (1.0..=500.0).contains(&mm)), "{name}: depth outside depth.min_mm..max_mm");
+    // config/replay-real.toml's depth (the light's fall-off), then the shipped network by name.
+    let network = "models/depth/depth-sim-half16-160x120.onnx";
+    for (model, says) in [(None, "the light's fall-off"), (Some(network), network)] {
+        let _ = std::fs::remove_dir_all(&out_dir);
+        let mut cmd = bin();
+        cmd.args(["depth", "--images"]).arg(phantom_dir()).arg("--out").arg(&out_dir);
+        if let Some(m) = model {
+            cmd.args(["--model", m]);
+        }
+        let out = cmd.output().expect("runs");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(stdout.contains("50 maps written") && stdout.contains(says), "{stdout}");
+        let mut medians = Vec::new();
+        for name in &frames {
+            let img = image::open(out_dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let image::DynamicImage::ImageLuma16(d) = img else { panic!("{name}: not 16-bit grey") };
+            assert_eq!(d.dimensions(), (320, 240), "{name}");
+            // The phantom is lit to its edges (no scope border): the field of view is the frame.
+            let mut valid: Vec<f64> = d.as_raw().iter().filter(|&&v| v > 0).map(|&v| f64::from(v) / 100.0).collect();
+            assert!(valid.len() as f64 > 0.9 * 320.0 * 240.0, "{name}: {} pixels with depth", valid.len());
+            assert!(valid.iter().all(|&mm| (1.0..=500.0).contains(&mm)), "{name}: depth outside depth.min_mm..max_mm");
+            valid.sort_by(f64::total_cmp);
+            medians.push(valid[valid.len() / 2]);
+            // Depth, not a constant: the far and near tenths of the frame differ.
+            let (near, far) = (valid[valid.len() / 10], valid[valid.len() * 9 / 10]);
+            assert!(far > 1.1 * near, "{name}: depth from {near} to {far} mm");
+        }
+        if model.is_none() {
+            // The shading's scale: the median brightness at depth.scale_mm (60 mm in the file).
+            assert!(medians.iter().all(|m| (m - 60.0).abs() < 3.0), "{medians:?}");
+        }
     }
     // A missing model and a corrupt one: exit 2, the file named, nothing written.
     let bad = tmp.path().join("corrupt.onnx");

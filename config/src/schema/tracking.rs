@@ -94,6 +94,18 @@ pub enum DepthKind {
     Truth,
     /// A monocular depth network in ONNX run by tract (contract in docs/depth-model.md).
     Model,
+    /// Depth from the light's fall-off: the scope's light is at the lens, so nearer tissue is
+    /// brighter. Smoothed linear luminance relative to the frame's median, raised to
+    /// `-shading_exponent`, times `scale_mm` (docs/depth-model.md, "Depth from the light").
+    Shading,
+}
+
+impl DepthKind {
+    /// Whether this kind computes a depth map per frame in a `depth` stage of its own (the
+    /// network and the shading do; ground truth comes with the frame).
+    pub fn has_stage(self) -> bool {
+        matches!(self, Self::Model | Self::Shading)
+    }
 }
 
 /// What a depth network's output means.
@@ -110,7 +122,7 @@ pub enum DepthOutput {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DepthConfig {
-    /// `truth` or `model`. Default `truth`.
+    /// `truth`, `model` or `shading`. Default `truth`.
     pub kind: DepthKind,
     /// ONNX file of the depth network, for `model`. Default
     /// `models/depth/depth-sim-half16-160x120.onnx`.
@@ -118,14 +130,22 @@ pub struct DepthConfig {
     /// `depth` or `inverse-depth`. Default `depth`.
     pub output: DepthOutput,
     /// Millimetres per output unit (the configured metric scale), 0.001 to 100000. Default 100.
+    /// For `shading`, the depth of a pixel as bright as the frame's median.
     pub scale_mm: f64,
     /// Depths outside `min_mm`..`max_mm` are treated as unknown. Defaults 1 and 500.
     pub min_mm: f64,
     /// Largest valid depth in millimetres.
     pub max_mm: f64,
     /// Expected relative error of the network's depth, 0 to 0.5, added to
-    /// `odometry.inlier_rel` for `model` (ground truth has none). Default 0.05.
+    /// `odometry.inlier_rel` for `model` and `shading` (ground truth has none). Default 0.05.
     pub model_rel_error: f64,
+    /// For `shading`: depth ∝ (linear luminance)^-exponent, 0.01 to 1. The inverse-square law
+    /// alone gives 0.5; albedo, the surface's slant and the camera's tone curve make the best
+    /// value smaller. Default 0.2 (fitted on real sinus endoscopy, docs/depth-model.md).
+    pub shading_exponent: f64,
+    /// For `shading`: the smoothing of the luminance, a Gaussian's sigma as a fraction of the
+    /// frame's width, 0 to 0.2 (albedo detail such as vessels is not depth). Default 0.025.
+    pub shading_blur: f64,
 }
 
 impl Default for DepthConfig {
@@ -138,6 +158,8 @@ impl Default for DepthConfig {
             min_mm: 1.0,
             max_mm: 500.0,
             model_rel_error: 0.05,
+            shading_exponent: 0.2,
+            shading_blur: 0.025,
         }
     }
 }

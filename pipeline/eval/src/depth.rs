@@ -1,5 +1,6 @@
 //! `endo-edge depth`: the depth network of `[depth]` (or `--model`) on a folder of frames, one
-//! 16-bit PNG per frame (docs/depth-model.md, "Depth maps on disk").
+//! 16-bit PNG per frame (docs/depth-model.md, "Depth maps on disk"); with `depth.kind =
+//! "shading"` in the configuration (and no `--model`), depth from the light's fall-off instead.
 //!
 //! Each output has the input's stem and resolution; a value is depth in units of 0.01 mm
 //! (`value / 100` = millimetres, at most 655.34 mm), 0 where there is none: outside the
@@ -11,8 +12,9 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use config::{Config, DepthOutput, FovMode};
+use config::{Config, DepthKind, DepthOutput, FovMode};
 use endo_core::image::RgbImage;
+use endo_odometry::ShadingDepth;
 use models::DepthNet;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -30,7 +32,8 @@ pub struct DepthArgs {
     /// Output folder (created): one 16-bit PNG per frame, same stem.
     #[arg(long)]
     out: PathBuf,
-    /// The depth network (ONNX); default `depth.model` of the configuration.
+    /// The depth network (ONNX); default `depth.model` of the configuration. Naming one runs
+    /// the network even where the configuration says `depth.kind = "shading"`.
     #[arg(long)]
     model: Option<PathBuf>,
     /// Configuration whose `[depth]` (output kind, scale, range) and `[preprocess.fov]` apply.
@@ -164,6 +167,33 @@ fn decode(path: &Path) -> Result<RgbImage> {
     Ok(frame)
 }
 
+/// What computes the maps.
+enum Estimator {
+    Net(DepthNet),
+    Shading(ShadingDepth),
+}
+
+impl Estimator {
+    /// The depth of `frame` in millimetres into `mm` (0 where none), and the map's size.
+    fn run(&mut self, frame: &RgbImage, cfg: &config::DepthConfig, mm: &mut Vec<f32>) -> Result<(u32, u32)> {
+        let (w, h) = (frame.width(), frame.height());
+        match self {
+            Self::Net(net) => {
+                let out = net.run(frame.as_bytes(), w, h)?;
+                to_millimetres(out, cfg, mm);
+                Ok(net.size())
+            }
+            Self::Shading(s) => {
+                s.compute(frame.as_bytes(), w, h)?;
+                let (lo, hi) = (cfg.min_mm as f32, cfg.max_mm as f32);
+                mm.clear();
+                mm.extend(s.map().iter().map(|&d| if d.is_finite() && d >= lo && d <= hi { d } else { 0.0 }));
+                Ok(s.size())
+            }
+        }
+    }
+}
+
 /// Writes one depth PNG per frame of `--images`; a frame that cannot be read is named and the
 /// others are still written (exit 1 at the end).
 pub fn depth(args: DepthArgs) -> Result<ExitCode> {
@@ -176,13 +206,18 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
     if same(&args.images, &args.out) {
         bail!("--out {}: is the --images folder; the depth maps would replace the frames", args.out.display());
     }
-    let mut net = DepthNet::load(&cfg.depth.model)?;
-    if *net.verified() == models::manifest::Verified::Unlisted && !cfg.models.allow_unlisted {
-        bail!(
-            "model file {}: not listed in a MANIFEST.toml beside it (set models.allow_unlisted = true to use it anyway)",
-            cfg.depth.model.display()
-        );
-    }
+    let mut estimator = if cfg.depth.kind == DepthKind::Shading && args.model.is_none() {
+        Estimator::Shading(ShadingDepth::new(&cfg.depth))
+    } else {
+        let net = DepthNet::load(&cfg.depth.model)?;
+        if *net.verified() == models::manifest::Verified::Unlisted && !cfg.models.allow_unlisted {
+            bail!(
+                "model file {}: not listed in a MANIFEST.toml beside it (set models.allow_unlisted = true to use it anyway)",
+                cfg.depth.model.display()
+            );
+        }
+        Estimator::Net(net)
+    };
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out {}: cannot create", args.out.display()))?;
     let (mut written, mut failed, mut ms) = (0usize, 0usize, Vec::with_capacity(files.len()));
     let (mut mm, mut points) = (Vec::new(), Vec::new());
@@ -198,11 +233,10 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
         };
         let (w, h) = (frame.width(), frame.height());
         let t0 = Instant::now();
-        let out = net.run(frame.as_bytes(), w, h)?;
+        let size = estimator.run(&frame, &cfg.depth, &mut mm).with_context(|| format!("{}", file.display()))?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
-        to_millimetres(out, &cfg.depth, &mut mm);
         let fov = field_of_view(&cfg, &frame, &mut points);
-        let values = depth_png_values(&mm, net.size(), (w, h), fov);
+        let values = depth_png_values(&mm, size, (w, h), fov);
         valid_fraction += values.iter().filter(|&&v| v > 0).count() as f64 / values.len().max(1) as f64;
         let stem = file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let path = args.out.join(format!("{stem}.png"));
@@ -213,13 +247,20 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
     }
     ms.sort_by(f64::total_cmp);
     let median = ms.get(ms.len() / 2).copied().unwrap_or(0.0);
+    let what = match &estimator {
+        Estimator::Net(net) => format!("{} x {} network", net.size().0, net.size().1),
+        Estimator::Shading(s) => format!("{} x {} shading map", s.size().0, s.size().1),
+    };
+    let source = match &estimator {
+        Estimator::Net(_) => format!("model {}", cfg.depth.model.display()),
+        Estimator::Shading(_) => {
+            format!("the light's fall-off (exponent {}, blur {})", cfg.depth.shading_exponent, cfg.depth.shading_blur)
+        }
+    };
     println!(
-        "depth: {written} maps written to {} ({} x {} network, {median:.1} ms per frame median, {:.1}% of pixels with depth), model {}",
+        "depth: {written} maps written to {} ({what}, {median:.1} ms per frame median, {:.1}% of pixels with depth), {source}",
         args.out.display(),
-        net.size().0,
-        net.size().1,
         100.0 * valid_fraction / written.max(1) as f64,
-        cfg.depth.model.display()
     );
     if failed > 0 {
         eprintln!("error: {failed} of {} frames could not be read (named above)", files.len());

@@ -33,6 +33,8 @@ pub enum DepthArg {
     Gt,
     /// The depth network of `[depth]` (`odo-eval --model` names another file).
     Model,
+    /// Depth from the light's fall-off (`depth.kind = "shading"` with the file's settings).
+    Shading,
 }
 
 /// The configuration of an evaluation run: the file's, on the simulator (profile, seed) in
@@ -56,6 +58,7 @@ pub fn sim_run_config(
     cfg.depth.kind = match depth {
         DepthArg::Gt => config::DepthKind::Truth,
         DepthArg::Model => config::DepthKind::Model,
+        DepthArg::Shading => config::DepthKind::Shading,
     };
     Ok(cfg)
 }

@@ -4,7 +4,7 @@ use crate::DepthArg;
 use crate::trajectory::{PosePair, TrajectoryErrors, trajectory_errors};
 use anyhow::{Context, Result};
 use clap::Args;
-use config::{AnchorMode, Config, DepthKind, EnhancerKind, MotionProfile};
+use config::{AnchorMode, Config, EnhancerKind, MotionProfile};
 use endo_core::stats::{PipelineReport, StageReport};
 use endo_graph::prelude::*;
 use nalgebra::Isometry3;
@@ -65,7 +65,7 @@ fn configure(args: &OdoEvalArgs) -> Result<Config> {
     if let Some(m) = &args.model {
         cfg.depth.model = m.clone();
     }
-    if cfg.depth.kind == DepthKind::Model {
+    if cfg.depth.kind.has_stage() {
         // The depth stage adds a ring and a stage.
         cfg.pipeline.pool_frames = cfg.pipeline.pool_frames.max(16);
     }
@@ -243,7 +243,7 @@ impl std::fmt::Display for Summary<'_> {
         if let Some(d) = self.depth {
             writeln!(
                 f,
-                "  depth network  p50 {:.2} ms, p99 {:.2} ms per frame (its own stage, beside the tracker)",
+                "  depth stage    p50 {:.2} ms, p99 {:.2} ms per frame (its own stage, beside the tracker)",
                 ms(d.latency_us.p50),
                 ms(d.latency_us.p99)
             )?;
@@ -314,5 +314,6 @@ fn depth_name(d: DepthArg) -> &'static str {
     match d {
         DepthArg::Gt => "gt",
         DepthArg::Model => "model",
+        DepthArg::Shading => "shading",
     }
 }

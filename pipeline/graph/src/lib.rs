@@ -173,9 +173,9 @@ pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> 
     Ok(StandardPipeline { builder: b, tracking, mapping })
 }
 
-/// The tracker's depth: with `depth.kind = "model"` the network in a `depth` stage of its own
-/// (so inference and tracking overlap) and the tracker reading the map it leaves in the frame;
-/// with `"truth"` the simulator's depth.
+/// The tracker's depth: with `depth.kind = "model"` (the network) or `"shading"` (the light's
+/// fall-off) a `depth` stage of its own (so it and tracking overlap) and the tracker reading the
+/// map it leaves in the frame; with `"truth"` the simulator's depth.
 fn depth_stage(
     cfg: &config::Config,
     mut b: PipelineBuilder,
@@ -185,21 +185,18 @@ fn depth_stage(
         return Err(GraphError::IntrinsicsUnknown);
     }
     let rings = &cfg.pipeline.rings;
-    let depth: Box<dyn DepthProvider> = match cfg.depth.kind {
+    let source: Box<dyn endo_odometry::DepthMapSource> = match cfg.depth.kind {
+        DepthKind::Truth => return Ok((b, endo_odometry::depth::provider(&cfg.depth, truth)?)),
         DepthKind::Model => {
             let model = endo_odometry::ModelDepth::new(&cfg.depth)?;
             check_listed(cfg, "depth.model", &cfg.depth.model, model.verified())?;
-            let stage = endo_odometry::DepthStage::new(model);
-            b = b.depth_pixels(stage.map_pixels()).stage(
-                "depth",
-                rings.depth.capacity,
-                rings.depth.when_full,
-                Box::new(stage),
-            );
-            Box::new(endo_odometry::FrameDepth::new(&cfg.depth))
+            Box::new(model)
         }
-        DepthKind::Truth => endo_odometry::depth::provider(&cfg.depth, truth)?,
+        DepthKind::Shading => Box::new(endo_odometry::ShadingDepth::new(&cfg.depth)),
     };
+    let stage = endo_odometry::DepthStage::new(source);
+    b = b.depth_pixels(stage.map_pixels()).stage("depth", rings.depth.capacity, rings.depth.when_full, Box::new(stage));
+    let depth: Box<dyn DepthProvider> = Box::new(endo_odometry::FrameDepth::new(&cfg.depth));
     Ok((b, depth))
 }
 

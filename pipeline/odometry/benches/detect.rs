@@ -7,6 +7,7 @@
 
 use config::Config;
 use endo_core::image::RgbImage;
+use endo_odometry::ShadingDepth;
 use endo_odometry::features::{Detector, DetectorParams};
 use hil_sim::Simulator;
 use std::time::Instant;
@@ -15,6 +16,27 @@ fn summary(mut ms: Vec<f64>) -> String {
     ms.sort_by(f64::total_cmp);
     let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
     format!("median {:6.2} ms  p99 {:6.2} ms  max {:6.2} ms  (n = {})", q(0.5), q(0.99), q(1.0), ms.len())
+}
+
+/// Times `a` and `b` on every frame in turn, in two passes: the first lets both thresholds adapt
+/// to the frames, the second is timed. Milliseconds of each, and the keypoints kept when timed.
+fn in_turn(frames: &[RgbImage], a: &mut Detector, b: &mut Detector) -> (Vec<f64>, Vec<f64>, usize) {
+    let (mut kp, mut ds) = (Vec::new(), Vec::new());
+    let (mut ta, mut tb, mut kept) = (Vec::new(), Vec::new(), 0usize);
+    for pass in 0..2 {
+        for img in frames {
+            for (det, times) in [(&mut *a, &mut ta), (&mut *b, &mut tb)] {
+                let t0 = Instant::now();
+                det.detect(img, |_, _| true, &mut kp, &mut ds);
+                let ms = t0.elapsed().as_secs_f64() * 1e3;
+                if pass == 1 {
+                    times.push(ms);
+                    kept += kp.len();
+                }
+            }
+        }
+    }
+    (ta, tb, kept)
 }
 
 fn main() {
@@ -46,24 +68,32 @@ fn main() {
         o.max_features,
         best.instruction_set().name()
     );
-    let (mut kp, mut ds) = (Vec::with_capacity(o.max_features), Vec::with_capacity(o.max_features));
-    let (mut t_best, mut t_base) = (Vec::new(), Vec::new());
-    let mut kept = 0usize;
-    // Two passes: the first lets both thresholds adapt to the frames, the second is timed.
-    for pass in 0..2 {
-        for img in &frames {
-            for (det, times) in [(&mut best, &mut t_best), (&mut base, &mut t_base)] {
-                let t0 = Instant::now();
-                det.detect(img, |_, _| true, &mut kp, &mut ds);
-                let ms = t0.elapsed().as_secs_f64() * 1e3;
-                if pass == 1 {
-                    times.push(ms);
-                    kept += kp.len();
-                }
-            }
-        }
-    }
+    let (t_best, t_base, kept) = in_turn(&frames, &mut best, &mut base);
     println!("  {:<9} {}", best.instruction_set().name(), summary(t_best));
     println!("  {:<9} {}", "baseline", summary(t_base));
     println!("  keypoints per frame (mean over both): {:.0}", kept as f64 / (2 * frames.len()) as f64);
+
+    // The default detector and the one that drops instruments by colour, in turn.
+    let mut plain = Detector::new(params, w, h);
+    let mut instr = Detector::new(DetectorParams { instruments: true, ..params }, w, h);
+    let (t_plain, t_instr, _) = in_turn(&frames, &mut plain, &mut instr);
+    println!("detect + describe, exclude_instruments off and on, in turn:");
+    println!("  {:<9} {}", "off", summary(t_plain));
+    println!("  {:<9} {}", "on", summary(t_instr));
+
+    // Depth from the light's fall-off on the same frames.
+    let mut shading = ShadingDepth::new(&cfg.depth);
+    let mut t_shading = Vec::new();
+    for pass in 0..2 {
+        for img in &frames {
+            let t0 = Instant::now();
+            shading.compute(img.as_bytes(), w, h).expect("a whole frame");
+            if pass == 1 {
+                t_shading.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    let (mw, mh) = shading.size();
+    println!("shading depth ({mw}x{mh} map), {w}x{h}:");
+    println!("  {:<9} {}", "shading", summary(t_shading));
 }

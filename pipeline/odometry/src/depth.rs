@@ -3,7 +3,11 @@
 //! - [`TruthDepth`]: the simulator's ground truth, the oracle for evaluation;
 //! - [`ModelDepth`]: a monocular network run by tract ([`models::DepthNet`]), its output turned
 //!   into millimetres by the configured metric scale (`depth.scale_mm`; `depth.output` says
-//!   whether the network predicts depth or inverse depth).
+//!   whether the network predicts depth or inverse depth);
+//! - [`ShadingDepth`](crate::shading::ShadingDepth): depth from the light's fall-off.
+//!
+//! The network and the shading compute a map per frame ([`DepthMapSource`]), in a
+//! [`DepthStage`] of their own; the tracker then reads the map in the frame ([`FrameDepth`]).
 //!
 //! Both refuse depth at discontinuities (a keypoint on a tool edge would otherwise be lifted
 //! half onto the tool, half onto the wall behind it): the 3×3 neighbourhood must be valid and
@@ -76,7 +80,7 @@ pub fn sample_smooth(map: &[f32], w: usize, h: usize, x: f32, y: f32, min: f32, 
 /// Depth at raw-frame pixel `(u, v)` of a `fw × fh` frame from a `w × h` map covering the whole
 /// frame (a network's output), with the edge check of [`sample_smooth`] at 5 %.
 #[allow(clippy::too_many_arguments)]
-fn sample_scaled(
+pub(crate) fn sample_scaled(
     map: &[f32],
     (w, h): (u32, u32),
     (fw, fh): (u32, u32),
@@ -198,41 +202,67 @@ impl DepthProvider for ModelDepth {
     }
 }
 
-impl ModelDepth {
-    /// Copies the last map into `frame.depth` (for the depth stage). False when the frame's
-    /// buffer is too small.
-    pub fn write_into(&self, frame: &mut Frame) -> bool {
-        let n = self.map.len();
-        let d = &mut frame.depth;
-        if d.mm.capacity() < n {
-            d.valid = false;
-            return false;
-        }
+/// A provider that computes a whole depth map per frame, for a [`DepthStage`].
+pub trait DepthMapSource: DepthProvider {
+    /// The map of the last prepared frame, millimetres, 0 where unknown.
+    fn last_map(&self) -> (&[f32], (u32, u32));
+    /// The most values a map can have (to size the frames' buffers).
+    fn max_map_pixels(&self) -> usize;
+}
+
+impl DepthMapSource for ModelDepth {
+    fn last_map(&self) -> (&[f32], (u32, u32)) {
+        (&self.map, self.net.size())
+    }
+    fn max_map_pixels(&self) -> usize {
         let (w, h) = self.net.size();
-        d.mm.clear();
-        d.mm.extend_from_slice(&self.map);
-        (d.width, d.height, d.valid) = (w, h, true);
-        true
+        w as usize * h as usize
     }
 }
 
-/// The depth stage: runs a depth network on every frame in its own thread and stores the map in
-/// the frame, so that inference and tracking overlap on two cores.
-#[derive(Debug)]
+impl DepthMapSource for crate::shading::ShadingDepth {
+    fn last_map(&self) -> (&[f32], (u32, u32)) {
+        (self.map(), self.size())
+    }
+    fn max_map_pixels(&self) -> usize {
+        Self::max_pixels()
+    }
+}
+
+/// The depth stage: computes a depth map of every frame in its own thread (a network, or the
+/// light's fall-off) and stores it in the frame, so that it and tracking overlap on two cores.
 pub struct DepthStage {
-    model: ModelDepth,
+    source: Box<dyn DepthMapSource>,
+}
+
+impl std::fmt::Debug for DepthStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DepthStage").field("source", &self.source.name()).finish()
+    }
 }
 
 impl DepthStage {
-    /// A stage running `model`.
-    pub fn new(model: ModelDepth) -> Self {
-        Self { model }
+    /// A stage running `source`.
+    pub fn new(source: Box<dyn DepthMapSource>) -> Self {
+        Self { source }
     }
-    /// Values in the network's depth map (to size the frames' buffers).
+    /// Values in the largest depth map (to size the frames' buffers).
     pub fn map_pixels(&self) -> usize {
-        let (w, h) = self.model.size();
-        w as usize * h as usize
+        self.source.max_map_pixels()
     }
+}
+
+/// Copies `map` of `w × h` into `frame.depth`. False when the frame's buffer is too small.
+fn write_map(map: &[f32], (w, h): (u32, u32), frame: &mut Frame) -> bool {
+    let d = &mut frame.depth;
+    if d.mm.capacity() < map.len() || map.len() != w as usize * h as usize {
+        d.valid = false;
+        return false;
+    }
+    d.mm.clear();
+    d.mm.extend_from_slice(map);
+    (d.width, d.height, d.valid) = (w, h, true);
+    true
 }
 
 impl endo_core::stage::Stage for DepthStage {
@@ -243,9 +273,10 @@ impl endo_core::stage::Stage for DepthStage {
         let seq = frame.stamp.seq;
         let err = |reason: String| endo_core::stage::StageError::Frame { stage: "depth", seq, reason };
         frame.depth.valid = false;
-        self.model.prepare(frame).map_err(|e| err(e.to_string()))?;
-        if !self.model.write_into(frame) {
-            return Err(err("the frame's depth buffer is smaller than the network's map".into()));
+        self.source.prepare(frame).map_err(|e| err(e.to_string()))?;
+        let (map, size) = self.source.last_map();
+        if !write_map(map, size, frame) {
+            return Err(err("the frame's depth buffer is smaller than the depth map".into()));
         }
         Ok(())
     }
@@ -296,6 +327,7 @@ pub fn provider(cfg: &DepthConfig, ground_truth: bool) -> Result<Box<dyn DepthPr
                 .into(),
         )),
         DepthKind::Model => Ok(Box::new(ModelDepth::new(cfg)?)),
+        DepthKind::Shading => Ok(Box::new(crate::shading::ShadingDepth::new(cfg))),
     }
 }
 

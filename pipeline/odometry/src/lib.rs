@@ -2,7 +2,8 @@
 //! Kabsch in RANSAC and the keyframe tracker.
 //!
 //! Keypoints and descriptors ([`features`]), matching ([`matcher`]), depth ([`depth`]: the
-//! network's own stage and the providers the tracker reads), Kabsch inside RANSAC ([`kabsch`]),
+//! network's or the light's own stage and the providers the tracker reads; [`shading`]: depth
+//! from the light's fall-off), Kabsch inside RANSAC ([`kabsch`]),
 //! and the tracker stage with keyframes and loss recovery ([`tracker`]). The camera model lives
 //! in `endo_core::camera`, shared with the map; trajectory metrics in `endo-eval`.
 //!
@@ -15,7 +16,9 @@ pub mod depth;
 pub mod features;
 pub mod kabsch;
 pub mod matcher;
+pub mod shading;
 pub mod tracker;
 
-pub use depth::{DepthError, DepthProvider, DepthStage, FrameDepth, ModelDepth, TruthDepth};
+pub use depth::{DepthError, DepthMapSource, DepthProvider, DepthStage, FrameDepth, ModelDepth, TruthDepth};
+pub use shading::ShadingDepth;
 pub use tracker::{Tracker, TrackerCounters};

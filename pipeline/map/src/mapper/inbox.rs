@@ -63,7 +63,9 @@ fn fill(kf: &mut Keyframe, frame: &Frame, s: &Sources, first_truth: Option<&nalg
     };
     let (src, dw, dh): (&[f32], u32, u32) = match s.depth {
         DepthKind::Truth if frame.truth.valid => (&frame.truth.depth_mm, rw, rh),
-        DepthKind::Model if frame.depth.valid => (&frame.depth.mm, frame.depth.width, frame.depth.height),
+        DepthKind::Model | DepthKind::Shading if frame.depth.valid => {
+            (&frame.depth.mm, frame.depth.width, frame.depth.height)
+        }
         _ => return false,
     };
     let n = dw as usize * dh as usize;
