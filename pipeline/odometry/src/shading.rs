@@ -14,7 +14,8 @@
 //! holes left by highlights are filled and the border does not darken), and each cell's depth is
 //! `scale_mm · (L / median L)^-exponent`. The frame's median brightness thus sits at `scale_mm`,
 //! whatever the camera's exposure: the metric scale is the configured one, as for the network.
-//! Cells that are mostly dark have no depth (0).
+//! Cells whose surroundings are mostly dark (outside the scope's circle) have no depth (0); an
+//! isolated dark speck keeps its depth.
 
 use crate::depth::{DepthError, DepthProvider, sample_scaled};
 use config::DepthConfig;
