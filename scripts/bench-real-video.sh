@@ -7,7 +7,8 @@
 #     - `endo-edge run --lockstep --poses-out` on the 1920x1080 frames (the sequence's own
 #       intrinsics) -> tracked fraction, ATE after similarity alignment against the SfM camera
 #       centres, as a fraction of the path, beside a still camera;
-#     - `endo-edge photo-eval --gap 3` on the same run;
+#     - `endo-edge photo-eval --gap 3` on the same run, and through the same depth maps with the
+#       SfM poses instead of the tracker's (which separates the depth's error from the poses');
 #   the real phantom frames (../shared/data): tracked fraction and `photo-eval --gap 3`.
 # Needs numpy and pillow in $PYTHON (default python3; models/requirements.txt pins them).
 # Usage: [BASE_CONFIG=FILE] scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [shading|MODEL.onnx ...]
@@ -52,9 +53,12 @@ for model in "${models[@]}"; do
     "$bin" depth --config "$tmp/sinus.toml" --images "$tmp/frames" --out "$tmp/depth-$name" | sed 's/^/sinus /'
     "$bin" run --config "$tmp/sinus.toml" --replay-dir "$tmp/frames" --lockstep --no-publish \
         --poses-out "$tmp/poses-$name.txt" 2>/dev/null | grep -E "^tracking:|frames in" | sed 's/^/sinus /'
-    "$py" models/depth/eval_sfm.py --seq "$seq" --depth "$tmp/depth-$name" --poses "$tmp/poses-$name.txt" | sed 's/^/sinus /'
+    "$py" models/depth/eval_sfm.py --seq "$seq" --depth "$tmp/depth-$name" --poses "$tmp/poses-$name.txt" \
+        --sfm-poses-out "$tmp/sfm-poses.txt" | sed 's/^/sinus /'
     "$bin" photo-eval --config "$tmp/sinus.toml" --images "$tmp/frames" --depth "$tmp/depth-$name" \
         --poses "$tmp/poses-$name.txt" --gap 3 | sed 's/^/sinus /'
+    "$bin" photo-eval --config "$tmp/sinus.toml" --images "$tmp/frames" --depth "$tmp/depth-$name" \
+        --poses "$tmp/sfm-poses.txt" --pose-unit-mm 1 --gap 3 | sed 's/^/sinus, SfM poses: /'
     "$bin" depth --config "$tmp/phantom.toml" --images "$phantom" --out "$tmp/pdepth-$name" > /dev/null
     "$bin" run --config "$tmp/phantom.toml" --lockstep --no-publish --poses-out "$tmp/pposes-$name.txt" 2>/dev/null \
         | grep -E "^tracking:" | sed 's/^/phantom /'

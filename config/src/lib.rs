@@ -230,6 +230,19 @@ mod tests {
     }
 
     #[test]
+    fn pose_refinement_and_depth_scale_are_read_and_checked() {
+        let d = Config::from_toml_str("t.toml", "").expect("valid");
+        assert_eq!((d.odometry.refine, d.odometry.depth_scale), (PoseRefine::Auto, DepthScale::PerFrame));
+        let cfg = Config::from_toml_str("t.toml", "[odometry]\nrefine = \"reprojection\"\ndepth_scale = \"segment\"\n")
+            .expect("valid");
+        assert_eq!((cfg.odometry.refine, cfg.odometry.depth_scale), (PoseRefine::Reprojection, DepthScale::Segment));
+        let e = err("[odometry]\nrefine = \"bundle\"\n");
+        assert!(e.contains("`odometry.refine`") && e.contains("kabsch") && e.contains("reprojection"), "{e}");
+        let e = err("[odometry]\ndepth_scale = \"global\"\n");
+        assert!(e.contains("`odometry.depth_scale`") && e.contains("per-frame") && e.contains("segment"), "{e}");
+    }
+
+    #[test]
     fn out_of_range_names_key_value_and_range() {
         let e = err("[pipeline]\npool_frames = 1000\n");
         assert_eq!(e, "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64");

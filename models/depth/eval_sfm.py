@@ -15,8 +15,17 @@ sequence in the layout of the sinus endoscopy data of DenseDescriptorLearning-Py
   similarity alignment (Umeyama): ATE RMSE in SfM units and as a fraction of the SfM path length,
   beside the same figure for a camera that does not move; and the fraction of frames tracked.
 
+With `--sfm-poses-out FILE` it also writes the SfM camera poses in the layout `endo-edge
+photo-eval --poses` reads (TUM, `frame tx ty tz qx qy qz qw`, world from camera, frames by
+stem), in millimetres: at the scale of `--depth`'s maps (the median over frames of a frame's
+median map depth at its SfM points over their median SfM depth), or with `--median-mm` at the
+scale that puts the median SfM depth there. `photo-eval --pose-unit-mm 1` then warps through a
+depth map and poses that are not the tracker's, which separates the depth's error from the
+poses'.
+
 Usage:
-  python eval_sfm.py --seq SEQ_DIR [--depth DEPTH_DIR] [--poses POSES.txt] [--json]
+  python eval_sfm.py --seq SEQ_DIR [--depth DEPTH_DIR] [--poses POSES.txt]
+                     [--sfm-poses-out FILE [--median-mm MM]] [--json]
 """
 
 import argparse
@@ -93,6 +102,35 @@ def read_visibility(path, n_points):
     return seen
 
 
+def quaternion(r):
+    """(qx, qy, qz, qw) of a rotation matrix (Shepperd's method, the largest pivot)."""
+    t = np.trace(r)
+    cases = [t, r[0, 0], r[1, 1], r[2, 2]]
+    k = int(np.argmax(cases))
+    if k == 0:
+        w = math.sqrt(1 + t) / 2
+        q = [(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w), w]
+    else:
+        i, j, l = (k - 1, k % 3, (k + 1) % 3)
+        v = math.sqrt(1 + r[i, i] - r[j, j] - r[l, l]) / 2
+        q = [0.0, 0.0, 0.0, (r[l, j] - r[j, l]) / (4 * v)]
+        q[i], q[j], q[l] = v, (r[j, i] + r[i, j]) / (4 * v), (r[l, i] + r[i, l]) / (4 * v)
+    q = np.array(q)
+    return q / np.linalg.norm(q)
+
+
+def write_sfm_poses(path, seq, views, poses, mm, result):
+    """The SfM poses as TUM lines in millimetres, `mm` per SfM unit."""
+    lines = ["# SfM poses of " + str(seq) + f", world from camera, millimetres ({mm:.6g} per SfM unit)"]
+    for i, v in enumerate(views):
+        r, t = poses[i]
+        q = quaternion(r)
+        x, y, z = t * mm
+        lines.append(f"{v:08d} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+    path.write_text("\n".join(lines) + "\n")
+    result["sfm_poses_out"] = {"path": str(path), "mm_per_sfm_unit": mm}
+
+
 def umeyama(src, dst):
     """Similarity (s, R, t) minimising |dst - (s R src + t)|."""
     mu_s, mu_d = src.mean(0), dst.mean(0)
@@ -114,6 +152,9 @@ def main():
     ap.add_argument("--depth", type=pathlib.Path, help="endo-edge depth output (16-bit PNGs, 0.01 mm)")
     ap.add_argument("--poses", type=pathlib.Path, help="endo-edge run --poses-out file (TUM, names)")
     ap.add_argument("--min-points", type=int, default=20, help="SfM points a frame needs to be scored")
+    ap.add_argument("--sfm-poses-out", type=pathlib.Path, help="write the SfM poses in millimetres (TUM, stems)")
+    ap.add_argument("--median-mm", type=float,
+                    help="for --sfm-poses-out: the median SfM depth in millimetres (default: the scale of --depth)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     seq = args.seq
@@ -127,7 +168,7 @@ def main():
     f, cx, cy = (float(v) for v in (seq / "camera_intrinsics_per_view").read_text().split()[:3])
     result = {"sequence": str(seq), "views": len(views), "intrinsics": {"f": f, "cx": cx, "cy": cy}}
 
-    if args.depth:
+    if args.depth or args.sfm_poses_out:
         pts = read_points(seq / "structure.ply")
         seen = read_visibility(seq / "view_indexes_per_point", len(pts))
         per_view = {v: [] for v in views}
@@ -135,7 +176,25 @@ def main():
             for v in vs:
                 if v in per_view:
                     per_view[v].append(k)
-        ours, const, used, points = [], [], 0, 0
+
+    if args.sfm_poses_out and args.median_mm is None and not args.depth:
+        fail("--sfm-poses-out needs --depth (whose scale it takes) or --median-mm")
+    if args.sfm_poses_out and args.median_mm is not None:
+        if not args.median_mm > 0:
+            fail(f"--median-mm {args.median_mm}: must be positive")
+        medians = []
+        for i, v in enumerate(views):
+            if len(per_view[v]) >= args.min_points:
+                r, t = poses[i]
+                z = ((pts[per_view[v]] - t) @ r)[:, 2]
+                if (z > 0).sum() >= args.min_points:
+                    medians.append(np.median(z[z > 0]))
+        if not medians:
+            fail(f"--seq {seq}: no view with {args.min_points} SfM points in front of it")
+        write_sfm_poses(args.sfm_poses_out, seq, views, poses, args.median_mm / float(np.median(medians)), result)
+
+    if args.depth:
+        ours, const, used, points, scales = [], [], 0, 0, []
         for i, v in enumerate(views):
             png = args.depth / f"{v:08d}.png"
             if not png.is_file() or len(per_view[v]) < args.min_points:
@@ -156,6 +215,7 @@ def main():
                 continue
             z, dd = z[ok], dd[ok]
             s = np.median(z) / np.median(dd)
+            scales.append(1.0 / s)
             ours.append(float(np.mean(np.abs(s * dd - z) / z)))
             const.append(float(np.mean(np.abs(np.median(z) - z) / z)))
             used += 1
@@ -164,6 +224,8 @@ def main():
             fail(f"--depth {args.depth}: no frame with {args.min_points} SfM points inside a depth map")
         result["depth"] = {"frames": used, "points": points, "abs_rel": float(np.mean(ours)),
                            "abs_rel_constant": float(np.mean(const))}
+        if args.sfm_poses_out and args.median_mm is None:
+            write_sfm_poses(args.sfm_poses_out, seq, views, poses, float(np.median(scales)), result)
 
     if args.poses:
         ours = {}

@@ -253,8 +253,43 @@ pub struct OdometryConfig {
     /// Frames in a row without a pose after which tracking restarts from the current frame
     /// (a new segment, at the last known pose), 1 to 100000. Default 30.
     pub reinit_after_lost: u32,
+    /// The scale of estimated depth (`model`, `shading`; the true depth is never rescaled):
+    /// `per-frame`, each depth map as the estimator gives it; `segment`, each frame's depth
+    /// rescaled to agree with the keyframe it is measured against, so that the scale set at a
+    /// segment's first keyframe holds through the segment. Default `per-frame`.
+    pub depth_scale: DepthScale,
+    /// The pose's final fit on the RANSAC inliers: `kabsch`, the 3D–3D fit (the depth of both
+    /// frames); `reprojection`, the Kabsch pose refined by Gauss–Newton on the reprojection error
+    /// of the reference's 3D points in this frame, with this frame's depth weighed by its
+    /// expected error, which estimated depth's errors disturb far less; `auto`, `kabsch` for the
+    /// true depth and `reprojection` for estimated depth. Default `auto`.
+    pub refine: PoseRefine,
     /// Keyframe decisions.
     pub keyframe: KeyframeConfig,
+}
+
+/// `odometry.refine`: the final fit of a pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseRefine {
+    /// `kabsch` for the true depth, `reprojection` for estimated depth.
+    Auto,
+    /// Kabsch on the inliers' 3D points of both frames.
+    Kabsch,
+    /// Kabsch, then Gauss–Newton on the reprojection error of the reference's points.
+    Reprojection,
+}
+
+/// `odometry.depth_scale`: how the scale of estimated depth is kept over time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DepthScale {
+    /// Each frame's depth as the estimator gives it (the shading puts every frame's median at
+    /// `depth.scale_mm`).
+    PerFrame,
+    /// Rescaled per frame by the ratio of the spreads of the matched 3D points, frame against
+    /// keyframe; the segment's first keyframe keeps the estimator's scale.
+    Segment,
 }
 
 impl Default for OdometryConfig {
@@ -280,6 +315,8 @@ impl Default for OdometryConfig {
             max_step_mm: 20.0,
             max_step_deg: 20.0,
             reinit_after_lost: 30,
+            depth_scale: DepthScale::PerFrame,
+            refine: PoseRefine::Auto,
             keyframe: KeyframeConfig::default(),
         }
     }

@@ -179,6 +179,10 @@ pub struct PoseEstimate {
     pub keyframe_id: u32,
     /// Track segment: increments when tracking restarts after a loss it could not recover.
     pub segment: u32,
+    /// Factor the tracker applied to this frame's estimated depth to keep it at the scale of
+    /// its keyframe (`odometry.depth_scale = "segment"`); 1 otherwise. The depth map in the
+    /// frame is as the estimator gave it: whoever fuses it with the pose multiplies by this.
+    pub depth_scale: f32,
 }
 
 impl Default for PoseEstimate {
@@ -194,6 +198,7 @@ impl Default for PoseEstimate {
             keyframe: false,
             keyframe_id: 0,
             segment: 0,
+            depth_scale: 1.0,
         }
     }
 }

@@ -4,7 +4,7 @@ use crate::DepthArg;
 use crate::trajectory::{PosePair, TrajectoryErrors, trajectory_errors};
 use anyhow::{Context, Result};
 use clap::Args;
-use config::{AnchorMode, Config, EnhancerKind, MotionProfile};
+use config::{AnchorMode, Config, DepthScale, EnhancerKind, MotionProfile, PoseRefine};
 use endo_core::stats::{PipelineReport, StageReport};
 use endo_graph::prelude::*;
 use nalgebra::Isometry3;
@@ -36,6 +36,12 @@ pub struct OdoEvalArgs {
     /// Depth network file (overrides `depth.model`).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// The pose's final fit (overrides `odometry.refine`).
+    #[arg(long, value_parser = ["auto", "kabsch", "reprojection"])]
+    refine: Option<String>,
+    /// The scale of estimated depth over time (overrides `odometry.depth_scale`).
+    #[arg(long, value_parser = ["per-frame", "segment"])]
+    depth_scale: Option<String>,
     /// Write the estimated trajectory (TUM format, millimetres) to this file.
     #[arg(long)]
     tum: Option<PathBuf>,
@@ -71,6 +77,17 @@ fn configure(args: &OdoEvalArgs) -> Result<Config> {
     }
     if args.anchored {
         cfg.odometry.anchor = AnchorMode::ToolMask;
+    }
+    match args.refine.as_deref() {
+        Some("kabsch") => cfg.odometry.refine = PoseRefine::Kabsch,
+        Some("reprojection") => cfg.odometry.refine = PoseRefine::Reprojection,
+        Some("auto") => cfg.odometry.refine = PoseRefine::Auto,
+        _ => {}
+    }
+    match args.depth_scale.as_deref() {
+        Some("segment") => cfg.odometry.depth_scale = DepthScale::Segment,
+        Some("per-frame") => cfg.odometry.depth_scale = DepthScale::PerFrame,
+        _ => {}
     }
     Ok(cfg)
 }

@@ -9,14 +9,20 @@
 //! G and B (0–255); and `texture`, the absolute difference of luminance minus its mean over the
 //! surrounding 11 × 11 pixels — the light of an endoscope moves with the camera, so a surface
 //! point's brightness changes as it crosses the view, and the texture figure leaves out that
-//! slow change. The set of pixels is those of `i` with depth whose warps (with the depth and
-//! with the constant) both land inside `j`. The same function, with an SSIM term, is
-//! the reprojection loss of self-supervised depth training ([`reprojection_error`]).
+//! slow change. The set of pixels is those of `i` with depth, inside the field of view, whose
+//! warps (with the depth and with the constant) both land inside `j`'s field of view: a warp
+//! into the black border around an endoscope's round image compares tissue with black, an
+//! error of the image's frame and not of the geometry, and on such video a few per cent of
+//! the pixels landing there outweighed the rest. The field of view is a mask given with
+//! `--mask`, or else estimated from the frames ([`field_of_view`]). The same function, with an
+//! SSIM term, is the reprojection loss of self-supervised depth training
+//! ([`reprojection_error`]).
 
 use crate::depth::{DEPTH_PNG_UNIT_MM, frame_files};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use endo_core::camera::CameraModel;
+use endo_odometry::shading::DARK_LUMA;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -49,6 +55,11 @@ pub struct PhotoEvalArgs {
     /// `sim-export`'s millimetres).
     #[arg(long, default_value_t = 1000.0)]
     pose_unit_mm: f64,
+    /// The field of view: an image of the frames' size, non-zero (white) inside. Without it the
+    /// field of view is estimated from the frames: the pixels lit (8-bit luma of at least 8) in at
+    /// least half of up to 32 frames spread over the sequence.
+    #[arg(long)]
+    mask: Option<PathBuf>,
     /// Print the result as one JSON object, as the last line.
     #[arg(long)]
     json: bool,
@@ -65,6 +76,12 @@ pub struct Rgb<'a> {
 }
 
 impl Rgb<'_> {
+    /// 8-bit luma of pixel `k` (row-major), with the weights of the shading depth's dark rule.
+    fn luma(&self, k: usize) -> u32 {
+        let p = &self.data[k * 3..k * 3 + 3];
+        (77 * u32::from(p[0]) + 150 * u32::from(p[1]) + 29 * u32::from(p[2])) >> 8
+    }
+
     fn sample(&self, u: f64, v: f64) -> Option<[f64; 3]> {
         let (w, h) = (self.width as usize, self.height as usize);
         if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
@@ -101,6 +118,9 @@ pub struct Errors {
 pub struct PairErrors {
     /// Pixels compared.
     pub pixels: u64,
+    /// Pixels with depth whose warp (through the depth or the constant) lands outside `j`'s field
+    /// of view, and so are not compared.
+    pub outside: u64,
     /// Mean absolute RGB difference.
     pub rgb: Errors,
     /// Mean absolute difference of luminance less its local mean.
@@ -119,7 +139,61 @@ impl PairErrors {
         self.rgb = mix(&self.rgb, &o.rgb);
         self.texture = mix(&self.texture, &o.texture);
         self.pixels += o.pixels;
+        self.outside += o.outside;
     }
+}
+
+/// The frames sampled by [`field_of_view`].
+pub const FIELD_OF_VIEW_FRAMES: usize = 32;
+
+/// The field of view of a sequence, row-major (`true` inside): the pixels lit (8-bit luma at
+/// least the shading depth's dark limit, 8) in at least half of `frames`. An endoscope's round
+/// image leaves the corners black in every frame; tissue inside the view that is dark in half the
+/// frames is left out with them, which costs the comparison little (a dark pixel carries little
+/// of either error). Frames of another size than the first are an error of the caller.
+pub fn field_of_view(frames: &[Rgb<'_>]) -> Vec<bool> {
+    let Some(first) = frames.first() else { return Vec::new() };
+    let n = first.width as usize * first.height as usize;
+    let mut lit = vec![0u32; n];
+    for f in frames {
+        for (k, l) in lit.iter_mut().enumerate() {
+            *l += u32::from(f.luma(k) >= DARK_LUMA);
+        }
+    }
+    let half = (frames.len() as u32).div_ceil(2);
+    lit.into_iter().map(|l| l >= half).collect()
+}
+
+/// `mask` (row-major, `w × h`) less every pixel whose `(2r + 1)²` window (clipped at the frame's
+/// edge, as the texture's mean is) holds a pixel outside it.
+fn erode(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
+    // Summed-area table of the pixels outside, with a zero row and column in front.
+    let mut sat = vec![0u32; (w + 1) * (h + 1)];
+    for y in 0..h {
+        let mut row = 0;
+        for x in 0..w {
+            row += u32::from(!mask[y * w + x]);
+            sat[(y + 1) * (w + 1) + x + 1] = sat[y * (w + 1) + x + 1] + row;
+        }
+    }
+    let mut out = vec![false; w * h];
+    for y in 0..h {
+        let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
+        for x in 0..w {
+            let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
+            let outside =
+                sat[y1 * (w + 1) + x1] + sat[y0 * (w + 1) + x0] - sat[y0 * (w + 1) + x1] - sat[y1 * (w + 1) + x0];
+            out[y * w + x] = outside == 0;
+        }
+    }
+    out
+}
+
+/// Whether a bilinear sample at `(u, v)` (inside the frame) reads only pixels inside `fov`.
+fn sample_inside(fov: &[bool], w: usize, h: usize, (u, v): (f64, f64)) -> bool {
+    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    fov[y0 * w + x0] && fov[y0 * w + x1] && fov[y1 * w + x0] && fov[y1 * w + x1]
 }
 
 /// Radius of the local mean taken off for the texture error.
@@ -179,27 +253,39 @@ fn warp(cam: &CameraModel, j_from_i: &Isometry3<f64>, ray: (f64, f64), z: f64) -
 }
 
 /// The errors of one pair: frame `j` warped into frame `i` through `depth_mm` (z-depth of `i`
-/// per pixel, 0 = none), with `j_from_i` in millimetres.
+/// per pixel, 0 = none), with `j_from_i` in millimetres. With a field of view (row-major,
+/// `true` inside; [`field_of_view`]), only pixels of `i` inside it whose warps read only
+/// pixels of `j` inside it are compared, the others counted in `outside`; both ends keep the
+/// texture's window clear of the border (the field of view eroded by its radius), so that the
+/// black outside does not enter the local mean on one side only.
 pub fn pair_errors(
     cam: &CameraModel,
     i: &Rgb<'_>,
     j: &Rgb<'_>,
     depth_mm: &[f32],
     j_from_i: &Isometry3<f64>,
+    fov: Option<&[bool]>,
 ) -> PairErrors {
     let (w, h) = (i.width as usize, i.height as usize);
     let mut valid: Vec<f32> = depth_mm.iter().copied().filter(|&d| d > 0.0 && d.is_finite()).collect();
-    if valid.is_empty() || depth_mm.len() < w * h || j.width != i.width || j.height != i.height {
+    if valid.is_empty()
+        || depth_mm.len() < w * h
+        || j.width != i.width
+        || j.height != i.height
+        || fov.is_some_and(|m| m.len() < w * h)
+    {
         return PairErrors::default();
     }
     let mid = valid.len() / 2;
     let constant = f64::from(*valid.select_nth_unstable_by(mid, f32::total_cmp).1);
+    let eroded = fov.map(|m| erode(m, w, h, TEXTURE_RADIUS));
+    let fov = eroded.as_deref();
     let (ti, tj) = (texture(i), texture(j));
-    let (mut sum, mut tex, mut n) = ([0.0f64; 3], [0.0f64; 3], 0u64);
+    let (mut sum, mut tex, mut n, mut outside) = ([0.0f64; 3], [0.0f64; 3], 0u64, 0u64);
     for y in 0..h {
         for x in 0..w {
             let d = f64::from(depth_mm[y * w + x]);
-            if !(d > 0.0 && d.is_finite()) {
+            if !(d > 0.0 && d.is_finite()) || fov.is_some_and(|m| !m[y * w + x]) {
                 continue;
             }
             let ray = cam.undistort(x as f64, y as f64);
@@ -209,6 +295,10 @@ pub fn pair_errors(
             let (Some(with_depth), Some(with_constant)) = (j.sample(a.0, a.1), j.sample(b.0, b.1)) else {
                 continue;
             };
+            if fov.is_some_and(|m| !(sample_inside(m, w, h, a) && sample_inside(m, w, h, b))) {
+                outside += 1;
+                continue;
+            }
             let o = (y * w + x) * 3;
             let here = [f64::from(i.data[o]), f64::from(i.data[o + 1]), f64::from(i.data[o + 2])];
             let there = [f64::from(j.data[o]), f64::from(j.data[o + 1]), f64::from(j.data[o + 2])];
@@ -225,7 +315,7 @@ pub fn pair_errors(
     }
     let m = n.max(1) as f64;
     let errors = |s: [f64; 3]| Errors { unwarped: s[0] / m, constant: s[1] / m, depth: s[2] / m };
-    PairErrors { pixels: n, rgb: errors(sum), texture: errors(tex) }
+    PairErrors { pixels: n, outside, rgb: errors(sum), texture: errors(tex) }
 }
 
 /// The self-supervised reprojection error of a depth map (Monodepth2's photometric term): frame
@@ -374,6 +464,39 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
         bail!("{}: camera.intrinsics = \"source\"; photo-eval needs \"config\" or \"fov\"", args.config.display());
     }
     let cam = CameraModel::from_config(&cfg.camera.resolve(w, h));
+    let (fov, fov_from) = match &args.mask {
+        Some(path) => {
+            let m = image::open(path)
+                .map_err(|e| anyhow::anyhow!("--mask {}: not a readable image: {e}", path.display()))?
+                .into_luma8();
+            if m.dimensions() != (w, h) {
+                bail!("--mask {}: {}x{} for {w}x{h} frames", path.display(), m.width(), m.height());
+            }
+            (m.as_raw().iter().map(|&v| v > 0).collect::<Vec<bool>>(), format!("--mask {}", path.display()))
+        }
+        None => {
+            let take = files.len().min(FIELD_OF_VIEW_FRAMES);
+            let mut sample = Vec::with_capacity(take);
+            for s in 0..take {
+                let f = &files[s * files.len() / take];
+                let img = load_rgb(f)?;
+                if img.dimensions() != (w, h) {
+                    bail!(
+                        "--images: frames of different sizes ({} is {:?}, the first {w}x{h})",
+                        f.display(),
+                        img.dimensions()
+                    );
+                }
+                sample.push(img);
+            }
+            let rgb: Vec<Rgb<'_>> = sample.iter().map(|m| Rgb { width: w, height: h, data: m.as_raw() }).collect();
+            (field_of_view(&rgb), format!("lit in at least half of {take} frames"))
+        }
+    };
+    let inside = fov.iter().filter(|&&v| v).count();
+    if inside == 0 {
+        bail!("the field of view ({fov_from}) is empty: no pixel to compare");
+    }
     let gap = args.gap as usize;
     let mut total = PairErrors::default();
     let mut pairs = 0usize;
@@ -400,6 +523,7 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
             &Rgb { width: w, height: h, data: b.as_raw() },
             &depth,
             &j_from_i,
+            Some(&fov),
         );
         if e.pixels > 0 {
             total.add(&e);
@@ -409,7 +533,13 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
     if pairs == 0 {
         bail!("no frame pair {gap} apart has poses for both and a depth map for the first; nothing to compare");
     }
-    println!("photo-eval: {pairs} pairs {gap} frames apart, {} pixels compared", total.pixels);
+    println!(
+        "photo-eval: {pairs} pairs {gap} frames apart, {} pixels compared; field of view {:.1}% of the frame ({fov_from}), {} pixels ({:.1}%) left out as their warp leaves it",
+        total.pixels,
+        100.0 * inside as f64 / fov.len() as f64,
+        total.outside,
+        100.0 * total.outside as f64 / (total.pixels + total.outside).max(1) as f64
+    );
     for (name, e) in [("rgb    ", &total.rgb), ("texture", &total.texture)] {
         println!(
             "  {name} mean error: unwarped {:.3}, constant depth {:.3}, depth and poses {:.3} ({:.0}% of unwarped, {:.0}% of constant)",
@@ -421,7 +551,10 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
         );
     }
     if args.json {
-        let v = serde_json::json!({"pairs": pairs, "gap": gap, "pixels": total.pixels, "rgb": total.rgb, "texture": total.texture});
+        let v = serde_json::json!({
+            "pairs": pairs, "gap": gap, "pixels": total.pixels, "outside": total.outside,
+            "field_of_view": inside as f64 / fov.len() as f64, "rgb": total.rgb, "texture": total.texture,
+        });
         println!("{v}");
     }
     Ok(ExitCode::SUCCESS)
@@ -499,12 +632,67 @@ mod tests {
             &Rgb { width: w, height: h, data: &b },
             &depth,
             &j_from_i,
+            None,
         );
         assert!(e.pixels > 2000, "{e:?}");
         for x in [e.rgb, e.texture] {
             assert!(x.depth < 0.5 * x.unwarped && x.depth < 0.5 * x.constant, "{e:?}");
             assert!(x.depth < 3.0, "{e:?}");
         }
+    }
+
+    /// Black outside a disc, as an endoscope's round image.
+    fn round(rgb: &mut [u8], w: u32, h: u32, radius: f64) {
+        for y in 0..h {
+            for x in 0..w {
+                let (dx, dy) = (f64::from(x) - f64::from(w - 1) / 2.0, f64::from(y) - f64::from(h - 1) / 2.0);
+                if dx.hypot(dy) > radius {
+                    let i = ((y * w + x) * 3) as usize;
+                    rgb[i..i + 3].fill(0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn warps_into_the_black_border_are_left_out_not_counted_against_the_geometry() {
+        let (cam, w, h, mut a, depth, mut b, j_from_i) = scene();
+        round(&mut a, w, h, 30.0);
+        round(&mut b, w, h, 30.0);
+        let (i, j) = (Rgb { width: w, height: h, data: &a }, Rgb { width: w, height: h, data: &b });
+        let fov = field_of_view(&[Rgb { width: w, height: h, data: &a }, Rgb { width: w, height: h, data: &b }]);
+        let inside = fov.iter().filter(|&&v| v).count();
+        // The disc's area, within the pixels of its rim.
+        let disc = std::f64::consts::PI * 30.0 * 30.0;
+        assert!((inside as f64 - disc).abs() < 0.05 * disc, "{inside} pixels inside, a disc of {disc:.0}");
+        let plain = pair_errors(&cam, &i, &j, &depth, &j_from_i, None);
+        let masked = pair_errors(&cam, &i, &j, &depth, &j_from_i, Some(&fov));
+        assert_eq!(plain.outside, 0);
+        assert!(masked.outside > 100, "{masked:?}");
+        assert!(masked.pixels + masked.outside < inside as u64, "{masked:?}");
+        // Counted, the tissue-against-black pixels make the true geometry look worse than no warp;
+        // left out, it wins on both figures as on a frame without a border.
+        assert!(plain.rgb.depth > plain.rgb.unwarped, "{plain:?}");
+        for x in [masked.rgb, masked.texture] {
+            assert!(x.depth < 0.5 * x.unwarped && x.depth < 0.75 * x.constant, "{masked:?}");
+        }
+    }
+
+    #[test]
+    fn the_field_of_view_is_where_most_frames_are_lit() {
+        let (w, h) = (4u32, 1u32);
+        // Pixel 0 is black in every frame, pixel 1 dark in one frame of four (dark tissue passing),
+        // pixel 2 dark in three of four, pixel 3 lit throughout (luma 8 is lit, 7 is not).
+        let frames: Vec<Vec<u8>> = (0..4)
+            .map(|k| {
+                let p1 = if k == 0 { 3 } else { 90 };
+                let p2 = if k == 0 { 90 } else { 7 };
+                [[0u8; 3], [p1; 3], [p2; 3], [8; 3]].concat()
+            })
+            .collect();
+        let rgb: Vec<Rgb<'_>> = frames.iter().map(|f| Rgb { width: w, height: h, data: f }).collect();
+        assert_eq!(field_of_view(&rgb), vec![false, true, false, true]);
+        assert!(field_of_view(&[]).is_empty());
     }
 
     #[test]

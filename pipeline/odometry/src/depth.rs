@@ -42,6 +42,11 @@ pub trait DepthProvider: Send {
     fn relative_error(&self) -> f64 {
         0.0
     }
+    /// True for depth that is metric by construction (the simulator's ground truth), which the
+    /// tracker never rescales (`odometry.depth_scale`).
+    fn metric(&self) -> bool {
+        false
+    }
 }
 
 /// Bilinear depth at `(x, y)` of a `w × h` map, if its 3×3 neighbourhood is valid and smooth.
@@ -112,6 +117,9 @@ impl TruthDepth {
 }
 
 impl DepthProvider for TruthDepth {
+    fn metric(&self) -> bool {
+        true
+    }
     fn name(&self) -> &'static str {
         "truth"
     }

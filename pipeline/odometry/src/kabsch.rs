@@ -56,6 +56,139 @@ pub fn kabsch(p: &[Point3<f64>], q: &[Point3<f64>], idx: Option<&[u16]>) -> Opti
     Some(Isometry3::from_parts(Translation3::from(t), rotation))
 }
 
+/// The factor that brings the spread of `q` to that of `p` over the pairs picked by `idx`:
+/// `sqrt(Σ ‖p_i − p̄‖² / Σ ‖q_i − q̄‖²)`. Under a rigid motion the spreads are equal, so for two
+/// views of the same points whose depths are each known only up to a scale, it is the ratio of
+/// those scales (symmetric in the noise of both sides, unlike a similarity fit's scale, which a
+/// noisy `q` shrinks). `None` for fewer than three pairs, a vanishing spread or a result that
+/// is not finite.
+pub fn spread_ratio(p: &[Point3<f64>], q: &[Point3<f64>], idx: &[u16]) -> Option<f64> {
+    if idx.len() < 3 || idx.iter().any(|&i| usize::from(i) >= p.len().min(q.len())) {
+        return None;
+    }
+    let n = idx.len() as f64;
+    let centre = |s: &[Point3<f64>]| idx.iter().fold(Vector3::zeros(), |a, &i| a + s[usize::from(i)].coords) / n;
+    let (pc, qc) = (centre(p), centre(q));
+    let spread = |s: &[Point3<f64>], c: Vector3<f64>| {
+        idx.iter().map(|&i| (s[usize::from(i)].coords - c).norm_squared()).sum::<f64>()
+    };
+    let (sp, sq) = (spread(p, pc), spread(q, qc));
+    let r = (sp / sq).sqrt();
+    (sq > 1e-12 * sp.max(1e-300) && r.is_finite() && r > 0.0).then_some(r)
+}
+
+/// Noise model of [`refine_reprojection`].
+#[derive(Debug, Clone, Copy)]
+pub struct RefineParams {
+    /// Standard deviation of a keypoint's position, normalised image units (pixels / focal
+    /// length).
+    pub sigma: f64,
+    /// Standard deviation of the current frame's depth: this many millimetres ...
+    pub depth_mm: f64,
+    /// ... plus this fraction of the depth. The depth term's weight falls with the estimator's
+    /// expected error, so the true depth holds the motion along the view axis (which the
+    /// image alone measures poorly) while a rough estimate barely moves the pose.
+    pub depth_rel: f64,
+    /// Residuals (whitened, in standard deviations) beyond this count linearly (Huber).
+    pub huber: f64,
+    /// Gauss–Newton iterations at most.
+    pub iterations: usize,
+}
+
+/// The whitened residual of pair `i` under `t`: image error over `sigma` (2), depth error over
+/// its standard deviation (1; 0 without a depth). `None` behind the camera.
+fn whitened(
+    t: &Isometry3<f64>,
+    p: &Point3<f64>,
+    seen: (f64, f64),
+    z: f64,
+    prm: &RefineParams,
+) -> Option<(Point3<f64>, [f64; 3], f64)> {
+    let c = t * p;
+    if !(c.z > 1e-6) {
+        return None;
+    }
+    let sz = prm.depth_mm + prm.depth_rel * z.abs();
+    let wz = if z.is_finite() && sz > 0.0 { 1.0 / sz } else { 0.0 };
+    let r = [
+        (c.x / c.z - seen.0) / prm.sigma,
+        (c.y / c.z - seen.1) / prm.sigma,
+        if wz > 0.0 { (c.z - z) * wz } else { 0.0 },
+    ];
+    Some((c, r, wz))
+}
+
+/// How far pair `i` is from `t`, in standard deviations ([`RefineParams`]); infinite behind the
+/// camera.
+pub fn refine_residual(t: &Isometry3<f64>, p: &Point3<f64>, seen: (f64, f64), z: f64, prm: &RefineParams) -> f64 {
+    whitened(t, p, seen, z, prm).map_or(f64::INFINITY, |(_, r, _)| (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt())
+}
+
+/// Refines `t0` (`q ≈ T p`, camera `p`'s points into camera `q`'s frame) by Gauss–Newton over
+/// the pairs picked by `idx`, on the reprojection error of `p[i]` against `seen[i]` (where
+/// camera `q` saw it: normalised, undistorted image coordinates, the ray `(x, y, 1)`) and on the
+/// error of its depth against `depth[i]`, camera `q`'s own estimate (NaN for none), each over
+/// its standard deviation. With a rough depth estimate the image term leads: an error in `p`'s
+/// depth moves a point along its ray in camera `p`, which for a small motion projects near the
+/// same pixel in camera `q`, while a 3D–3D fit takes the depth errors of both frames whole.
+/// Huber weights keep a few wrong pairs from pulling. `None` when the system is degenerate or
+/// a point is behind the camera.
+pub fn refine_reprojection(
+    t0: &Isometry3<f64>,
+    p: &[Point3<f64>],
+    seen: &[(f64, f64)],
+    depth: &[f64],
+    idx: &[u16],
+    prm: &RefineParams,
+) -> Option<Isometry3<f64>> {
+    let n = p.len().min(seen.len()).min(depth.len());
+    if idx.len() < 6 || idx.iter().any(|&i| usize::from(i) >= n) || !(prm.sigma > 0.0 && prm.huber > 0.0) {
+        return None;
+    }
+    let mut t = *t0;
+    for _ in 0..prm.iterations {
+        let mut h = nalgebra::Matrix6::<f64>::zeros();
+        let mut g = nalgebra::Vector6::<f64>::zeros();
+        for &i in idx {
+            let i = usize::from(i);
+            let (c, r, wz) = whitened(&t, &p[i], seen[i], depth[i], prm)?;
+            let e = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+            let w = if e <= prm.huber { 1.0 } else { prm.huber / e };
+            // dc/dξ = [−[c]× | I] for T ← exp(ξ) T; then d(x/z, y/z)/dc over sigma, and dz/dc.
+            let mut dc = nalgebra::Matrix3x6::<f64>::zeros();
+            dc.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-c.coords.cross_matrix()));
+            dc.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+            let iz = 1.0 / c.z;
+            let s = 1.0 / prm.sigma;
+            let jr = Matrix3::new(
+                iz * s,
+                0.0,
+                -c.x * iz * iz * s, //
+                0.0,
+                iz * s,
+                -c.y * iz * iz * s, //
+                0.0,
+                0.0,
+                wz,
+            );
+            let j = jr * dc;
+            let rv = Vector3::new(r[0], r[1], r[2]);
+            h += w * j.transpose() * j;
+            g += w * j.transpose() * rv;
+        }
+        let step = h.cholesky()?.solve(&(-g));
+        if !step.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let rotation = UnitQuaternion::from_scaled_axis(Vector3::new(step[0], step[1], step[2]));
+        t = Isometry3::from_parts(Translation3::from(Vector3::new(step[3], step[4], step[5])), rotation) * t;
+        if step.norm() < 1e-10 {
+            break;
+        }
+    }
+    Some(t)
+}
+
 /// RANSAC settings, from `[odometry]`.
 #[derive(Debug, Clone, Copy)]
 pub struct RansacParams {
@@ -357,6 +490,92 @@ mod tests {
         assert_eq!(fit.inliers, 100);
         assert!(r.inlier_indices().iter().all(|&i| i % 2 == 0));
         assert!(fit.iterations < 500, "the adaptive count should stop early: {}", fit.iterations);
+    }
+
+    #[test]
+    fn the_spread_ratio_recovers_the_scale_of_one_side() {
+        let p = cloud(40);
+        let t = known();
+        // The second view's depths known only at 0.8 of their true scale.
+        let q: Vec<Point3<f64>> = p.iter().map(|x| Point3::from((t * x).coords * 0.8)).collect();
+        let idx: Vec<u16> = (0..40).collect();
+        let r = spread_ratio(&p, &q, &idx).expect("ratio");
+        assert!((r - 1.25).abs() < 1e-9, "{r}");
+        // Rescaled, the rigid fit is exact again.
+        let fixed: Vec<Point3<f64>> = q.iter().map(|x| Point3::from(x.coords * r)).collect();
+        assert!(close(&kabsch(&p, &fixed, None).expect("fit"), &t, 1e-9));
+        // Too few pairs, one point repeated, an index out of range: none.
+        assert!(spread_ratio(&p, &q, &idx[..2]).is_none());
+        assert!(spread_ratio(&p, &vec![q[0]; 40], &idx).is_none());
+        assert!(spread_ratio(&p, &q, &[0, 1, 99]).is_none());
+    }
+
+    fn refine_params(depth_rel: f64) -> RefineParams {
+        RefineParams { sigma: 0.002, depth_mm: 0.0, depth_rel, huber: 2.0, iterations: 20 }
+    }
+
+    #[test]
+    fn reprojection_refinement_is_unmoved_by_depth_errors_that_move_kabsch() {
+        let p = cloud(60);
+        let t = known();
+        // Where camera q sees each point (exact), and its own depth with a 10 % error per
+        // point: the 3D–3D fit is pulled off; the refinement from there, weighing the depth by
+        // its error, comes back close, and without the depth term exactly.
+        let seen: Vec<(f64, f64)> = p.iter().map(|x| t * x).map(|c| (c.x / c.z, c.y / c.z)).collect();
+        let noisy: Vec<Point3<f64>> = p
+            .iter()
+            .enumerate()
+            .map(|(i, x)| Point3::from((t * x).coords * (1.0 + 0.1 * (i as f64 * 2.17).sin())))
+            .collect();
+        let z: Vec<f64> = noisy.iter().map(|q| q.z).collect();
+        let rough = kabsch(&p, &noisy, None).expect("fit");
+        assert!(!close(&rough, &t, 1e-2), "the noisy depth should move the 3D fit");
+        let idx: Vec<u16> = (0..60).collect();
+        let weighed = refine_reprojection(&rough, &p, &seen, &z, &idx, &refine_params(0.1)).expect("refined");
+        assert!(close(&weighed, &t, 0.05), "{weighed:?}");
+        let none = vec![f64::NAN; 60];
+        let fine = refine_reprojection(&rough, &p, &seen, &none, &idx, &refine_params(0.1)).expect("refined");
+        assert!(close(&fine, &t, 1e-6), "{fine:?}");
+        assert!(refine_residual(&fine, &p[0], seen[0], f64::NAN, &refine_params(0.1)) < 1e-6);
+        // A few wrong observations barely move it (Huber); too few points or a point behind the
+        // camera give none.
+        let mut wrong = seen.clone();
+        for w in wrong.iter_mut().take(3) {
+            w.0 += 0.2;
+        }
+        let robust = refine_reprojection(&rough, &p, &wrong, &none, &idx, &refine_params(0.1)).expect("refined");
+        assert!(close(&robust, &t, 0.05), "{robust:?}");
+        assert!(refine_reprojection(&rough, &p, &seen, &none, &idx[..5], &refine_params(0.1)).is_none());
+        let behind = Isometry3::translation(0.0, 0.0, -500.0) * t;
+        assert!(refine_reprojection(&behind, &p, &seen, &none, &idx, &refine_params(0.1)).is_none());
+    }
+
+    #[test]
+    fn an_exact_depth_holds_the_motion_along_the_view_axis() {
+        // Points in a narrow cone straight ahead, seen with pixel noise: the image alone barely
+        // measures a push along the axis; the exact depth, weighed as exact, does.
+        let p: Vec<Point3<f64>> = (0..50)
+            .map(|i| {
+                let f = i as f64;
+                Point3::new((f * 0.618).sin() * 4.0, (f * 1.303).cos() * 3.0, 60.0 + (f * 0.77).sin() * 2.0)
+            })
+            .collect();
+        let t = Isometry3::translation(0.0, 0.0, -6.0);
+        let q: Vec<Point3<f64>> = p.iter().map(|x| t * x).collect();
+        let seen: Vec<(f64, f64)> = q
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c.x / c.z + 0.002 * (i as f64 * 3.1).sin(), c.y / c.z + 0.002 * (i as f64 * 1.7).cos()))
+            .collect();
+        let z: Vec<f64> = q.iter().map(|c| c.z).collect();
+        let idx: Vec<u16> = (0..50).collect();
+        let exact = RefineParams { depth_mm: 0.05, depth_rel: 0.0, ..refine_params(0.0) };
+        let held = refine_reprojection(&Isometry3::identity(), &p, &seen, &z, &idx, &exact).expect("refined");
+        let free =
+            refine_reprojection(&Isometry3::identity(), &p, &seen, &vec![f64::NAN; 50], &idx, &exact).expect("refined");
+        let err = |a: &Isometry3<f64>| (a.translation.vector - t.translation.vector).norm();
+        assert!(err(&held) < 0.1, "with the depth: {held:?}");
+        assert!(err(&free) > 3.0 * err(&held), "without: {free:?}, with: {held:?}");
     }
 
     #[test]

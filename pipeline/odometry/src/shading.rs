@@ -25,8 +25,9 @@ use endo_core::frame::Frame;
 /// own ratio within it.
 pub const MAP_MAX: (u32, u32) = (160, 120);
 
-/// 8-bit luma below which a pixel is outside the lit field of view.
-const DARK_LUMA: u32 = 8;
+/// 8-bit luma (`(77 R + 150 G + 29 B) >> 8`) below which a pixel is outside the lit field of
+/// view.
+pub const DARK_LUMA: u32 = 8;
 /// 8-bit luma at or above which a pixel is a specular highlight (or saturated).
 const HIGHLIGHT_LUMA: u32 = 240;
 

@@ -20,9 +20,9 @@
 
 use crate::depth::DepthProvider;
 use crate::features::{Descriptor, Detector, DetectorParams, Keypoint, PATCH_RADIUS};
-use crate::kabsch::{Ransac, RansacParams};
+use crate::kabsch::{Ransac, RansacParams, RefineParams, kabsch, refine_reprojection, refine_residual, spread_ratio};
 use crate::matcher::{Match, MatchParams, Matcher};
-use config::{AnchorMode, IntrinsicsSource, OdometryConfig};
+use config::{AnchorMode, DepthScale, IntrinsicsSource, OdometryConfig, PoseRefine};
 use endo_core::camera::CameraModel;
 use endo_core::frame::{Frame, PoseEstimate, TrackState};
 use endo_core::stage::{Stage, StageError};
@@ -53,12 +53,20 @@ struct Features {
     kp: Vec<Keypoint>,
     desc: Vec<Descriptor>,
     pts: Vec<Point3<f64>>,
+    /// Each keypoint's normalised, undistorted image coordinates (the ray `(x, y, 1)`).
+    rays: Vec<(f64, f64)>,
     valid3d: usize,
 }
 
 impl Features {
     fn with_capacity(n: usize) -> Self {
-        Self { kp: Vec::with_capacity(n), desc: Vec::with_capacity(n), pts: Vec::with_capacity(n), valid3d: 0 }
+        Self {
+            kp: Vec::with_capacity(n),
+            desc: Vec::with_capacity(n),
+            pts: Vec::with_capacity(n),
+            rays: Vec::with_capacity(n),
+            valid3d: 0,
+        }
     }
     fn copy_from(&mut self, o: &Features) {
         self.kp.clear();
@@ -67,6 +75,8 @@ impl Features {
         self.desc.extend_from_slice(&o.desc);
         self.pts.clear();
         self.pts.extend_from_slice(&o.pts);
+        self.rays.clear();
+        self.rays.extend_from_slice(&o.rays);
         self.valid3d = o.valid3d;
     }
 }
@@ -81,6 +91,8 @@ struct Reference {
     /// Inliers of the first frame registered against this keyframe: the support a fresh
     /// keyframe has, against which the overlap of later frames is measured.
     base_inliers: usize,
+    /// The factor its depth was given (`PoseEstimate::depth_scale`).
+    scale: f64,
 }
 
 /// The outcome of registering the current frame against a reference.
@@ -91,7 +103,14 @@ struct Registration {
     matches: usize,
     inliers: usize,
     rms_mm: f64,
+    /// Factor applied to the current frame's depth to match the reference's scale (1 unless
+    /// `odometry.depth_scale = "segment"`).
+    scale: f64,
 }
+
+/// The largest change of depth scale accepted between a frame and its reference; a larger one
+/// is a failed registration, not a scale.
+const MAX_SCALE_STEP: f64 = 1.5;
 
 /// Anchored Kabsch odometry as a pipeline stage.
 pub struct Tracker {
@@ -99,6 +118,12 @@ pub struct Tracker {
     intrinsics: IntrinsicsSource,
     camera: CameraModel,
     depth: Box<dyn DepthProvider>,
+    /// The factor given to the current frame's depth (`PoseEstimate::depth_scale`).
+    cur_scale: f64,
+    /// Rescale estimated depth to the reference's scale (`odometry.depth_scale = "segment"`).
+    rescale: bool,
+    /// The final fit, `auto` resolved.
+    refine: PoseRefine,
     detector: Detector,
     matcher: Matcher,
     ransac: Ransac,
@@ -110,6 +135,14 @@ pub struct Tracker {
     velocity: Option<Isometry3<f64>>,
     p: Vec<Point3<f64>>,
     q: Vec<Point3<f64>>,
+    /// Where the current frame sees each `p` (normalised coordinates), for the reprojection fit.
+    seen: Vec<(f64, f64)>,
+    /// Scratch for the median depth ratio of `odometry.depth_scale = "segment"`.
+    ratios: Vec<f64>,
+    /// Scratch: the inliers within 3 standard deviations after the first reprojection fit.
+    close: Vec<u16>,
+    /// Scratch: the current frame's depth of each pair, for the reprojection fit.
+    depths: Vec<f64>,
     last_pose: Isometry3<f64>,
     lost_run: u32,
     segment: u32,
@@ -160,17 +193,28 @@ impl Tracker {
             t_source_s: 0.0,
             present: false,
             base_inliers: 0,
+            scale: 1.0,
         };
         let detector = Detector::new(params, max_w, max_h);
         tracing::info!(
             instruction_set = detector.instruction_set().name(),
             "keypoint detection's pixel loops dispatched"
         );
+        let rescale = cfg.depth_scale == DepthScale::Segment && !depth.metric();
+        let refine = match cfg.refine {
+            PoseRefine::Auto if depth.metric() => PoseRefine::Kabsch,
+            PoseRefine::Auto => PoseRefine::Reprojection,
+            r => r,
+        };
+        tracing::info!(refine = ?refine, depth = depth.name(), "pose refinement");
         Self {
             cfg: cfg.clone(),
             intrinsics,
             camera,
             depth,
+            cur_scale: 1.0,
+            rescale,
+            refine,
             detector,
             matcher: Matcher::with_capacity(n),
             ransac: Ransac::with_capacity(n),
@@ -182,6 +226,10 @@ impl Tracker {
             velocity: None,
             p: Vec::with_capacity(n),
             q: Vec::with_capacity(n),
+            seen: Vec::with_capacity(n),
+            ratios: Vec::with_capacity(n),
+            close: Vec::with_capacity(n),
+            depths: Vec::with_capacity(n),
             last_pose: Isometry3::identity(),
             lost_run: 0,
             segment: 0,
@@ -261,11 +309,14 @@ impl Tracker {
         };
         self.detector.detect(&frame.pre, allowed, &mut self.cur.kp, &mut self.cur.desc);
         self.cur.pts.clear();
+        self.cur.rays.clear();
         self.cur.valid3d = 0;
         for k in &self.cur.kp {
             let (u, v) = (k.x + x0, k.y + y0);
+            let ray = self.camera.undistort(f64::from(u), f64::from(v));
+            self.cur.rays.push(ray);
             let p = match self.depth.depth_at(frame, u, v) {
-                Some(z) => self.camera.lift(f64::from(u), f64::from(v), f64::from(z)),
+                Some(z) => Point3::new(ray.0 * f64::from(z), ray.1 * f64::from(z), f64::from(z)),
                 None => nan_point(),
             };
             let valid = p.coords.iter().all(|c| c.is_finite());
@@ -314,11 +365,13 @@ impl Tracker {
         self.matcher.match_into((&self.cur.kp, &self.cur.desc), (train, &r.feats.desc), &mp, &mut self.matches);
         self.p.clear();
         self.q.clear();
+        self.seen.clear();
         for m in &self.matches {
             let (a, b) = (r.feats.pts[usize::from(m.train)], self.cur.pts[usize::from(m.query)]);
             if a.z.is_finite() && b.z.is_finite() {
                 self.p.push(a);
                 self.q.push(b);
+                self.seen.push(self.cur.rays[usize::from(m.query)]);
             }
         }
         let n = self.p.len();
@@ -332,12 +385,78 @@ impl Tracker {
         if (fit.inliers as f64) < self.cfg.min_inlier_ratio * n as f64 || !finite(&fit.transform) {
             return None;
         }
-        Some(Registration {
-            ref_from_cur: fit.transform.inverse(),
-            matches: n,
-            inliers: fit.inliers,
-            rms_mm: fit.rms_mm,
-        })
+        let (mut transform, mut rms_mm, mut scale) = (fit.transform, fit.rms_mm, 1.0);
+        if self.refine == PoseRefine::Reprojection {
+            // One pixel of keypoint noise; the depth's standard deviation is the RANSAC
+            // tolerance's (the estimator's expected error included). The 3D inliers, whose
+            // tolerance grows with the depth's error, may hold matches many pixels off: a second
+            // fit keeps the pairs within 3 standard deviations of the first.
+            let prm = self.ransac_params();
+            let rp = RefineParams {
+                sigma: 1.0 / self.camera.fx.max(1.0),
+                depth_mm: 3.0 * prm.inlier_mm,
+                depth_rel: 3.0 * prm.inlier_rel,
+                huber: 2.0,
+                iterations: 10,
+            };
+            self.depths.clear();
+            self.depths.extend(self.q.iter().map(|q| q.z));
+            let idx = self.ransac.inlier_indices();
+            transform = refine_reprojection(&transform, &self.p, &self.seen, &self.depths, idx, &rp).filter(finite)?;
+            self.close.clear();
+            for &i in idx {
+                let k = usize::from(i);
+                if refine_residual(&transform, &self.p[k], self.seen[k], self.depths[k], &rp) <= 3.0 {
+                    self.close.push(i);
+                }
+            }
+            if self.close.len() >= self.cfg.min_inliers && self.close.len() < idx.len() {
+                transform = refine_reprojection(&transform, &self.p, &self.seen, &self.depths, &self.close, &rp)
+                    .filter(finite)?;
+            }
+        }
+        if self.rescale {
+            // The current frame's depth at the reference's scale.
+            let idx = self.ransac.inlier_indices();
+            scale = match self.refine {
+                // The pose does not rest on this frame's depth: the median ratio of the depth
+                // the reference's points have here to the depth estimated for them.
+                PoseRefine::Reprojection => {
+                    self.ratios.clear();
+                    for &i in idx {
+                        let (a, b) = (transform * self.p[usize::from(i)], self.q[usize::from(i)]);
+                        if a.z > 0.0 && b.z > 0.0 {
+                            self.ratios.push(a.z / b.z);
+                        }
+                    }
+                    if self.ratios.len() < self.cfg.min_inliers {
+                        return None;
+                    }
+                    let mid = self.ratios.len() / 2;
+                    *self.ratios.select_nth_unstable_by(mid, f64::total_cmp).1
+                }
+                // The inliers' spread in the reference over their spread here.
+                PoseRefine::Kabsch | PoseRefine::Auto => spread_ratio(&self.p, &self.q, idx)?,
+            };
+            let step = scale / r.scale;
+            if !(1.0 / MAX_SCALE_STEP..=MAX_SCALE_STEP).contains(&step) {
+                return None;
+            }
+            for q in &mut self.q {
+                q.coords *= scale;
+            }
+            if self.refine != PoseRefine::Reprojection {
+                // The rigid fit again on the rescaled points.
+                transform = kabsch(&self.p, &self.q, Some(idx)).filter(finite)?;
+            }
+        }
+        if transform != fit.transform {
+            let idx = self.ransac.inlier_indices();
+            let sq: f64 =
+                idx.iter().map(|&i| (transform * self.p[usize::from(i)] - self.q[usize::from(i)]).norm_squared()).sum();
+            rms_mm = (sq / idx.len().max(1) as f64).sqrt();
+        }
+        Some(Registration { ref_from_cur: transform.inverse(), matches: n, inliers: fit.inliers, rms_mm, scale })
     }
 
     /// True when the step from the previous pose to `pose` is physically plausible.
@@ -360,6 +479,7 @@ impl Tracker {
         self.kf.t_source_s = frame.stamp.t_source_s;
         self.kf.present = true;
         self.kf.base_inliers = 0;
+        self.kf.scale = self.cur_scale;
         self.next_kf_id = self.next_kf_id.wrapping_add(1);
         self.counters.keyframes.fetch_add(1, Ordering::Relaxed);
         self.kf.id
@@ -419,6 +539,8 @@ impl Tracker {
             self.started = true;
             self.counters.segments.fetch_add(1, Ordering::Relaxed);
             let pose = self.last_pose;
+            // The segment's scale is the estimator's at its first keyframe.
+            self.cur_scale = 1.0;
             out.keyframe_id = self.make_keyframe(frame, pose);
             out.keyframe = true;
             out.state = TrackState::Initialised;
@@ -427,6 +549,15 @@ impl Tracker {
             return Ok(());
         }
         let Some((r, pose, from_keyframe)) = self.register_cascade(frame) else { return Ok(()) };
+        if r.scale != 1.0 {
+            // The frame's points at the segment's scale, as they will be when it is the
+            // reference of the next frame or a keyframe.
+            for p in &mut self.cur.pts {
+                p.coords *= r.scale;
+            }
+        }
+        self.cur_scale = r.scale;
+        out.depth_scale = r.scale as f32;
         out.state = TrackState::Tracking;
         out.world_from_camera = pose;
         out.matches = r.matches as u32;
@@ -481,6 +612,7 @@ impl Stage for Tracker {
             std::mem::swap(&mut self.prev.feats, &mut self.cur);
             self.prev.pose = out.world_from_camera;
             self.prev.present = true;
+            self.prev.scale = self.cur_scale;
             // Marks whether the previous frame is the keyframe itself (then there is no point
             // in falling back to it).
             self.prev.id = if out.keyframe { u32::MAX } else { 0 };

@@ -80,9 +80,20 @@ fn fill(kf: &mut Keyframe, frame: &Frame, s: &Sources, first_truth: Option<&nalg
     if texture.is_empty() || kf.texture.copy_from(texture).is_err() {
         return false;
     }
+    // Estimated depth at the scale of the tracker's poses (`odometry.depth_scale`); the true
+    // depth, and any depth under the simulator's true poses, as it is.
+    let k = match (s.depth, s.poses) {
+        (DepthKind::Model | DepthKind::Shading, MapPoses::Tracker) if frame.pose.depth_scale.is_finite() => {
+            frame.pose.depth_scale
+        }
+        _ => 1.0,
+    };
     kf.depth.clear();
     // Invalid values (NaN, negative, out of range) become 0 here, once.
-    kf.depth.extend(src[..n].iter().map(|&d| if d.is_finite() && d >= s.min_mm && d <= s.max_mm { d } else { 0.0 }));
+    kf.depth.extend(src[..n].iter().map(|&d| {
+        let d = d * k;
+        if d.is_finite() && d >= s.min_mm && d <= s.max_mm { d } else { 0.0 }
+    }));
     kf.depth_width = dw;
     kf.depth_height = dh;
     kf.id = frame.pose.keyframe_id;
