@@ -153,15 +153,44 @@ pub const FIELD_OF_VIEW_FRAMES: usize = 32;
 /// of either error). Frames of another size than the first are an error of the caller.
 pub fn field_of_view(frames: &[Rgb<'_>]) -> Vec<bool> {
     let Some(first) = frames.first() else { return Vec::new() };
-    let n = first.width as usize * first.height as usize;
-    let mut lit = vec![0u32; n];
-    for f in frames {
-        for (k, l) in lit.iter_mut().enumerate() {
+    let mut count = LitCount::new(first.width as usize * first.height as usize);
+    frames.iter().for_each(|f| count.add(f));
+    count.mask()
+}
+
+/// [`field_of_view`] one frame at a time, so that no more than one decoded frame is held.
+struct LitCount {
+    lit: Vec<u32>,
+    frames: u32,
+}
+
+impl LitCount {
+    fn new(pixels: usize) -> Self {
+        Self { lit: vec![0; pixels], frames: 0 }
+    }
+
+    fn add(&mut self, f: &Rgb<'_>) {
+        for (k, l) in self.lit.iter_mut().enumerate() {
             *l += u32::from(f.luma(k) >= DARK_LUMA);
         }
+        self.frames += 1;
     }
-    let half = (frames.len() as u32).div_ceil(2);
-    lit.into_iter().map(|l| l >= half).collect()
+
+    fn mask(&self) -> Vec<bool> {
+        let half = self.frames.div_ceil(2);
+        self.lit.iter().map(|&l| l >= half).collect()
+    }
+}
+
+/// A field of view made ready for [`pair_errors`]: eroded by the texture's radius, once for
+/// all the pairs of a run.
+pub struct Comparable(Vec<bool>);
+
+impl Comparable {
+    /// From a `w × h` field of view (row-major, `true` inside; [`field_of_view`]).
+    pub fn new(fov: &[bool], w: usize, h: usize) -> Self {
+        Self(if fov.len() < w * h { Vec::new() } else { erode(fov, w, h, TEXTURE_RADIUS) })
+    }
 }
 
 /// `mask` (row-major, `w × h`) less every pixel whose `(2r + 1)²` window (clipped at the frame's
@@ -253,19 +282,20 @@ fn warp(cam: &CameraModel, j_from_i: &Isometry3<f64>, ray: (f64, f64), z: f64) -
 }
 
 /// The errors of one pair: frame `j` warped into frame `i` through `depth_mm` (z-depth of `i`
-/// per pixel, 0 = none), with `j_from_i` in millimetres. With a field of view (row-major,
-/// `true` inside; [`field_of_view`]), only pixels of `i` inside it whose warps read only
-/// pixels of `j` inside it are compared, the others counted in `outside`; both ends keep the
-/// texture's window clear of the border (the field of view eroded by its radius), so that the
-/// black outside does not enter the local mean on one side only.
+/// per pixel, 0 = none), with `j_from_i` in millimetres. With a field of view
+/// ([`Comparable`]), only pixels of `i` inside it whose warps read only pixels of `j` inside
+/// it are compared, the others counted in `outside`; both ends keep the texture's window clear
+/// of the border (the field of view eroded by its radius), so that the black outside does not
+/// enter the local mean on one side only.
 pub fn pair_errors(
     cam: &CameraModel,
     i: &Rgb<'_>,
     j: &Rgb<'_>,
     depth_mm: &[f32],
     j_from_i: &Isometry3<f64>,
-    fov: Option<&[bool]>,
+    fov: Option<&Comparable>,
 ) -> PairErrors {
+    let fov = fov.map(|c| &c.0[..]);
     let (w, h) = (i.width as usize, i.height as usize);
     let mut valid: Vec<f32> = depth_mm.iter().copied().filter(|&d| d > 0.0 && d.is_finite()).collect();
     if valid.is_empty()
@@ -278,8 +308,6 @@ pub fn pair_errors(
     }
     let mid = valid.len() / 2;
     let constant = f64::from(*valid.select_nth_unstable_by(mid, f32::total_cmp).1);
-    let eroded = fov.map(|m| erode(m, w, h, TEXTURE_RADIUS));
-    let fov = eroded.as_deref();
     let (ti, tj) = (texture(i), texture(j));
     let (mut sum, mut tex, mut n, mut outside) = ([0.0f64; 3], [0.0f64; 3], 0u64, 0u64);
     for y in 0..h {
@@ -476,7 +504,7 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
         }
         None => {
             let take = files.len().min(FIELD_OF_VIEW_FRAMES);
-            let mut sample = Vec::with_capacity(take);
+            let mut count = LitCount::new(w as usize * h as usize);
             for s in 0..take {
                 let f = &files[s * files.len() / take];
                 let img = load_rgb(f)?;
@@ -487,16 +515,16 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
                         img.dimensions()
                     );
                 }
-                sample.push(img);
+                count.add(&Rgb { width: w, height: h, data: img.as_raw() });
             }
-            let rgb: Vec<Rgb<'_>> = sample.iter().map(|m| Rgb { width: w, height: h, data: m.as_raw() }).collect();
-            (field_of_view(&rgb), format!("lit in at least half of {take} frames"))
+            (count.mask(), format!("lit in at least half of {take} frames"))
         }
     };
     let inside = fov.iter().filter(|&&v| v).count();
     if inside == 0 {
         bail!("the field of view ({fov_from}) is empty: no pixel to compare");
     }
+    let comparable = Comparable::new(&fov, w as usize, h as usize);
     let gap = args.gap as usize;
     let mut total = PairErrors::default();
     let mut pairs = 0usize;
@@ -523,7 +551,7 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
             &Rgb { width: w, height: h, data: b.as_raw() },
             &depth,
             &j_from_i,
-            Some(&fov),
+            Some(&comparable),
         );
         if e.pixels > 0 {
             total.add(&e);
@@ -666,7 +694,7 @@ mod tests {
         let disc = std::f64::consts::PI * 30.0 * 30.0;
         assert!((inside as f64 - disc).abs() < 0.05 * disc, "{inside} pixels inside, a disc of {disc:.0}");
         let plain = pair_errors(&cam, &i, &j, &depth, &j_from_i, None);
-        let masked = pair_errors(&cam, &i, &j, &depth, &j_from_i, Some(&fov));
+        let masked = pair_errors(&cam, &i, &j, &depth, &j_from_i, Some(&Comparable::new(&fov, w as usize, h as usize)));
         assert_eq!(plain.outside, 0);
         assert!(masked.outside > 100, "{masked:?}");
         assert!(masked.pixels + masked.outside < inside as u64, "{masked:?}");
