@@ -240,6 +240,12 @@ mod tests {
         assert!(e.contains("`odometry.refine`") && e.contains("kabsch") && e.contains("reprojection"), "{e}");
         let e = err("[odometry]\ndepth_scale = \"global\"\n");
         assert!(e.contains("`odometry.depth_scale`") && e.contains("per-frame") && e.contains("segment"), "{e}");
+        assert_eq!(d.odometry.direct, DirectAlign::Auto);
+        let cfg = Config::from_toml_str("t.toml", "[odometry]\ndirect = \"off\"\n").expect("valid");
+        assert_eq!(cfg.odometry.direct, DirectAlign::Off);
+        let e = err("[odometry]\ndirect = \"always\"\n");
+        assert!(e.contains("`odometry.direct`") && e.contains("auto") && e.contains("off"), "{e}");
+        assert!(err("[odometry]\ndirect = true\n").contains("`odometry.direct`"));
     }
 
     #[test]

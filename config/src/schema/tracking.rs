@@ -264,6 +264,11 @@ pub struct OdometryConfig {
     /// expected error, which estimated depth's errors disturb far less; `auto`, `kabsch` for the
     /// true depth and `reprojection` for estimated depth. Default `auto`.
     pub refine: PoseRefine,
+    /// Direct image alignment after the feature pose: the pose against the keyframe refined on
+    /// the brightness of all its textured pixels, lifted with the keyframe's depth (the few
+    /// keypoints that tissue offers constrain the rotation poorly); `auto`, on for estimated
+    /// depth and off for the true depth; `on`; `off`. Default `auto`.
+    pub direct: DirectAlign,
     /// Keyframe decisions.
     pub keyframe: KeyframeConfig,
 }
@@ -278,6 +283,18 @@ pub enum PoseRefine {
     Kabsch,
     /// Kabsch, then Gauss–Newton on the reprojection error of the reference's points.
     Reprojection,
+}
+
+/// `odometry.direct`: direct image alignment after the feature pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DirectAlign {
+    /// On for estimated depth, off for the true depth.
+    Auto,
+    /// Always.
+    On,
+    /// Never.
+    Off,
 }
 
 /// `odometry.depth_scale`: how the scale of estimated depth is kept over time.
@@ -317,6 +334,7 @@ impl Default for OdometryConfig {
             reinit_after_lost: 30,
             depth_scale: DepthScale::PerFrame,
             refine: PoseRefine::Auto,
+            direct: DirectAlign::Auto,
             keyframe: KeyframeConfig::default(),
         }
     }

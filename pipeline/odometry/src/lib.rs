@@ -3,7 +3,8 @@
 //!
 //! Keypoints and descriptors ([`features`]), matching ([`matcher`]), depth ([`depth`]: the
 //! network's or the light's own stage and the providers the tracker reads; [`shading`]: depth
-//! from the light's fall-off), Kabsch inside RANSAC ([`kabsch`]),
+//! from the light's fall-off), Kabsch inside RANSAC ([`kabsch`]), direct image alignment
+//! against the keyframe ([`direct`]),
 //! and the tracker stage with keyframes and loss recovery ([`tracker`]). The camera model lives
 //! in `endo_core::camera`, shared with the map; trajectory metrics in `endo-eval`.
 //!
@@ -13,6 +14,7 @@
 #![forbid(unsafe_code)]
 
 pub mod depth;
+pub mod direct;
 pub mod features;
 pub mod kabsch;
 pub mod matcher;

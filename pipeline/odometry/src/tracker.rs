@@ -3,8 +3,10 @@
 //! Per frame: keypoints on the preprocessed image (optionally only on the static anchor), depth
 //! at each keypoint from the [`DepthProvider`], lifting to 3D through the undistorted camera
 //! model, matching against the current keyframe, Kabsch inside RANSAC, refinement on the inliers,
-//! plausibility checks, and the pose `T_world_camera = T_world_keyframe · T_keyframe_camera` with
-//! the first frame's camera as the world frame.
+//! with estimated depth direct alignment of the whole image against the keyframe's
+//! ([`crate::direct`], `odometry.direct`), plausibility checks, and the pose
+//! `T_world_camera = T_world_keyframe · T_keyframe_camera` with the first frame's camera as the
+//! world frame.
 //!
 //! Measuring against a keyframe rather than only the previous frame keeps the error from
 //! growing with every frame while the camera stays near the keyframe; when the keyframe cannot
@@ -19,10 +21,11 @@
 //! depth (tract allocates inside a network run).
 
 use crate::depth::DepthProvider;
+use crate::direct::{DirectAligner, DirectParams};
 use crate::features::{Descriptor, Detector, DetectorParams, Keypoint, PATCH_RADIUS};
 use crate::kabsch::{Ransac, RansacParams, RefineParams, kabsch, refine_reprojection, refine_residual, spread_ratio};
 use crate::matcher::{Match, MatchParams, Matcher};
-use config::{AnchorMode, DepthScale, IntrinsicsSource, OdometryConfig, PoseRefine};
+use config::{AnchorMode, DepthScale, DirectAlign, IntrinsicsSource, OdometryConfig, PoseRefine};
 use endo_core::camera::CameraModel;
 use endo_core::frame::{Frame, PoseEstimate, TrackState};
 use endo_core::stage::{Stage, StageError};
@@ -45,6 +48,11 @@ pub struct TrackerCounters {
     pub segments: AtomicU64,
     /// Poses taken from the previous frame because the keyframe could not be matched.
     pub fallbacks: AtomicU64,
+    /// Poses refined by direct alignment (`odometry.direct`).
+    pub direct_refined: AtomicU64,
+    /// Poses on which direct alignment ran but whose feature pose was kept (too few pixels, no
+    /// lower error, or an implausible step).
+    pub direct_declined: AtomicU64,
 }
 
 /// The keypoints of one frame with their descriptors and 3D points (camera frame).
@@ -124,6 +132,8 @@ pub struct Tracker {
     rescale: bool,
     /// The final fit, `auto` resolved.
     refine: PoseRefine,
+    /// Direct alignment against the keyframe (`odometry.direct`, `auto` resolved).
+    direct: Option<DirectAligner>,
     detector: Detector,
     matcher: Matcher,
     ransac: Ransac,
@@ -206,7 +216,19 @@ impl Tracker {
             PoseRefine::Auto => PoseRefine::Reprojection,
             r => r,
         };
-        tracing::info!(refine = ?refine, depth = depth.name(), "pose refinement");
+        let direct = match cfg.direct {
+            DirectAlign::Auto => !depth.metric(),
+            DirectAlign::On => true,
+            DirectAlign::Off => false,
+        };
+        tracing::info!(refine = ?refine, direct, depth = depth.name(), "pose refinement");
+        let direct = direct.then(|| {
+            DirectAligner::new(
+                DirectParams { specular_level: cfg.specular_level, ..DirectParams::default() },
+                max_w,
+                max_h,
+            )
+        });
         Self {
             cfg: cfg.clone(),
             intrinsics,
@@ -215,6 +237,7 @@ impl Tracker {
             cur_scale: 1.0,
             rescale,
             refine,
+            direct,
             detector,
             matcher: Matcher::with_capacity(n),
             ransac: Ransac::with_capacity(n),
@@ -480,6 +503,9 @@ impl Tracker {
         self.kf.present = true;
         self.kf.base_inliers = 0;
         self.kf.scale = self.cur_scale;
+        if let Some(d) = &mut self.direct {
+            d.keep_as_reference(frame, self.depth.as_ref(), &self.camera, self.cur_scale);
+        }
         self.next_kf_id = self.next_kf_id.wrapping_add(1);
         self.counters.keyframes.fetch_add(1, Ordering::Relaxed);
         self.kf.id
@@ -531,6 +557,9 @@ impl Tracker {
         if !usable {
             return Ok(());
         }
+        if let Some(d) = &mut self.direct {
+            d.build(self.detector.gray(), frame.pre.width(), frame.pre.height(), &frame.crop);
+        }
         if !self.kf.present {
             // Start a segment: the first one at the world origin, later ones at the last pose.
             if self.started {
@@ -548,7 +577,29 @@ impl Tracker {
             out.segment = self.segment;
             return Ok(());
         }
-        let Some((r, pose, from_keyframe)) = self.register_cascade(frame) else { return Ok(()) };
+        let Some((r, mut pose, from_keyframe)) = self.register_cascade(frame) else { return Ok(()) };
+        if let Some(d) = &mut self.direct
+            && d.has_reference()
+        {
+            // The feature pose is the start; the result must lower the photometric error and
+            // still be a plausible step.
+            let start = pose.inverse() * self.kf.pose;
+            let refined = d.align(&self.camera, &start).map(|res| {
+                let mut p = self.kf.pose * res.cur_from_ref.inverse();
+                // Products of products of unit quaternions drift off unit length.
+                p.rotation.renormalize();
+                p
+            });
+            match refined {
+                Some(p) if self.plausible(&p) => {
+                    pose = p;
+                    self.counters.direct_refined.fetch_add(1, Ordering::Relaxed);
+                }
+                _ => {
+                    self.counters.direct_declined.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
         if r.scale != 1.0 {
             // The frame's points at the segment's scale, as they will be when it is the
             // reference of the next frame or a keyframe.
@@ -649,6 +700,11 @@ impl std::fmt::Display for TrackerCounters {
             get(&self.keyframes),
             get(&self.recoveries),
             get(&self.segments)
-        )
+        )?;
+        let (refined, declined) = (get(&self.direct_refined), get(&self.direct_declined));
+        if refined + declined > 0 {
+            write!(f, ", {refined} of {} poses refined directly", refined + declined)?;
+        }
+        Ok(())
     }
 }
