@@ -289,9 +289,23 @@ fn pages_see_chunks_replaced_and_removed() {
         async move { read_all(&url, Duration::from_millis(1500)).await }
     });
     assert!(tests::wait_for(Duration::from_secs(10), || viewer.report().clients == 1));
-    for (id, v, m) in [(1, 1, &tri), (2, 1, &tri), (1, 2, &tri), (2, 2, &empty), (3, 1, &tri)] {
+    for (n, (id, v, m)) in
+        [(1, 1, &tri), (2, 1, &tri), (1, 2, &tri), (2, 2, &empty), (3, 1, &tri)].into_iter().enumerate()
+    {
         sink(&upd(id, v, stamp, m));
-        std::thread::sleep(Duration::from_millis(50));
+        // Each version reaches the page before the next is handed over: a page that is behind
+        // gets only the newest one (versions_skipped), and one that never got chunk 2 is sent no
+        // removal of it, so without the wait a busy machine decides what this test sees.
+        let delivered = || {
+            let r = viewer.report();
+            r.chunks_sent + r.removals_sent
+        };
+        assert!(
+            tests::wait_for(Duration::from_secs(10), || delivered() > n as u64),
+            "update {} of 5 reaches the page: {:?}",
+            n + 1,
+            viewer.report()
+        );
     }
     let seen = rt.block_on(reader).expect("reader");
     let got: Vec<(String, u64)> = seen.chunks.iter().map(|(k, (v, _))| (k.clone(), *v)).collect();
