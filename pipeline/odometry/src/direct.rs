@@ -25,7 +25,8 @@
 //! ([`DirectParams::normalise_radius`]). The light sits at the scope's tip: a surface point's
 //! brightness falls with the square of its distance and with the beam's angle, both of which
 //! change as the camera moves, while over a small window that change is nearly a common factor.
-//! On the simulator with its exact depth the ratio halves the error of the grey values; pixels
+//! On the simulator with its exact depth the median error is the same either way, but the grey
+//! values' worst frames are off ten times more (p99 2.3° against 0.18°, `benches/direct.rs`); pixels
 //! whose window the image's edge cuts are left out, since the window would be a different patch
 //! of tissue in another frame.
 //!
