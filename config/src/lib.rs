@@ -246,6 +246,15 @@ mod tests {
         let e = err("[odometry]\ndirect = \"always\"\n");
         assert!(e.contains("`odometry.direct`") && e.contains("auto") && e.contains("off"), "{e}");
         assert!(err("[odometry]\ndirect = true\n").contains("`odometry.direct`"));
+        assert_eq!(d.odometry.detect_width, 640);
+        for w in [0, 160, 8192] {
+            let cfg = Config::from_toml_str("t.toml", &format!("[odometry]\ndetect_width = {w}\n")).expect("valid");
+            assert_eq!(cfg.odometry.detect_width, w);
+        }
+        for w in [1, 159, 8193] {
+            let e = err(&format!("[odometry]\ndetect_width = {w}\n"));
+            assert!(e.contains("odometry.detect_width") && e.contains("0 (full resolution) or 160 to 8192"), "{e}");
+        }
     }
 
     #[test]

@@ -173,6 +173,9 @@ fn odometry(cfg: &Config, p: &mut Problems) {
     p.range("odometry.max_features", o.max_features, 32, MAX_FEATURES);
     p.range("odometry.fast_threshold", o.fast_threshold, 3, 80);
     p.range("odometry.grid_cell", o.grid_cell, 8, 256);
+    if o.detect_width != 0 && !(160..=8192).contains(&o.detect_width) {
+        p.push("odometry.detect_width", &o.detect_width, "0 (full resolution) or 160 to 8192");
+    }
     p.range("odometry.specular_level", o.specular_level, 128, 255);
     p.range("odometry.ratio", o.ratio, 0.5, 1.0);
     p.range("odometry.max_hamming", o.max_hamming, 8, 128);

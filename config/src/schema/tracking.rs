@@ -213,8 +213,14 @@ pub struct OdometryConfig {
     pub max_features: usize,
     /// Starting FAST threshold in 8-bit levels, 3 to 80; it adapts to the texture. Default 12.
     pub fast_threshold: u8,
-    /// Side of the grid cells that spread keypoints evenly, 8 to 256 pixels. Default 32.
+    /// Side of the grid cells that spread keypoints evenly, 8 to 256 pixels of the image the
+    /// keypoints are detected in (see `detect_width`). Default 32.
     pub grid_cell: u32,
+    /// Frames wider than this many pixels (after the field-of-view crop) are detected on a copy
+    /// box-averaged by the smallest integer factor that brings them to at most this width; 0,
+    /// or 160 to 8192. At full resolution an HD endoscope's corners are mostly sensor noise and
+    /// compression blocks, and few of them match from frame to frame. Default 640.
+    pub detect_width: u32,
     /// Luminance at or above which a pixel is a specular highlight; keypoints within 6 pixels
     /// of one are discarded, 128 to 255. Default 235.
     pub specular_level: u8,
@@ -318,6 +324,7 @@ impl Default for OdometryConfig {
             max_features: 600,
             fast_threshold: 12,
             grid_cell: 32,
+            detect_width: 640,
             specular_level: 235,
             exclude_instruments: false,
             ratio: 0.8,

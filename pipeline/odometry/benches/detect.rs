@@ -1,7 +1,9 @@
 //! Cost of keypoint detection and description per 640×480 frame (the default configuration's
 //! detector on simulator frames): median, p99 and max, with the pixel loops dispatched to the
 //! best instruction set this CPU has and restricted to the build's baseline (x86-64-v2), frame by
-//! frame in turn so that both see the same frames and the same machine load.
+//! frame in turn so that both see the same frames and the same machine load. Then the same
+//! detector with instruments dropped by colour, and on 1280×960 frames at full resolution
+//! against reduced to `odometry.detect_width`, each pair in turn.
 //!
 //! `cargo bench -p endo-odometry --bench detect [-- FRAMES]`
 
@@ -21,7 +23,8 @@ fn summary(mut ms: Vec<f64>) -> String {
 /// Times `a` and `b` on every frame in turn, in two passes: the first lets both thresholds adapt
 /// to the frames, the second is timed. Milliseconds of each, and the keypoints kept when timed.
 fn in_turn(frames: &[RgbImage], a: &mut Detector, b: &mut Detector) -> (Vec<f64>, Vec<f64>, usize) {
-    let (mut kp, mut ds) = (Vec::new(), Vec::new());
+    // The detector never grows these: their capacity is the number of keypoints described.
+    let (mut kp, mut ds) = (Vec::with_capacity(config::MAX_FEATURES), Vec::with_capacity(config::MAX_FEATURES));
     let (mut ta, mut tb, mut kept) = (Vec::new(), Vec::new(), 0usize);
     for pass in 0..2 {
         for img in frames {
@@ -60,6 +63,7 @@ fn main() {
         grid_cell: o.grid_cell,
         specular_level: o.specular_level,
         instruments: o.exclude_instruments,
+        max_width: o.detect_width,
     };
     let mut best = Detector::new(params, w, h);
     let mut base = Detector::new(params, w, h).baseline();
@@ -80,6 +84,30 @@ fn main() {
     println!("detect + describe, exclude_instruments off and on, in turn:");
     println!("  {:<9} {}", "off", summary(t_plain));
     println!("  {:<9} {}", "on", summary(t_instr));
+
+    // An HD frame (1280×960 from the simulator) at full resolution and reduced to
+    // `odometry.detect_width` (the default), in turn.
+    let (hw, hh) = (1280, 960);
+    let hd_sim = Simulator::new(&cfg.sim, hw, hh, cfg.source.fps);
+    let hd: Vec<RgbImage> = (0..n.div_ceil(3))
+        .map(|seq| {
+            let f = hd_sim.render_frame_threads(seq * 2, 1, 2);
+            let mut img = RgbImage::new(hw, hh);
+            img.as_bytes_mut().copy_from_slice(&f.rgb);
+            img
+        })
+        .collect();
+    let mut whole = Detector::new(DetectorParams { max_width: 0, ..params }, hw, hh);
+    let mut reduced = Detector::new(params, hw, hh);
+    let (t_whole, t_reduced, _) = in_turn(&hd, &mut whole, &mut reduced);
+    println!(
+        "detect + describe, {hw}x{hh}, {} simulator frames, full resolution and reduced by {} (detect_width {}), in turn:",
+        hd.len(),
+        reduced.factor_for(hw),
+        o.detect_width
+    );
+    println!("  {:<9} {}", "full", summary(t_whole));
+    println!("  {:<9} {}", "reduced", summary(t_reduced));
 
     // Depth from the light's fall-off on the same frames.
     let mut shading = ShadingDepth::new(&cfg.depth);

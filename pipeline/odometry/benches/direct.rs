@@ -73,7 +73,7 @@ fn main() {
         let truth = f.truth.world_from_camera.inverse() * kf.truth.world_from_camera;
         for ((a, t), start) in aligners.iter_mut().zip(&mut tallies).zip(&mut starts) {
             let t0 = Instant::now();
-            a.build(&gray[i], w, h, &f.crop);
+            a.build(&gray[i], w, h, 1, &f.crop);
             let built = t0.elapsed().as_secs_f64() * 1e3;
             if i % 8 == 0 {
                 a.keep_as_reference(f, &depth, &cam, 1.0);

@@ -276,9 +276,9 @@ impl Pyramid {
         Self { levels, n: 0, mean: Vec::with_capacity(((w0 + 1) * (h0 + 1)).max(1)), x0: 0.0, y0: 0.0 }
     }
 
-    /// Box-filters the preprocessed frame's luminance (`w × h`) by `f0`, then by 2 per further
-    /// level.
-    fn build(&mut self, gray: &[u8], w: usize, h: usize, crop: &CropInfo, p: &DirectParams) {
+    /// Box-filters the preprocessed frame's luminance (`w × h`, each pixel `base` preprocessed
+    /// pixels across) by `f0`, then by 2 per further level.
+    fn build(&mut self, gray: &[u8], w: usize, h: usize, base: usize, crop: &CropInfo, p: &DirectParams) {
         self.n = 0;
         (self.x0, self.y0) = (f64::from(crop.x0), f64::from(crop.y0));
         if w == 0 || h == 0 || gray.len() < w * h {
@@ -293,7 +293,8 @@ impl Pyramid {
             return;
         }
         let l0 = &mut self.levels[0];
-        (l0.w, l0.h, l0.step) = (lw, lh, f0 as f64);
+        let base = base.max(1);
+        (l0.w, l0.h, l0.step) = (lw, lh, (f0 * base) as f64);
         l0.grey.clear();
         l0.bad.clear();
         l0.grey.resize(lw * lh, 0.0);
@@ -313,13 +314,14 @@ impl Pyramid {
             }
         }
         let norm = 1.0 / (f0 * f0) as f32;
-        let margin = 1.5 * f0 as f32;
+        let px = (f0 * base) as f32;
+        let margin = 1.5 * px;
         for ly in 0..lh {
             for lx in 0..lw {
                 let k = ly * lw + lx;
                 l0.grey[k] *= norm;
                 if crop.radius > 0.0 {
-                    let (dx, dy) = ((lx as f32 + 0.5) * f0 as f32 - crop.cx, (ly as f32 + 0.5) * f0 as f32 - crop.cy);
+                    let (dx, dy) = ((lx as f32 + 0.5) * px - crop.cx, (ly as f32 + 0.5) * px - crop.cy);
                     if (dx * dx + dy * dy).sqrt() > crop.radius - margin {
                         l0.bad[k] = true;
                     }
@@ -415,10 +417,11 @@ impl DirectAligner {
     }
 
     /// Builds the pyramid of a frame from the luminance of its preprocessed image (`gray`,
-    /// `width × height`, as the keypoint detector computed it) and its crop: the current frame
+    /// `width × height`, as the keypoint detector computed it, each pixel `step` preprocessed
+    /// pixels across: 1, or the detector's reduction factor) and its crop: the current frame
     /// of the next [`align`](Self::align) or [`keep_as_reference`](Self::keep_as_reference).
-    pub fn build(&mut self, gray: &[u8], width: u32, height: u32, crop: &CropInfo) {
-        self.cur.build(gray, width as usize, height as usize, crop, &self.params);
+    pub fn build(&mut self, gray: &[u8], width: u32, height: u32, step: u32, crop: &CropInfo) {
+        self.cur.build(gray, width as usize, height as usize, step as usize, crop, &self.params);
     }
 
     /// Makes the current frame (the last [`build`](Self::build)) the keyframe: its textured
@@ -713,9 +716,9 @@ mod tests {
         let reference = render(&Isometry3::identity(), Look { gain: 1.0, offset: 0.0, ..look });
         let current = render(&truth.inverse(), look);
         let mut d = DirectAligner::new(DirectParams { normalise_radius, ..DirectParams::default() }, W, H);
-        d.build(&gray(&reference), W, H, &reference.crop);
+        d.build(&gray(&reference), W, H, 1, &reference.crop);
         d.keep_as_reference(&reference, &PlaneDepth, &cam(), 1.0);
-        d.build(&gray(&current), W, H, &current.crop);
+        d.build(&gray(&current), W, H, 1, &current.crop);
         let r = d.align(&cam(), &Isometry3::identity()).expect("aligned");
         (r, d)
     }
@@ -793,11 +796,11 @@ mod tests {
             f.pre.as_bytes_mut().fill(120);
             f
         };
-        d.build(&gray(&flat), W, H, &flat.crop);
+        d.build(&gray(&flat), W, H, 1, &flat.crop);
         assert!(d.align(&cam(), &Isometry3::identity()).is_none(), "no keyframe yet");
         d.keep_as_reference(&flat, &PlaneDepth, &cam(), 1.0);
         assert_eq!(d.reference_points().sum::<usize>(), 0, "a flat image has no textured pixels");
-        d.build(&gray(&flat), W, H, &flat.crop);
+        d.build(&gray(&flat), W, H, 1, &flat.crop);
         assert!(d.align(&cam(), &Isometry3::identity()).is_none());
     }
 }

@@ -93,6 +93,10 @@ pub struct DetectorParams {
     pub specular_level: u8,
     /// Drop corners on instrument-coloured surroundings ([`instrument_like`]).
     pub instruments: bool,
+    /// Images wider than this are detected on a copy box-averaged by the smallest integer
+    /// factor that brings them to at most this width (see [`Detector::detect`]); 0 detects
+    /// every image at its own resolution.
+    pub max_width: u32,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -169,6 +173,15 @@ pub struct Detector {
     pattern_width: usize,
     umax: [i32; PATCH_RADIUS as usize + 1],
     simd: pulp::Arch,
+    /// The box-averaged copy of an image wider than `params.max_width`.
+    small: RgbImage,
+    /// Input pixels per detection pixel in the last detection.
+    factor: u32,
+    /// Size of the last detection's luminance image (0 × 0 when it was refused).
+    gray_w: u32,
+    gray_h: u32,
+    /// One reduced row's channel sums.
+    reduce_acc: Vec<u32>,
 }
 
 /// The 16 pixels of the radius-3 Bresenham circle, in order.
@@ -204,6 +217,13 @@ impl Detector {
     /// A detector for images up to `max_w × max_h`.
     pub fn new(params: DetectorParams, max_w: u32, max_h: u32) -> Self {
         let px = max_w as usize * max_h as usize;
+        // A reduced copy is at most max_width wide and, its factor being at least 2, at most
+        // half the tallest image high.
+        let small_px = if params.max_width > 0 && max_w > params.max_width {
+            params.max_width as usize * max_h.div_ceil(2) as usize
+        } else {
+            0
+        };
         let touched = |n: usize| endo_core::image::touched(n, 0u8);
         let mut pattern = Vec::with_capacity(ANGLE_BINS);
         let base = brief_pattern();
@@ -246,6 +266,11 @@ impl Detector {
             pattern,
             umax,
             simd: pulp::Arch::new(),
+            small: RgbImage::with_capacity(small_px),
+            factor: 1,
+            gray_w: 0,
+            gray_h: 0,
+            reduce_acc: Vec::with_capacity(3 * params.max_width as usize),
         }
     }
 
@@ -267,15 +292,64 @@ impl Detector {
         self.threshold
     }
 
-    /// The luminance image of the last detection.
+    /// The luminance image of the last detection, [`gray_size`](Self::gray_size) pixels.
     pub fn gray(&self) -> &[u8] {
-        &self.gray
+        &self.gray[..self.gray_w as usize * self.gray_h as usize]
+    }
+
+    /// Width and height of [`gray`](Self::gray) and the input pixels per luminance pixel
+    /// (1, or the reduction factor of an image wider than `max_width`).
+    pub fn gray_size(&self) -> (u32, u32, u32) {
+        (self.gray_w, self.gray_h, self.factor)
+    }
+
+    /// The reduction factor for an image `width` pixels wide: the smallest integer that brings
+    /// it to at most `max_width` (1 when it fits or `max_width` is 0).
+    pub fn factor_for(&self, width: u32) -> u32 {
+        let m = self.params.max_width;
+        if m == 0 || width <= m { 1 } else { width.div_ceil(m) }
     }
 
     /// Detects keypoints in `img` where `allowed(x, y)` holds and writes them and their
     /// descriptors into `keypoints` and `descriptors` (cleared first; never grown beyond
     /// `max_features`). Images larger than the detector's maximum are refused with zero keypoints.
+    ///
+    /// An image wider than `max_width` is detected on a copy box-averaged by
+    /// [`factor_for`](Self::factor_for) its width: corners then sit at the scale of the
+    /// texture rather than of sensor noise and compression blocks, and the descriptor patch
+    /// spans that many more input pixels. Keypoints, and the positions `allowed` is asked
+    /// about, are in `img`'s coordinates either way (pixel centres at integers).
     pub fn detect(
+        &mut self,
+        img: &RgbImage,
+        allowed: impl Fn(f32, f32) -> bool,
+        keypoints: &mut Vec<Keypoint>,
+        descriptors: &mut Vec<Descriptor>,
+    ) -> DetectionStats {
+        let f = self.factor_for(img.width());
+        if f == 1 || self.small.capacity_pixels() == 0 {
+            self.factor = 1;
+            return self.detect_at(img, allowed, keypoints, descriptors);
+        }
+        let mut small = std::mem::replace(&mut self.small, RgbImage::with_capacity(0));
+        if !box_reduce(img, f, &mut small, &mut self.reduce_acc) {
+            self.small = small;
+            keypoints.clear();
+            descriptors.clear();
+            return DetectionStats { threshold: self.threshold, ..Default::default() };
+        }
+        self.factor = f;
+        // The centre of reduced pixel i is input position f·i + (f − 1)/2.
+        let (k, c) = (f as f32, (f as f32 - 1.0) * 0.5);
+        let stats = self.detect_at(&small, |x, y| allowed(k * x + c, k * y + c), keypoints, descriptors);
+        for p in keypoints.iter_mut() {
+            (p.x, p.y) = (k * p.x + c, k * p.y + c);
+        }
+        self.small = small;
+        stats
+    }
+
+    fn detect_at(
         &mut self,
         img: &RgbImage,
         allowed: impl Fn(f32, f32) -> bool,
@@ -286,9 +360,11 @@ impl Detector {
         descriptors.clear();
         let (w, h) = (img.width() as usize, img.height() as usize);
         let mut stats = DetectionStats { threshold: self.threshold, ..Default::default() };
+        (self.gray_w, self.gray_h) = (0, 0);
         if w * h > self.gray.len() || (w as i32) < 2 * BORDER + 1 || (h as i32) < 2 * BORDER + 1 {
             return stats;
         }
+        (self.gray_w, self.gray_h) = (w as u32, h as u32);
         // The pixel loops, compiled for each instruction set pulp knows and chosen at run time:
         // the binary targets x86-64-v2 and uses AVX2 or AVX-512 where the CPU has them.
         let simd = self.simd;
@@ -561,6 +637,38 @@ impl Detector {
     }
 }
 
+/// `img` box-averaged by `f` into `out` (each output pixel the mean of an `f × f` block; the
+/// last partial column and row are dropped). False when `out` cannot hold it.
+fn box_reduce(img: &RgbImage, f: u32, out: &mut RgbImage, acc: &mut Vec<u32>) -> bool {
+    let (w, h) = (img.width() / f, img.height() / f);
+    if w == 0 || h == 0 || out.set_size(w, h).is_err() {
+        return false;
+    }
+    let (fu, wu) = (f as usize, w as usize);
+    let n = f * f;
+    let half = n / 2;
+    acc.clear();
+    acc.resize(wu * 3, 0);
+    let dst = out.as_bytes_mut();
+    for y in 0..h as usize {
+        acc.fill(0);
+        for r in 0..fu {
+            let row = img.row((y * fu + r) as u32);
+            for (x, a) in acc.chunks_exact_mut(3).enumerate() {
+                for px in row[x * fu * 3..(x + 1) * fu * 3].chunks_exact(3) {
+                    a[0] += u32::from(px[0]);
+                    a[1] += u32::from(px[1]);
+                    a[2] += u32::from(px[2]);
+                }
+            }
+        }
+        for (o, a) in dst[y * wu * 3..(y + 1) * wu * 3].iter_mut().zip(acc.iter()) {
+            *o = ((a + half) / n) as u8;
+        }
+    }
+    true
+}
+
 /// The dispatched part of detection before selection: luminance, smoothing, FAST and
 /// non-maximum suppression. (A struct rather than a closure: pulp inlines `with_simd` into each
 /// instruction set's clone, where a closure's body stays one baseline function.)
@@ -711,7 +819,14 @@ mod tests {
     use super::*;
 
     fn params() -> DetectorParams {
-        DetectorParams { max_features: 300, fast_threshold: 12, grid_cell: 32, specular_level: 235, instruments: false }
+        DetectorParams {
+            max_features: 300,
+            fast_threshold: 12,
+            grid_cell: 32,
+            specular_level: 235,
+            instruments: false,
+            max_width: 0,
+        }
     }
 
     /// A textured test image: a smooth random field of blobs.
@@ -895,5 +1010,99 @@ mod tests {
         }
         assert!(same > 50, "only {same} corners found again after a shift");
         assert!(close * 10 >= same * 9, "only {close} of {same} shifted corners kept their descriptor");
+    }
+
+    /// `img` enlarged `f` times, each pixel repeated `f × f` times.
+    fn enlarged(img: &RgbImage, f: u32) -> RgbImage {
+        let mut big = RgbImage::new(img.width() * f, img.height() * f);
+        let w = big.width();
+        let b = big.as_bytes_mut();
+        for y in 0..img.height() * f {
+            for x in 0..w {
+                let i = (y * w + x) as usize * 3;
+                b[i..i + 3].copy_from_slice(&img.pixel(x / f, y / f));
+            }
+        }
+        big
+    }
+
+    #[test]
+    fn a_wide_image_is_detected_reduced_and_answered_in_its_own_coordinates() {
+        let small = noisy(320, 240, 5, 10);
+        let big = enlarged(&small, 2);
+        let mut plain = Detector::new(params(), 320, 240);
+        let mut reducing = Detector::new(DetectorParams { max_width: 320, ..params() }, 640, 480);
+        assert_eq!((reducing.factor_for(320), reducing.factor_for(321), reducing.factor_for(640)), (1, 2, 2));
+        assert_eq!((reducing.factor_for(641), plain.factor_for(4000)), (3, 1));
+        let (mut ka, mut da) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        let (mut kb, mut db) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        // `allowed` is asked in each image's own coordinates: the same half of the view.
+        let sa = plain.detect(&small, |x, _| x > 100.0, &mut ka, &mut da);
+        let sb = reducing.detect(&big, |x, _| x > 200.5, &mut kb, &mut db);
+        assert_eq!(reducing.gray_size(), (320, 240, 2));
+        assert_eq!(plain.gray_size(), (320, 240, 1));
+        assert!(reducing.gray() == plain.gray(), "box-averaging a 2× enlargement gives the image back");
+        assert_eq!(sa, sb);
+        assert!(ka.len() > 50, "only {} keypoints", ka.len());
+        assert_eq!(da, db, "the same corners and descriptors");
+        for (a, b) in ka.iter().zip(&kb) {
+            assert_eq!((b.x, b.y, b.angle), (2.0 * a.x + 0.5, 2.0 * a.y + 0.5, a.angle), "{a:?} at double scale");
+        }
+        assert!(kb.iter().all(|k| k.x > 200.0));
+        // Without a reduction the enlarged image's corners are its own.
+        let mut full = Detector::new(params(), 640, 480);
+        full.detect(&big, |_, _| true, &mut kb, &mut db);
+        assert_eq!(full.gray_size(), (640, 480, 1));
+    }
+
+    /// The blob field `s` times larger, moved by `shift` pixels, with `amp` levels of pixel noise
+    /// of its own (`seed`): a soft high-resolution endoscope frame.
+    fn soft(w: u32, h: u32, s: f64, shift: (f64, f64), seed: u64, amp: u32) -> RgbImage {
+        let mut img = RgbImage::new(w, h);
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        for (i, px) in img.as_bytes_mut().chunks_exact_mut(3).enumerate() {
+            let (x, y) = ((i % w as usize) as f64, (i / w as usize) as f64);
+            let (u, v) = ((x - shift.0) / s, (y - shift.1) / s);
+            let f = (u * 0.21).sin() * (v * 0.17).cos()
+                + (u * 0.05 + v * 0.11).sin() * 0.7
+                + ((u * 0.37).cos() * (v * 0.29).sin()) * 0.5;
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let n = (state % (2 * u64::from(amp) + 1)) as f64 - f64::from(amp);
+            px.fill((110.0 + 60.0 * f + n).round().clamp(0.0, 255.0) as u8);
+        }
+        img
+    }
+
+    /// Keypoints of `a` found again in `b` where `shift` moves them (within 1.5 pixels) with
+    /// a descriptor that still matches (Hamming distance below 64).
+    fn found_again(det: &mut Detector, a: &RgbImage, b: &RgbImage, shift: (f32, f32)) -> usize {
+        let (mut ka, mut da) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        let (mut kb, mut db) = (Vec::with_capacity(300), Vec::with_capacity(300));
+        det.detect(a, |_, _| true, &mut ka, &mut da);
+        det.detect(b, |_, _| true, &mut kb, &mut db);
+        ka.iter()
+            .zip(&da)
+            .filter(|(k, d)| {
+                kb.iter()
+                    .zip(&db)
+                    .any(|(q, e)| (q.x - k.x - shift.0).hypot(q.y - k.y - shift.1) < 1.5 && hamming(d, e) < 64)
+            })
+            .count()
+    }
+
+    #[test]
+    fn on_a_soft_noisy_wide_frame_the_reduced_copy_keeps_more_keypoints_that_match() {
+        // Texture three times coarser than the test texture, noise of its own in each frame: at
+        // full resolution most corners are the noise's.
+        let (w, h) = (960, 720);
+        let a = soft(w, h, 3.0, (0.0, 0.0), 1, 12);
+        let b = soft(w, h, 3.0, (6.0, -4.0), 2, 12);
+        let mut full = Detector::new(params(), w, h);
+        let mut reduced = Detector::new(DetectorParams { max_width: 320, ..params() }, w, h);
+        let nf = found_again(&mut full, &a, &b, (6.0, -4.0));
+        let nr = found_again(&mut reduced, &a, &b, (6.0, -4.0));
+        assert!(nr >= 15 && nr >= 3 * nf, "found again: {nr} reduced against {nf} at full resolution");
     }
 }

@@ -195,6 +195,7 @@ impl Tracker {
             grid_cell: cfg.grid_cell,
             specular_level: cfg.specular_level,
             instruments: cfg.exclude_instruments,
+            max_width: cfg.detect_width,
         };
         let reference = || Reference {
             feats: Features::with_capacity(n),
@@ -297,7 +298,9 @@ impl Tracker {
         self.depth.prepare(frame).map_err(|e| err(e.to_string()))?;
         let crop = frame.crop;
         let (x0, y0) = (crop.x0 as f32, crop.y0 as f32);
-        let inner = crop.radius - PATCH_RADIUS as f32 - 2.0;
+        // The descriptor patch spans the detector's reduction factor more pixels here.
+        let reach = self.detector.factor_for(frame.pre.width()) as f32 * (PATCH_RADIUS as f32 + 2.0);
+        let inner = crop.radius - reach;
         let anchor = self.cfg.anchor;
         let region = self.cfg.region.map(|v| v as f32);
         let truth = &frame.truth;
@@ -558,7 +561,8 @@ impl Tracker {
             return Ok(());
         }
         if let Some(d) = &mut self.direct {
-            d.build(self.detector.gray(), frame.pre.width(), frame.pre.height(), &frame.crop);
+            let (w, h, step) = self.detector.gray_size();
+            d.build(self.detector.gray(), w, h, step, &frame.crop);
         }
         if !self.kf.present {
             // Start a segment: the first one at the world origin, later ones at the last pose.
