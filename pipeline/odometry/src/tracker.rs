@@ -590,7 +590,7 @@ impl Tracker {
             let start = pose.inverse() * self.kf.pose;
             let refined = d.align(&self.camera, &start).map(|res| {
                 let mut p = self.kf.pose * res.cur_from_ref.inverse();
-                // Products of products of unit quaternions drift off unit length.
+                // Checked for plausibility before the pose is renormalised below.
                 p.rotation.renormalize();
                 p
             });
@@ -614,6 +614,8 @@ impl Tracker {
         self.cur_scale = r.scale;
         out.depth_scale = r.scale as f32;
         out.state = TrackState::Tracking;
+        // Every pose is a product of products of unit quaternions, whose norm drifts.
+        pose.rotation.renormalize();
         out.world_from_camera = pose;
         out.matches = r.matches as u32;
         out.inliers = r.inliers as u32;
