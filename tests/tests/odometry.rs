@@ -379,3 +379,22 @@ fn instruments_are_told_from_tissue_by_colour() {
         assert!(false_alarm < 0.05, "{look:?}: {false_alarm} of the tissue looks like an instrument");
     }
 }
+
+#[test]
+fn direct_alignment_does_not_trade_the_keypoints_fit_for_a_wrong_shape() {
+    // The shading's depth on the simulator: its shape means little there, so an alignment that
+    // trusted it over the keypoints would drift. The keypoints' check keeps it in line.
+    let ate = |direct: config::DirectAlign| {
+        let mut cfg = sim_cfg(320, 240);
+        cfg.depth.kind = DepthKind::Shading;
+        cfg.depth.scale_mm = 60.0;
+        cfg.depth.model_rel_error = 0.15;
+        cfg.odometry.direct = direct;
+        let rows = run_sim(&cfg, 150);
+        let tracked = rows.iter().filter(|r| r.1.has_pose()).count();
+        assert!(tracked >= 145, "tracked {tracked} of 150 frames with direct alignment {direct:?}");
+        errors(&rows).ate_rmse_mm
+    };
+    let (off, on) = (ate(config::DirectAlign::Off), ate(config::DirectAlign::On));
+    assert!(on <= 1.15 * off, "ATE with direct alignment {on:.3} mm against {off:.3} mm without");
+}

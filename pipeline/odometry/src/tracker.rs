@@ -120,6 +120,20 @@ struct Registration {
 /// is a failed registration, not a scale.
 const MAX_SCALE_STEP: f64 = 1.5;
 
+/// A directly aligned pose is kept only if the keypoint inliers' median reprojection error
+/// under it is at most this many times their error under the keypoint pose ...
+///
+/// Direct alignment trusts the keyframe's depth on every textured pixel, the keypoints only
+/// where they match. Where the depth's shape is wrong the image can be fitted better by a wrong
+/// pose; the keypoints then disagree. Without this check the shading's trajectories on the
+/// simulator drifted 1.3–2.6× more with direct alignment than without; with it they drift no
+/// more, and on the sinus video the ATE falls from 3.3 to 2.9 % of the path (BENCHMARKS.md,
+/// "Direct alignment").
+pub const DIRECT_AGREEMENT: f64 = 1.2;
+/// ... or at most this many pixels, whichever is larger (a keypoint pose good to a fraction of
+/// a pixel leaves the alignment that much room).
+pub const DIRECT_AGREEMENT_FLOOR_PX: f64 = 1.0;
+
 /// Anchored Kabsch odometry as a pipeline stage.
 pub struct Tracker {
     cfg: OdometryConfig,
@@ -155,6 +169,8 @@ pub struct Tracker {
     depths: Vec<f64>,
     last_pose: Isometry3<f64>,
     lost_run: u32,
+    /// Scratch for the keypoints' reprojection errors (direct alignment's check).
+    errors: Vec<f64>,
     segment: u32,
     started: bool,
     next_kf_id: u32,
@@ -256,6 +272,7 @@ impl Tracker {
             depths: Vec::with_capacity(n),
             last_pose: Isometry3::identity(),
             lost_run: 0,
+            errors: Vec::with_capacity(n),
             segment: 0,
             started: false,
             next_kf_id: 0,
@@ -485,6 +502,24 @@ impl Tracker {
         Some(Registration { ref_from_cur: transform.inverse(), matches: n, inliers: fit.inliers, rms_mm, scale })
     }
 
+    /// Median reprojection error in pixels of the last registration's inliers under
+    /// `cur_from_ref` (reference points into the current camera).
+    fn keypoint_error_px(&mut self, cur_from_ref: &Isometry3<f64>) -> Option<f64> {
+        self.errors.clear();
+        for &i in self.ransac.inlier_indices() {
+            let c = cur_from_ref * self.p[usize::from(i)];
+            let s = self.seen[usize::from(i)];
+            if c.z > 1e-6 {
+                self.errors.push(self.camera.fx * (c.x / c.z - s.0).hypot(c.y / c.z - s.1));
+            }
+        }
+        if self.errors.is_empty() {
+            return None;
+        }
+        let m = self.errors.len() / 2;
+        Some(*self.errors.select_nth_unstable_by(m, f64::total_cmp).1)
+    }
+
     /// True when the step from the previous pose to `pose` is physically plausible.
     fn plausible(&self, pose: &Isometry3<f64>) -> bool {
         if !finite(pose) {
@@ -594,8 +629,21 @@ impl Tracker {
                 p.rotation.renormalize();
                 p
             });
+            // The keypoints must still agree: the inliers' median reprojection error under
+            // the refined pose may exceed that of the keypoint pose by DIRECT_AGREEMENT (or
+            // reach DIRECT_AGREEMENT_FLOOR_PX), no more.
+            let agrees = |tr: &mut Self, p: &Isometry3<f64>| {
+                if !from_keyframe {
+                    return true;
+                }
+                let kf = tr.kf.pose;
+                match (tr.keypoint_error_px(&(pose.inverse() * kf)), tr.keypoint_error_px(&(p.inverse() * kf))) {
+                    (Some(a), Some(b)) => b <= (DIRECT_AGREEMENT * a).max(DIRECT_AGREEMENT_FLOOR_PX),
+                    _ => true,
+                }
+            };
             match refined {
-                Some(p) if self.plausible(&p) => {
+                Some(p) if self.plausible(&p) && agrees(self, &p) => {
                     pose = p;
                     self.counters.direct_refined.fetch_add(1, Ordering::Relaxed);
                 }
