@@ -42,20 +42,25 @@ fn in_turn(frames: &[RgbImage], a: &mut Detector, b: &mut Detector) -> (Vec<f64>
     (ta, tb, kept)
 }
 
-fn main() {
-    // `cargo bench` passes `--bench`; any other argument is the number of frames.
-    let n: u64 = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(150).max(1);
-    let cfg = Config::default();
-    let (w, h) = (cfg.source.width, cfg.source.height);
+/// `n` simulator frames of `w × h`, every second one of the default profile.
+fn sim_frames(cfg: &Config, w: u32, h: u32, n: u64) -> Vec<RgbImage> {
     let sim = Simulator::new(&cfg.sim, w, h, cfg.source.fps);
-    let frames: Vec<RgbImage> = (0..n)
+    (0..n)
         .map(|seq| {
             let f = sim.render_frame_threads(seq * 2, 1, 2);
             let mut img = RgbImage::new(w, h);
             img.as_bytes_mut().copy_from_slice(&f.rgb);
             img
         })
-        .collect();
+        .collect()
+}
+
+fn main() {
+    // `cargo bench` passes `--bench`; any other argument is the number of frames.
+    let n: u64 = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(150).max(1);
+    let cfg = Config::default();
+    let (w, h) = (cfg.source.width, cfg.source.height);
+    let frames = sim_frames(&cfg, w, h, n);
     let o = &cfg.odometry;
     let params = DetectorParams {
         max_features: o.max_features,
@@ -88,15 +93,7 @@ fn main() {
     // An HD frame (1280×960 from the simulator) at full resolution and reduced to
     // `odometry.detect_width` (the default), in turn.
     let (hw, hh) = (1280, 960);
-    let hd_sim = Simulator::new(&cfg.sim, hw, hh, cfg.source.fps);
-    let hd: Vec<RgbImage> = (0..n.div_ceil(3))
-        .map(|seq| {
-            let f = hd_sim.render_frame_threads(seq * 2, 1, 2);
-            let mut img = RgbImage::new(hw, hh);
-            img.as_bytes_mut().copy_from_slice(&f.rgb);
-            img
-        })
-        .collect();
+    let hd = sim_frames(&cfg, hw, hh, n.div_ceil(3));
     let mut whole = Detector::new(DetectorParams { max_width: 0, ..params }, hw, hh);
     let mut reduced = Detector::new(params, hw, hh);
     let (t_whole, t_reduced, _) = in_turn(&hd, &mut whole, &mut reduced);
