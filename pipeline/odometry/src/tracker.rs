@@ -128,7 +128,7 @@ const MAX_SCALE_STEP: f64 = 1.5;
 /// pose; the keypoints then disagree. Without this check the shading's trajectories on the
 /// simulator drifted 1.3–2.6× more with direct alignment than without; with it they drift no
 /// more, and on the sinus video the ATE falls from 3.3 to 2.9 % of the path (BENCHMARKS.md,
-/// "Direct alignment").
+/// "The keypoints' check on direct alignment").
 pub const DIRECT_AGREEMENT: f64 = 1.2;
 /// ... or at most this many pixels, whichever is larger (a keypoint pose good to a fraction of
 /// a pixel leaves the alignment that much room).
@@ -625,7 +625,7 @@ impl Tracker {
             let start = pose.inverse() * self.kf.pose;
             let refined = d.align(&self.camera, &start).map(|res| {
                 let mut p = self.kf.pose * res.cur_from_ref.inverse();
-                // Checked for plausibility before the pose is renormalised below.
+                // Products of products of unit quaternions drift off unit length.
                 p.rotation.renormalize();
                 p
             });
