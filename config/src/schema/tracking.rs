@@ -96,7 +96,9 @@ pub enum DepthKind {
     Model,
     /// Depth from the light's fall-off: the scope's light is at the lens, so nearer tissue is
     /// brighter. Smoothed linear luminance relative to the frame's median, raised to
-    /// `-shading_exponent`, times `scale_mm` (docs/depth-model.md, "Depth from the light").
+    /// `-shading_exponent`: a range along each ray, made z-depth through the lens of
+    /// `[camera]`, with the frame's median depth at `scale_mm` (docs/depth-model.md, "Depth
+    /// from the light").
     Shading,
 }
 

@@ -169,8 +169,8 @@ fn decode(path: &Path) -> Result<RgbImage> {
 
 /// What computes the maps.
 enum Estimator {
-    Net(DepthNet),
-    Shading(ShadingDepth),
+    Net(Box<DepthNet>),
+    Shading(Box<ShadingDepth>),
 }
 
 impl Estimator {
@@ -207,7 +207,7 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
         bail!("--out {}: is the --images folder; the depth maps would replace the frames", args.out.display());
     }
     let mut estimator = if cfg.depth.kind == DepthKind::Shading && args.model.is_none() {
-        Estimator::Shading(ShadingDepth::new(&cfg.depth))
+        Estimator::Shading(Box::new(ShadingDepth::new(&cfg.depth).with_camera(&cfg.camera)))
     } else {
         let net = DepthNet::load(&cfg.depth.model)?;
         if *net.verified() == models::manifest::Verified::Unlisted && !cfg.models.allow_unlisted {
@@ -216,7 +216,7 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
                 cfg.depth.model.display()
             );
         }
-        Estimator::Net(net)
+        Estimator::Net(Box::new(net))
     };
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out {}: cannot create", args.out.display()))?;
     let (mut written, mut failed, mut ms) = (0usize, 0usize, Vec::with_capacity(files.len()));
@@ -254,7 +254,15 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
     let source = match &estimator {
         Estimator::Net(_) => format!("model {}", cfg.depth.model.display()),
         Estimator::Shading(_) => {
-            format!("the light's fall-off (exponent {}, blur {})", cfg.depth.shading_exponent, cfg.depth.shading_blur)
+            let lens = if cfg.camera.intrinsics == config::IntrinsicsSource::Source {
+                "; no lens for image files (camera.intrinsics = \"source\"): range along each ray, not z-depth"
+            } else {
+                "; z-depth through the lens of [camera]"
+            };
+            format!(
+                "the light's fall-off (exponent {}, blur {}{lens})",
+                cfg.depth.shading_exponent, cfg.depth.shading_blur
+            )
         }
     };
     println!(

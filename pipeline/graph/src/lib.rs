@@ -186,13 +186,13 @@ fn depth_stage(
     }
     let rings = &cfg.pipeline.rings;
     let source: Box<dyn endo_odometry::DepthMapSource> = match cfg.depth.kind {
-        DepthKind::Truth => return Ok((b, endo_odometry::depth::provider(&cfg.depth, truth)?)),
+        DepthKind::Truth => return Ok((b, endo_odometry::depth::provider(&cfg.depth, &cfg.camera, truth)?)),
         DepthKind::Model => {
             let model = endo_odometry::ModelDepth::new(&cfg.depth)?;
             check_listed(cfg, "depth.model", &cfg.depth.model, model.verified())?;
             Box::new(model)
         }
-        DepthKind::Shading => Box::new(endo_odometry::ShadingDepth::new(&cfg.depth)),
+        DepthKind::Shading => Box::new(endo_odometry::ShadingDepth::new(&cfg.depth).with_camera(&cfg.camera)),
     };
     let stage = endo_odometry::DepthStage::new(source);
     b = b.depth_pixels(stage.map_pixels()).stage("depth", rings.depth.capacity, rings.depth.when_full, Box::new(stage));

@@ -106,19 +106,25 @@ fn main() {
     println!("  {:<9} {}", "full", summary(t_whole));
     println!("  {:<9} {}", "reduced", summary(t_reduced));
 
-    // Depth from the light's fall-off on the same frames.
-    let mut shading = ShadingDepth::new(&cfg.depth);
-    let mut t_shading = Vec::new();
+    // Depth from the light's fall-off on the same frames: the range along each ray taken for
+    // depth (no lens known) and made z-depth through a 70-degree lens, frame by frame in turn.
+    let lens = config::CameraConfig { intrinsics: config::IntrinsicsSource::Fov, hfov_deg: 70.0, ..cfg.camera.clone() };
+    let mut range = ShadingDepth::new(&cfg.depth);
+    let mut through = ShadingDepth::new(&cfg.depth).with_camera(&lens);
+    let (mut t_range, mut t_lens) = (Vec::new(), Vec::new());
     for pass in 0..2 {
         for img in &frames {
-            let t0 = Instant::now();
-            shading.compute(img.as_bytes(), w, h).expect("a whole frame");
-            if pass == 1 {
-                t_shading.push(t0.elapsed().as_secs_f64() * 1e3);
+            for (s, t) in [(&mut range, &mut t_range), (&mut through, &mut t_lens)] {
+                let t0 = Instant::now();
+                s.compute(img.as_bytes(), w, h).expect("a whole frame");
+                if pass == 1 {
+                    t.push(t0.elapsed().as_secs_f64() * 1e3);
+                }
             }
         }
     }
-    let (mw, mh) = shading.size();
-    println!("shading depth ({mw}x{mh} map), {w}x{h}:");
-    println!("  {:<9} {}", "shading", summary(t_shading));
+    let (mw, mh) = through.size();
+    println!("shading depth ({mw}x{mh} map), {w}x{h}, in turn:");
+    println!("  {:<9} {}", "range", summary(t_range));
+    println!("  {:<9} {}", "z-depth", summary(t_lens));
 }

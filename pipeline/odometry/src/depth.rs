@@ -325,8 +325,13 @@ impl DepthProvider for FrameDepth {
     }
 }
 
-/// The provider `cfg` asks for; `ground_truth` says whether the source gives ground truth.
-pub fn provider(cfg: &DepthConfig, ground_truth: bool) -> Result<Box<dyn DepthProvider>, DepthError> {
+/// The provider `cfg` asks for; `ground_truth` says whether the source gives ground truth, and
+/// `camera` is the lens (which the shading needs to turn range into depth).
+pub fn provider(
+    cfg: &DepthConfig,
+    camera: &config::CameraConfig,
+    ground_truth: bool,
+) -> Result<Box<dyn DepthProvider>, DepthError> {
     match cfg.kind {
         DepthKind::Truth if ground_truth => Ok(Box::new(TruthDepth::new(cfg))),
         DepthKind::Truth => Err(DepthError::Unavailable(
@@ -335,7 +340,7 @@ pub fn provider(cfg: &DepthConfig, ground_truth: bool) -> Result<Box<dyn DepthPr
                 .into(),
         )),
         DepthKind::Model => Ok(Box::new(ModelDepth::new(cfg)?)),
-        DepthKind::Shading => Ok(Box::new(crate::shading::ShadingDepth::new(cfg))),
+        DepthKind::Shading => Ok(Box::new(crate::shading::ShadingDepth::new(cfg).with_camera(camera))),
     }
 }
 

@@ -12,13 +12,18 @@
 //! mirror reflection, not diffuse fall-off) and dark pixels (outside the scope's field of view);
 //! the map is smoothed by a Gaussian of `depth.shading_blur` × its width (normalised, so the
 //! holes left by highlights are filled and the border does not darken), and each cell's depth is
-//! `scale_mm · (L / median L)^-exponent`. The frame's median brightness thus sits at `scale_mm`,
-//! whatever the camera's exposure: the metric scale is the configured one, as for the network.
+//! `(L / median L)^-exponent`. That is a distance along the cell's ray (the light falls off with
+//! the range from the lens, not with the depth): where the lens is known, it is turned into
+//! z-depth by the cosine of the ray's angle to the optical axis, which on a wide-angle scope is
+//! far from 1 at the edge of the view (0.57 at the side of the sinus video's frames). The map
+//! is then scaled so that the frame's median depth sits at `scale_mm`, whatever the camera's
+//! exposure: the metric scale is the configured one, as for the network.
 //! Cells whose surroundings are mostly dark (outside the scope's circle) have no depth (0); an
 //! isolated dark speck keeps its depth.
 
 use crate::depth::{DepthError, DepthProvider, sample_scaled};
-use config::DepthConfig;
+use config::{CameraConfig, DepthConfig, IntrinsicsSource};
+use endo_core::camera::CameraModel;
 use endo_core::frame::Frame;
 
 /// The largest map, width × height; a frame of another aspect ratio gets the largest map of its
@@ -70,6 +75,14 @@ pub struct ShadingDepth {
     scratch: Vec<f32>,
     /// The depth map, millimetres, 0 where unknown.
     map: Vec<f32>,
+    /// The lens as configured (`None`: unknown, the range is taken for depth).
+    lens: Option<CameraConfig>,
+    /// The lens the source reported with the last frame (`camera.intrinsics = "source"`).
+    source_camera: Option<CameraModel>,
+    /// Per cell: the cosine of its ray's angle to the optical axis (range to z-depth), for the
+    /// frame size and lens in `cos_for`.
+    ray_cos: Vec<f32>,
+    cos_for: Option<((u32, u32), Option<CameraModel>)>,
 }
 
 impl ShadingDepth {
@@ -98,6 +111,52 @@ impl ShadingDepth {
             kernel: Vec::new(),
             scratch: Vec::with_capacity(n),
             map: Vec::with_capacity(n),
+            lens: None,
+            source_camera: None,
+            ray_cos: Vec::with_capacity(n),
+            cos_for: None,
+        }
+    }
+
+    /// The same estimator, knowing the lens: each cell's range becomes z-depth along the
+    /// optical axis. `camera.intrinsics = "source"` takes the lens the source reports with each
+    /// frame (see [`DepthProvider::prepare`]); a frame without one keeps the range.
+    pub fn with_camera(mut self, camera: &CameraConfig) -> Self {
+        self.lens = Some(camera.clone());
+        self
+    }
+
+    /// The lens for frames of `fw × fh`, if known.
+    fn camera_for(&self, fw: u32, fh: u32) -> Option<CameraModel> {
+        let lens = self.lens.as_ref()?;
+        match lens.intrinsics {
+            IntrinsicsSource::Source => self.source_camera,
+            IntrinsicsSource::Config => Some(CameraModel::from_config(lens)),
+            IntrinsicsSource::Fov => Some(CameraModel::from_config(&lens.resolve(fw, fh))),
+        }
+    }
+
+    /// Fills [`Self::ray_cos`] for the current map and lens, if either changed.
+    fn update_ray_cos(&mut self) {
+        let camera = self.camera_for(self.frame.0, self.frame.1);
+        if self.cos_for == Some((self.frame, camera)) {
+            return;
+        }
+        self.cos_for = Some((self.frame, camera));
+        let ((w, h), (fw, fh)) = (self.size, self.frame);
+        self.ray_cos.clear();
+        for cy in 0..h {
+            for cx in 0..w {
+                let c = camera.map_or(1.0, |cam| {
+                    // The cell's centre in frame pixels (pixel centres at integers).
+                    let u = (f64::from(cx) + 0.5) * f64::from(fw) / f64::from(w) - 0.5;
+                    let v = (f64::from(cy) + 0.5) * f64::from(fh) / f64::from(h) - 0.5;
+                    let (x, y) = cam.undistort(u, v);
+                    let c = 1.0 / (1.0 + x * x + y * y).sqrt();
+                    if c.is_finite() { c as f32 } else { 1.0 }
+                });
+                self.ray_cos.push(c);
+            }
         }
     }
 
@@ -220,11 +279,26 @@ impl ShadingDepth {
         let mid = self.scratch.len() / 2;
         let median = *self.scratch.select_nth_unstable_by(mid, f32::total_cmp).1;
         let inv = 1.0 / median;
-        for m in &mut self.map {
+        // Range along each ray, relative, then z-depth; then the frame's median depth to scale_mm.
+        self.update_ray_cos();
+        self.scratch.clear();
+        for (m, &c) in self.map.iter_mut().zip(&self.ray_cos) {
             if *m > 0.0 {
-                let d = self.scale * (*m * inv).powf(-self.exponent);
-                *m = if d.is_finite() { d } else { 0.0 };
+                let d = (*m * inv).powf(-self.exponent) * c;
+                *m = if d.is_finite() && d > 0.0 { d } else { 0.0 };
+                if *m > 0.0 {
+                    self.scratch.push(*m);
+                }
             }
+        }
+        if self.scratch.is_empty() {
+            self.map.fill(0.0);
+            return Ok(());
+        }
+        let mid = self.scratch.len() / 2;
+        let k = self.scale / *self.scratch.select_nth_unstable_by(mid, f32::total_cmp).1;
+        for m in &mut self.map {
+            *m *= k;
         }
         Ok(())
     }
@@ -265,6 +339,7 @@ impl DepthProvider for ShadingDepth {
         "shading"
     }
     fn prepare(&mut self, frame: &Frame) -> Result<(), DepthError> {
+        self.source_camera = frame.truth.valid.then(|| CameraModel::from_intrinsics(&frame.truth.intrinsics));
         let raw = &frame.raw;
         self.compute(raw.as_bytes(), raw.width(), raw.height())
     }
@@ -363,6 +438,45 @@ mod tests {
         let err = s.compute(&a[..100], w, h).expect_err("too short");
         assert!(err.to_string().contains("160x120"), "{err}");
         assert!(s.compute(&[], 0, 0).is_err());
+    }
+
+    #[test]
+    fn the_range_along_each_ray_becomes_depth_through_the_lens() {
+        // Even brightness: tissue at one range from the lens, a sphere about it. Its z-depth
+        // falls towards the edge of the view by the cosine of the ray's angle to the axis.
+        let (w, h) = (320, 240);
+        let frame = two_distances(w, h, 50.0, 50.0);
+        let lens = CameraConfig {
+            intrinsics: IntrinsicsSource::Config,
+            fx: 160.0,
+            fy: 160.0,
+            cx: 159.5,
+            cy: 119.5,
+            ..CameraConfig::default()
+        };
+        let mut s = ShadingDepth::new(&cfg()).with_camera(&lens);
+        s.compute(&frame, w, h).expect("computes");
+        let m = s.map().to_vec();
+        let (centre, side, corner) = (m[60 * 160 + 80], m[60 * 160], m[0]);
+        // Cell (0, 60) is seen at pixel (0.5, 120.5): x = -159 / 160; cell (0, 0) adds y = -119 / 160.
+        let cos = |x: f32, y: f32| 1.0 / (1.0 + x * x + y * y).sqrt();
+        let (cx, cy) = (-159.0 / 160.0, -119.0 / 160.0);
+        assert!((side / centre - cos(cx, 0.0) / cos(0.0, 0.0)).abs() < 0.01, "side / centre {side} / {centre}");
+        assert!((corner / centre - cos(cx, cy)).abs() < 0.01, "corner / centre {corner} / {centre}");
+        // The frame's median depth sits at scale_mm.
+        let mut lit: Vec<f32> = m.iter().copied().filter(|&d| d > 0.0).collect();
+        lit.sort_by(f32::total_cmp);
+        assert!((lit[lit.len() / 2] - 60.0).abs() < 0.5, "median {}", lit[lit.len() / 2]);
+        // Without a lens the range is the depth: flat.
+        let mut flat = ShadingDepth::new(&cfg());
+        flat.compute(&frame, w, h).expect("computes");
+        assert!((flat.map()[0] - flat.map()[60 * 160 + 80]).abs() < 0.01);
+        // A lens the source reports: none with a frame that has no ground truth.
+        let mut source = ShadingDepth::new(&cfg()).with_camera(&CameraConfig::default());
+        assert_eq!(source.camera_for(w, h), None);
+        source.source_camera = Some(CameraModel::from_config(&lens));
+        source.compute(&frame, w, h).expect("computes");
+        assert!((source.map()[0] / source.map()[60 * 160 + 80] - cos(cx, cy)).abs() < 0.01);
     }
 
     #[test]

@@ -125,10 +125,13 @@ const MAX_SCALE_STEP: f64 = 1.5;
 ///
 /// Direct alignment trusts the keyframe's depth on every textured pixel, the keypoints only
 /// where they match. Where the depth's shape is wrong the image can be fitted better by a wrong
-/// pose; the keypoints then disagree. Without this check the shading's trajectories on the
-/// simulator drifted 1.3–2.6× more with direct alignment than without; with it they drift no
-/// more, and on the sinus video the ATE falls from 3.3 to 2.9 % of the path (BENCHMARKS.md,
-/// "The keypoints' check on direct alignment").
+/// pose; the keypoints then disagree. On the sinus video the check brings the ATE from 3.3 to
+/// 2.9 % of the path (BENCHMARKS.md, "The keypoints' check on direct alignment"). On the
+/// simulator, where the shading's shape means little, it limits the drift that direct alignment
+/// adds but does not remove it: over three seeds the median ATE is 1.34× that of the keypoints
+/// alone with the check and 1.85× without (BENCHMARKS.md, "Range to depth in the shading").
+/// A tighter 1.0 cost the sinus video more (ATE 3.4 %, rotation error per pair 1.12° against
+/// 0.67°).
 pub const DIRECT_AGREEMENT: f64 = 1.2;
 /// ... or at most this many pixels, whichever is larger (a keypoint pose good to a fraction of
 /// a pixel leaves the alignment that much room).
