@@ -2,7 +2,8 @@
 //! several times with a timer around every node, and the time is summed per operator kind
 //! (median tile over the runs), largest first.
 //!
-//! `cargo bench -p models --bench sr_ops -- MODEL.onnx [RUNS]`
+//! `cargo bench -p models --bench sr_ops -- MODEL.onnx [RUNS] [NODES]` (NODES: how many of the
+//! slowest nodes to list, 12 by default)
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -11,10 +12,11 @@ use tract_onnx::prelude::*;
 fn main() -> TractResult<()> {
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let Some(file) = args.first() else {
-        eprintln!("usage: cargo bench -p models --bench sr_ops -- MODEL.onnx [RUNS]");
+        eprintln!("usage: cargo bench -p models --bench sr_ops -- MODEL.onnx [RUNS] [NODES]");
         std::process::exit(2);
     };
     let runs: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(5);
+    let listed: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(12);
     let model = tract_onnx::onnx().model_for_path(file)?.into_typed()?;
     let facts: Vec<Vec<usize>> = (0..model.inputs.len())
         .map(|i| {
@@ -44,8 +46,10 @@ fn main() -> TractResult<()> {
     for _ in 0..runs {
         let mut by_op: BTreeMap<String, (f64, usize)> = BTreeMap::new();
         let mut by_node: BTreeMap<usize, f64> = BTreeMap::new();
+        // The inputs are made before the clock starts: the total is the plan's run alone.
+        let run_inputs = inputs()?;
         let t0 = Instant::now();
-        state.run_plan_with_eval(inputs()?, |ctx, op_state, node, input| {
+        state.run_plan_with_eval(run_inputs, |ctx, op_state, node, input| {
             let t = Instant::now();
             let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, input);
             let e = by_op.entry(node.op().name().to_string()).or_default();
@@ -75,7 +79,7 @@ fn main() -> TractResult<()> {
     let mut nodes: Vec<(&usize, &f64)> = per_node[med].iter().collect();
     nodes.sort_by(|a, b| b.1.total_cmp(a.1));
     println!("  slowest nodes:");
-    for &(&id, ms) in nodes.iter().take(12) {
+    for &(&id, ms) in nodes.iter().take(listed) {
         let node = plan.model().node(id);
         let facts = plan.model().node_input_facts(id)?;
         let shapes: Vec<String> = facts.iter().map(|f| format!("{:?}", f.shape)).collect();
