@@ -164,8 +164,9 @@ def main():
     ap.add_argument("--real-max", type=int, default=50, help="at most this many frames of each real folder, evenly spaced")
     ap.add_argument("--train-log", help="the training log (JSON) to summarise in the report")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--fp32-nodes", nargs="*", default=["/head/Conv", "/body_conv/Conv", "/deaf/edge/Conv", "/rec/Conv"],
-                    help="nodes left in float32 by the int8 quantisation (default: the first convolution and the last three)")
+    ap.add_argument("--fp32-nodes", nargs="*", default=["/head/Conv", "/body_conv/Conv", "/deaf/edge/Conv", "/rec/Conv", "/Conv"],
+                    help="nodes left in float32 by the int8 quantisation (default: the first convolution, the last "
+                    "three and the fixed nearest-neighbour map)")
     ap.add_argument("--calib-tiles", type=int, default=48, help="calibration tiles for int8")
     ap.add_argument("--calibration", choices=["minmax", "percentile", "entropy"], default="percentile",
                     help="how activation ranges are calibrated for int8 (percentile and entropy hold every "

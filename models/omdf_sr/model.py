@@ -27,8 +27,12 @@ Deliberate choices, each for the appliance:
   returns `state_out` of the same shape; the pipeline hands one frame's (mean over tiles) state
   to the next. beta is learned, one per DAFM, initialised at 0.1.
 - The reconstruction adds the nearest-neighbour enlarged input, so the network learns the
-  residual to it: it trains in minutes on a CPU instead of hours. Nearest enlargement is a
-  channel repeat and the same PixelShuffle, so the graph has no resize operator.
+  residual to it: it trains in minutes on a CPU instead of hours. Nearest enlargement is a fixed
+  1x1 map of the input onto the reconstruction's channels, added before the one PixelShuffle, so
+  the graph has no resize operator and no second shuffle. (Files exported before this change
+  repeat the channels and shuffle twice; the result is the same.)
+- `fold` > 1 computes the features on the pixel-unshuffled tile (the `fast` preset,
+  docs/sr-speed.md): faster in tract, but it did not learn past +0.4 dB in the runs made.
 - Layer norm over channels is computed in NCHW (mean and variance over dim 1), and each OSA
   rearranges its Q, K and V together, once in and once out, so a block costs two rank-6
   transposes instead of the eight of a naive port.
@@ -57,6 +61,12 @@ class Preset:
     # "exact": softmax as usual. "clipped": exp of the logits clipped to +-LOGIT_CLIP over their
     # sum, without the row maximum (see `attention_softmax`).
     softmax: str = "exact"
+    # Pixel-unshuffle factor: the features are computed at H/fold x W/fold on the LR tile folded
+    # into 3 * fold^2 channels, and the reconstruction unfolds by scale * fold.
+    fold: int = 1
+    # A bias on the Q, K, V projection. Without it, the layer norm's bias before it still shifts
+    # the tokens, and tract runs the projection as one product with no broadcast add.
+    qkv_bias: bool = True
 
 
 PRESETS = {
@@ -66,6 +76,14 @@ PRESETS = {
     # OSAG (Meso + Global OSA, DAFM, LCB, ESA), 16 channels, the clipped softmax.
     "lite": Preset("lite", channels=16, groups=1, window=8, ffn_expand=1.0, lcb_expand=1.0, esa_channels=4,
                    softmax="clipped"),
+    # The lite block on a folded tile: the LR tile pixel-unshuffled by 2 (12 channels at half
+    # size), the same OSAG at 32 channels there, and one pixel shuffle by 4 at the end. About the
+    # lite network's multiply-adds per LR pixel, but every attention window covers 16x16 LR
+    # pixels, tract runs a quarter as many products, each twice as deep, and its 3x3
+    # convolutions see a quarter of the positions; no Q, K, V bias. Measured, not shipped: it did
+    # not learn past +0.4 dB over bicubic in 4,500 steps (docs/sr-speed.md).
+    "fast": Preset("fast", channels=32, groups=1, window=8, ffn_expand=1.0, lcb_expand=1.0, esa_channels=8,
+                   softmax="clipped", fold=2, qkv_bias=False),
 }
 
 LOGIT_CLIP = 30.0
@@ -157,9 +175,9 @@ def merge(t, b: int, c: int, h: int, w: int, p: int, mode: str):
 class OSA(nn.Module):
     """Omni self-attention on tokens (eq. 1-4): spatial and channel streams, before fusion."""
 
-    def __init__(self, c: int, softmax: str = "exact"):
+    def __init__(self, c: int, softmax: str = "exact", qkv_bias: bool = True):
         super().__init__()
-        self.qkv = nn.Linear(c, 3 * c)  # W^Q, W^K, W^V (eq. 1)
+        self.qkv = nn.Linear(c, 3 * c, bias=qkv_bias)  # W^Q, W^K, W^V (eq. 1)
         self.c = c
         self.softmax = softmax
 
@@ -198,10 +216,11 @@ class DAFM(nn.Module):
 class OSAB(nn.Module):
     """One OSA block (Meso on windows or Global on a dilated grid) with its FFN."""
 
-    def __init__(self, c: int, window: int, mode: str, ffn_expand: float, softmax: str = "exact"):
+    def __init__(self, c: int, window: int, mode: str, ffn_expand: float, softmax: str = "exact",
+                 qkv_bias: bool = True):
         super().__init__()
         self.norm1 = LayerNorm2d(c)
-        self.osa = OSA(c, softmax)
+        self.osa = OSA(c, softmax, qkv_bias)
         self.dafm = DAFM(c)
         self.proj = nn.Conv2d(c, c, 1)
         self.norm2 = LayerNorm2d(c)
@@ -246,8 +265,8 @@ class OSAG(nn.Module):
         super().__init__()
         c = p.channels
         self.lcb = LCB(c, p.lcb_expand)
-        self.meso = OSAB(c, p.window, "meso", p.ffn_expand, p.softmax)
-        self.glob = OSAB(c, p.window, "global", p.ffn_expand, p.softmax)
+        self.meso = OSAB(c, p.window, "meso", p.ffn_expand, p.softmax, p.qkv_bias)
+        self.glob = OSAB(c, p.window, "global", p.ffn_expand, p.softmax, p.qkv_bias)
         self.conv = nn.Conv2d(c, c, 3, padding=1)
         self.esa = ESA(c, p.esa_channels)
 
@@ -283,16 +302,29 @@ class OmDFSR(nn.Module):
         p = PRESETS[preset]
         self.preset, self.scale, self.p = preset, scale, p
         c = p.channels
-        self.head = nn.Conv2d(3, c, 3, padding=1)
+        f = p.fold
+        self.unfold_in = nn.PixelUnshuffle(f) if f > 1 else nn.Identity()
+        self.head = nn.Conv2d(3 * f * f, c, 3, padding=1)
         self.body = nn.ModuleList(OSAG(p) for _ in range(p.groups))
         self.body_conv = nn.Conv2d(c, c, 3, padding=1)
         self.deaf = DEAF(c)
-        self.rec = nn.Conv2d(c, 3 * scale * scale, 3, padding=1)
+        self.rec = nn.Conv2d(c, 3 * (scale * f) ** 2, 3, padding=1)
         # Start as the nearest-neighbour enlargement; training learns the residual.
         with torch.no_grad():
             self.rec.weight.mul_(0.01)
             self.rec.bias.zero_()
-        self.shuffle = nn.PixelShuffle(scale)
+        self.shuffle = nn.PixelShuffle(scale * f)
+        # The nearest-neighbour enlargement of the input as a fixed 1x1 convolution of the folded
+        # input onto the reconstruction's channels: each output sub-pixel copies the LR pixel it
+        # lies in. Added before the one pixel shuffle, so the graph has no expand and no second
+        # shuffle. A buffer, not a parameter: it is not trained and not in the checkpoint.
+        big = scale * f
+        near = torch.zeros(3 * big * big, 3 * f * f, 1, 1)
+        for ch in range(3):
+            for i in range(big):
+                for j in range(big):
+                    near[ch * big * big + i * big + j, ch * f * f + (i // scale) * f + j // scale] = 1.0
+        self.register_buffer("near", near, persistent=False)
 
     @property
     def n_state(self) -> int:
@@ -302,19 +334,15 @@ class OmDFSR(nn.Module):
         return torch.zeros(batch, self.n_state, self.p.channels)
 
     def forward(self, lr, state):
-        x0 = self.head(lr)
+        folded = self.unfold_in(lr)
+        x0 = self.head(folded)
         x = x0
         new = []
         for i, g in enumerate(self.body):
             x, sm, sg = g(x, state[:, 2 * i], state[:, 2 * i + 1])
             new += [sm, sg]
         xdf = self.deaf(self.body_conv(x))
-        # Nearest enlargement as a channel repeat (broadcast, then reshape) + the same pixel
-        # shuffle: no resize operator.
-        b, _, h, w = dims(lr)
-        ss = self.scale * self.scale
-        near = self.shuffle(lr[:, :, None].expand(b, 3, ss, h, w).reshape(b, 3 * ss, h, w))
-        hr = self.shuffle(self.rec(x0 + xdf)) + near  # (eq. 11)
+        hr = self.shuffle(self.rec(x0 + xdf) + F.conv2d(folded, self.near))  # (eq. 11)
         return hr, torch.stack(new, dim=1)
 
 
@@ -346,7 +374,7 @@ def macs_per_lr_pixel(model: OmDFSR, tile: int = 64) -> float:
     # Attention matmuls per OSAB: N x N x C twice (QK^T, A_s V) and C x C x N twice.
     p = model.p
     n = p.window * p.window
-    tokens = tile * tile
+    tokens = (tile // p.fold) ** 2
     per_block = tokens * (2 * n * p.channels + 2 * p.channels * p.channels)
     total[0] += per_block * 2 * p.groups
     return total[0] / (tile * tile)

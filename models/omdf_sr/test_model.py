@@ -19,7 +19,7 @@ from model import (DAFM, DEAF, LCB, LOGIT_CLIP, OSA, OSAB, OSAG, OmDFSR, PRESETS
 torch.manual_seed(0)
 
 
-@pytest.mark.parametrize("preset", ["paper", "lite"])
+@pytest.mark.parametrize("preset", ["paper", "lite", "fast"])
 @pytest.mark.parametrize("scale", [2, 4])
 def test_shapes_and_state(preset, scale):
     m = OmDFSR(preset, scale).eval()
@@ -35,12 +35,35 @@ def test_paper_preset_has_about_omni_sr_parameter_count():
     assert 650_000 < n < 850_000, n  # Omni-SR x2: about 772K
 
 
-def test_untrained_network_starts_at_the_nearest_enlargement():
-    m = OmDFSR("lite", 2).eval()
-    x = torch.rand(1, 3, 16, 16)
+@pytest.mark.parametrize("preset", ["lite", "fast"])
+@pytest.mark.parametrize("scale", [2, 4])
+def test_untrained_network_starts_at_the_nearest_enlargement(preset, scale):
+    m = OmDFSR(preset, scale).eval()
+    x = torch.rand(1, 3, 32, 64)
     hr, _ = m(x, m.zero_state())
-    near = x.repeat_interleave(2, dim=2).repeat_interleave(2, dim=3)
+    near = x.repeat_interleave(scale, dim=2).repeat_interleave(scale, dim=3)
     assert (hr - near).abs().max() < 0.05
+    # With the reconstruction zeroed the output is exactly the enlargement: the fixed 1x1 map
+    # sends each sub-pixel of the folded tile to the LR pixel it lies in.
+    with torch.no_grad():
+        m.rec.weight.zero_()
+        m.rec.bias.zero_()
+        hr, _ = m(x, m.zero_state())
+    assert torch.equal(hr, near)
+    assert "near" not in m.state_dict()
+
+
+def test_the_fold_computes_the_features_at_half_size_from_all_input_pixels():
+    m = OmDFSR("fast", 2).eval()
+    assert PRESETS["fast"].fold == 2 and m.head.in_channels == 12
+    seen = {}
+    m.head.register_forward_hook(lambda mod, inp, out: seen.update(shape=tuple(out.shape)))
+    x = torch.rand(1, 3, 32, 48, requires_grad=True)
+    hr, _ = m(x, m.zero_state())
+    assert seen["shape"] == (1, PRESETS["fast"].channels, 16, 24)
+    # The output at one HR pixel depends on every LR pixel of its 2x2 fold, not only its own.
+    hr[0, 1, 20, 20].backward()
+    assert (x.grad[0, :, 10:12, 10:12].abs() > 0).all()
 
 
 def test_clipped_softmax_is_the_softmax_of_clipped_logits_and_stays_finite():

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from data import PatchSampler, bicubic_down, bicubic_up, natural_images, psnr_y, real_hr_frames, sim_hr_frames  # noqa: E402
-from model import OmDFSR, count_parameters, macs_per_lr_pixel  # noqa: E402
+from model import PRESETS, OmDFSR, count_parameters, macs_per_lr_pixel  # noqa: E402
 
 
 def run_tiles(model, lr_u8: np.ndarray, scale: int, device) -> np.ndarray:
@@ -46,7 +46,7 @@ def validate(model, frames, scale, device, crop=(192, 256)):
     (the crop shrunk to a multiple of the window where a frame is smaller)."""
     model.eval()
     pm, pb = [], []
-    win = model.p.window
+    win = model.p.window * model.p.fold
     for hr in frames:
         ch = min(crop[0], hr.shape[0] // scale // win * win) * scale
         cw = min(crop[1], hr.shape[1] // scale // win * win) * scale
@@ -79,7 +79,7 @@ def ssim_y_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="paper", choices=["paper", "lite"])
+    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
     ap.add_argument("--scale", type=int, default=2, choices=[2, 4])
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--threads", type=int, default=2)
