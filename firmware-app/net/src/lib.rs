@@ -12,11 +12,13 @@
 //! Key expressions, payloads and attachments are specified in `docs/zenoh-protocol.md`.
 #![forbid(unsafe_code)]
 
+#[cfg(feature = "transport")]
 pub mod publisher;
 pub mod queue;
 pub mod subscriber;
 
 use endo_core::frame::Stamp;
+#[cfg(feature = "transport")]
 use std::path::Path;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -79,6 +81,7 @@ pub enum NetError {
 /// Loads a zenoh configuration: `path` when it is not empty, else [`DEFAULT_ZENOH_CONFIG`].
 /// Errors name the file and give zenoh's reason (a JSON5 syntax error with its position, an
 /// unknown key, an invalid endpoint).
+#[cfg(feature = "transport")]
 pub fn load_zenoh_config(path: &Path) -> Result<zenoh::Config, NetError> {
     if path.as_os_str().is_empty() {
         return zenoh_config_from_str("built-in (config/zenoh/peer-loopback.json5)", DEFAULT_ZENOH_CONFIG);
@@ -90,6 +93,7 @@ pub fn load_zenoh_config(path: &Path) -> Result<zenoh::Config, NetError> {
 }
 
 /// Parses zenoh configuration text (JSON5); `file` names it in errors.
+#[cfg(feature = "transport")]
 pub fn zenoh_config_from_str(file: &str, text: &str) -> Result<zenoh::Config, NetError> {
     let reason = |e: &dyn std::fmt::Display| {
         // zenoh's messages can span lines; one line reads better in a log.
@@ -100,6 +104,7 @@ pub fn zenoh_config_from_str(file: &str, text: &str) -> Result<zenoh::Config, Ne
 
 /// Sets one key of a zenoh configuration from JSON5 text, for overrides such as a listening
 /// endpoint; `what` names the override in errors.
+#[cfg(feature = "transport")]
 pub fn set_zenoh_key(cfg: &mut zenoh::Config, key: &str, json5: &str, what: &str) -> Result<(), NetError> {
     cfg.insert_json5(key, json5)
         .map_err(|e| NetError::Config { file: what.into(), reason: format!("`{key}` = {json5}: {e}") })
@@ -107,10 +112,12 @@ pub fn set_zenoh_key(cfg: &mut zenoh::Config, key: &str, json5: &str, what: &str
 
 /// zenoh's transports that carry plain text over a network (TLS and QUIC are encrypted and
 /// authenticated; Unix sockets never leave the machine; others zenoh refuses itself).
+#[cfg(feature = "transport")]
 const PLAIN: [&str; 3] = ["tcp", "udp", "ws"];
 
 /// The endpoints (`proto/address`) listed under `key` of a zenoh configuration for its mode:
 /// a list, or a map per mode (`{ router: [...], peer: [...] }`, zenoh's defaults included).
+#[cfg(feature = "transport")]
 fn endpoints(cfg: &zenoh::Config, key: &str) -> Vec<String> {
     fn collect(v: &serde_json::Value, out: &mut Vec<String>) {
         match v {
@@ -154,6 +161,7 @@ pub fn is_loopback_endpoint(endpoint: &str) -> bool {
 }
 
 /// The listening endpoints that would carry plain text beyond this machine.
+#[cfg(feature = "transport")]
 pub fn plaintext_exposure(cfg: &zenoh::Config) -> Vec<String> {
     endpoints(cfg, "listen/endpoints")
         .into_iter()
@@ -167,6 +175,7 @@ pub fn plaintext_exposure(cfg: &zenoh::Config) -> Vec<String> {
 /// Refuses a zenoh configuration that listens beyond loopback without TLS, unless
 /// `allow_plaintext` (`publish.allow_plaintext`), then warns for each such endpoint. Plain-text
 /// connections to a router beyond loopback are warned about too.
+#[cfg(feature = "transport")]
 pub fn check_exposure(cfg: &zenoh::Config, source: &str, allow_plaintext: bool) -> Result<(), NetError> {
     let exposed = plaintext_exposure(cfg);
     if !exposed.is_empty() {
@@ -272,6 +281,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[cfg(feature = "transport")]
     fn default_config_is_a_loopback_peer_without_multicast() {
         let cfg = load_zenoh_config(Path::new("")).expect("built-in config parses");
         let text = format!("{cfg}");
@@ -289,6 +299,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "transport")]
     fn malformed_config_names_the_file() {
         let e = zenoh_config_from_str("bad.json5", "{ mode: \"peer\", listen: { endpoints: [ }").expect_err("syntax");
         assert!(e.to_string().starts_with("zenoh configuration bad.json5: "), "{e}");
@@ -299,6 +310,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "transport")]
     fn plaintext_beyond_loopback_is_refused_unless_allowed() {
         for (e, lo) in [
             ("tcp/127.0.0.1:7447", true),

@@ -17,15 +17,23 @@ use crate::{NetError, WireStamp};
 use endo_map::encode::{ChunkMeta, read_glb};
 use endo_map::{ChunkId, Mesh};
 use hdrhistogram::Histogram;
-use std::collections::{BTreeMap, HashSet};
+use std::collections::BTreeMap;
+#[cfg(feature = "transport")]
+use std::collections::HashSet;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+#[cfg(feature = "transport")]
 use std::sync::Arc;
+#[cfg(feature = "transport")]
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+#[cfg(feature = "transport")]
+use std::time::Duration;
+use std::time::Instant;
+#[cfg(feature = "transport")]
 use zenoh::sample::{Sample, SampleKind};
 
 /// What the subscriber needs.
+#[cfg(feature = "transport")]
 #[derive(Debug, Clone)]
 pub struct SubscribeOptions {
     /// The zenoh session's configuration.
@@ -47,6 +55,7 @@ pub struct SubscribeOptions {
 /// A zenoh configuration for a subscriber that connects to `endpoints` (for example
 /// `tcp/127.0.0.1:7447`): a peer that does not listen, with multicast scouting off, retrying
 /// the connection until the tower is there.
+#[cfg(feature = "transport")]
 pub fn connect_config(endpoints: &[String]) -> Result<zenoh::Config, NetError> {
     let mut cfg = crate::zenoh_config_from_str(
         "subscriber",
@@ -162,6 +171,8 @@ struct Received<'a> {
 #[derive(Clone, Copy, PartialEq)]
 enum Origin {
     Live,
+    /// A reply to the map query, which only the zenoh session makes.
+    #[cfg_attr(not(feature = "transport"), allow(dead_code))]
     Query,
 }
 
@@ -195,6 +206,7 @@ impl State {
         }
     }
 
+    #[cfg(feature = "transport")]
     fn on_sample(&mut self, s: &Sample, origin: Origin) -> Result<(), NetError> {
         let attachment = s.attachment().map(|a| a.to_bytes());
         let payload = s.payload().to_bytes();
@@ -359,6 +371,7 @@ impl State {
         Ok(())
     }
 
+    #[cfg(feature = "transport")]
     fn progress(&self) -> String {
         let chunks: usize = self.devices.values().map(|d| d.chunks.len()).sum();
         let m = self.mesh_h.summary();
@@ -450,6 +463,7 @@ impl Handler {
 /// Runs the subscriber until `stop` is set, `seconds` pass, or (with `until_gone`) every device
 /// seen has gone; returns what it received. Fails when the session cannot open or an output file
 /// cannot be written.
+#[cfg(feature = "transport")]
 pub fn run(opts: SubscribeOptions, stop: Arc<AtomicBool>) -> Result<SubscribeReport, NetError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -462,6 +476,7 @@ pub fn run(opts: SubscribeOptions, stop: Arc<AtomicBool>) -> Result<SubscribeRep
 
 /// Queries `endo/<device>/mesh/**` in a task of its own; the replies (every current chunk) go
 /// to `qtx`.
+#[cfg(feature = "transport")]
 fn ask_for_map(session: &zenoh::Session, device: &str, qtx: &tokio::sync::mpsc::Sender<Sample>) {
     let selector = format!("endo/{device}/mesh/**");
     let session = session.clone();
@@ -490,6 +505,7 @@ fn ask_for_map(session: &zenoh::Session, device: &str, qtx: &tokio::sync::mpsc::
     });
 }
 
+#[cfg(feature = "transport")]
 async fn run_async(opts: SubscribeOptions, stop: Arc<AtomicBool>) -> Result<SubscribeReport, NetError> {
     let started = Instant::now();
     std::fs::create_dir_all(&opts.out)
