@@ -258,6 +258,20 @@ mod tests {
     }
 
     #[test]
+    fn anchor_diameter_is_off_by_default_and_checked() {
+        assert_eq!(Config::default().odometry.anchor_diameter_mm, 0.0);
+        for d in ["0.0", "1.0", "5", "12.5", "30"] {
+            let cfg =
+                Config::from_toml_str("t.toml", &format!("[odometry]\nanchor_diameter_mm = {d}\n")).expect("valid");
+            assert_eq!(cfg.odometry.anchor_diameter_mm, d.parse::<f64>().expect("number"));
+        }
+        for d in ["0.5", "-5.0", "31.0", "nan", "inf"] {
+            let e = err(&format!("[odometry]\nanchor_diameter_mm = {d}\n"));
+            assert!(e.contains("odometry.anchor_diameter_mm") && e.contains("0 (off) or 1 to 30 mm"), "{d}: {e}");
+        }
+    }
+
+    #[test]
     fn out_of_range_names_key_value_and_range() {
         let e = err("[pipeline]\npool_frames = 1000\n");
         assert_eq!(e, "t.toml: key `pipeline.pool_frames` = 1000 is out of range; allowed: 3 to 64");

@@ -189,6 +189,9 @@ fn odometry(cfg: &Config, p: &mut Problems) {
     p.range("odometry.max_step_mm", o.max_step_mm, 0.1, 1000.0);
     p.range("odometry.max_step_deg", o.max_step_deg, 0.1, 180.0);
     p.range("odometry.reinit_after_lost", o.reinit_after_lost, 1, 100_000);
+    if o.anchor_diameter_mm != 0.0 && !(1.0..=30.0).contains(&o.anchor_diameter_mm) {
+        p.push("odometry.anchor_diameter_mm", &o.anchor_diameter_mm, "0 (off) or 1 to 30 mm");
+    }
     if o.anchor == AnchorMode::Region {
         let [x0, y0, x1, y1] = o.region;
         if x1 <= x0 || y1 <= y0 || x1 > MAX_FRAME_SIDE || y1 > MAX_FRAME_SIDE {

@@ -266,6 +266,15 @@ pub struct OdometryConfig {
     /// rescaled to agree with the keyframe it is measured against, so that the scale set at a
     /// segment's first keyframe holds through the segment. Default `per-frame`.
     pub depth_scale: DepthScale,
+    /// Metric scale from an instrument of known size: the diameter in millimetres of the round
+    /// shaft of the instrument in view (a 5 mm grasper, a 12 mm stapler), or 0 for none. With
+    /// estimated depth, each segment's first keyframe measures the shaft (its two silhouette
+    /// edges give the distance to its axis) and sets the factor that brings the estimator's
+    /// depth on the shaft to the measured depth; every later frame's depth takes that factor.
+    /// Where the shaft cannot be measured the last measured factor holds, or the configured
+    /// `depth.scale_mm` alone before any. The true depth is never rescaled. 0, or 1 to 30.
+    /// Default 0.
+    pub anchor_diameter_mm: f64,
     /// The pose's final fit on the RANSAC inliers: `kabsch`, the 3D–3D fit (the depth of both
     /// frames); `reprojection`, the Kabsch pose refined by Gauss–Newton on the reprojection error
     /// of the reference's 3D points in this frame, with this frame's depth weighed by its
@@ -342,6 +351,7 @@ impl Default for OdometryConfig {
             max_step_deg: 20.0,
             reinit_after_lost: 30,
             depth_scale: DepthScale::PerFrame,
+            anchor_diameter_mm: 0.0,
             refine: PoseRefine::Auto,
             direct: DirectAlign::Auto,
             keyframe: KeyframeConfig::default(),

@@ -179,9 +179,11 @@ pub struct PoseEstimate {
     pub keyframe_id: u32,
     /// Track segment: increments when tracking restarts after a loss it could not recover.
     pub segment: u32,
-    /// Factor the tracker applied to this frame's estimated depth to keep it at the scale of
-    /// its keyframe (`odometry.depth_scale = "segment"`); 1 otherwise. The depth map in the
-    /// frame is as the estimator gave it: whoever fuses it with the pose multiplies by this.
+    /// Factor the tracker applied to this frame's estimated depth: to keep it at the scale of
+    /// its keyframe (`odometry.depth_scale = "segment"`) times the metric factor measured on an
+    /// instrument shaft (`odometry.anchor_diameter_mm`); 1 when neither applies. The depth map
+    /// in the frame is as the estimator gave it: whoever fuses it with the pose multiplies by
+    /// this.
     pub depth_scale: f32,
 }
 

@@ -42,6 +42,14 @@ pub struct OdoEvalArgs {
     /// The scale of estimated depth over time (overrides `odometry.depth_scale`).
     #[arg(long, value_parser = ["per-frame", "segment"])]
     depth_scale: Option<String>,
+    /// Diameter of the tool's shaft in mm, for the metric scale of estimated depth (overrides
+    /// `odometry.anchor_diameter_mm`; the simulator's stapler is 10 mm, its grasper 5.2 mm).
+    #[arg(long)]
+    anchor_diameter: Option<f64>,
+    /// The estimator's unit in mm (overrides `depth.scale_mm`): a miscalibrated estimator, to
+    /// see what the shaft's measurement recovers.
+    #[arg(long)]
+    scale_mm: Option<f64>,
     /// Write the estimated trajectory (TUM format, millimetres) to this file.
     #[arg(long)]
     tum: Option<PathBuf>,
@@ -88,6 +96,14 @@ fn configure(args: &OdoEvalArgs) -> Result<Config> {
         Some("segment") => cfg.odometry.depth_scale = DepthScale::Segment,
         Some("per-frame") => cfg.odometry.depth_scale = DepthScale::PerFrame,
         _ => {}
+    }
+    if let Some(d) = args.anchor_diameter {
+        anyhow::ensure!(d == 0.0 || (1.0..=30.0).contains(&d), "--anchor-diameter {d}: 0 (off) or 1 to 30 mm");
+        cfg.odometry.anchor_diameter_mm = d;
+    }
+    if let Some(s) = args.scale_mm {
+        anyhow::ensure!(s.is_finite() && s > 0.0, "--scale-mm {s}: a positive number of millimetres");
+        cfg.depth.scale_mm = s;
     }
     Ok(cfg)
 }
@@ -188,6 +204,8 @@ struct Summary<'a> {
     segments: u32,
     recoveries: u64,
     fallbacks: u64,
+    /// Segments whose scale was measured on the shaft, and those that started without.
+    anchor: (u64, u64),
 }
 
 impl Summary<'_> {
@@ -218,6 +236,9 @@ impl Summary<'_> {
             "depth_p99_ms": self.depth.map(|d| ms(d.latency_us.p99)),
             "keyframes": self.keyframes,
             "segments": self.segments,
+            "scale_ratio": e.scale_ratio,
+            "anchor_scaled_segments": self.anchor.0,
+            "anchor_missed_segments": self.anchor.1,
             "mean_inliers": self.mean(&|r| f64::from(r.pose.inliers)),
             "non_finite_pose": nan,
         })
@@ -250,6 +271,17 @@ impl std::fmt::Display for Summary<'_> {
             "  RPE            {:.4} mm, {:.4} deg per frame ({} pairs)",
             e.rpe_trans_mm, e.rpe_rot_deg, e.rpe_pairs
         )?;
+        if let Some(r) = e.scale_ratio {
+            writeln!(f, "  scale          {r:.3} × the true path's spread")?;
+        }
+        if self.anchor.0 + self.anchor.1 > 0 {
+            writeln!(
+                f,
+                "  metric scale   from the shaft in {} of {} segments",
+                self.anchor.0,
+                self.anchor.0 + self.anchor.1
+            )?;
+        }
         writeln!(
             f,
             "  tracking time  p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms per frame",
@@ -319,6 +351,10 @@ pub fn odo_eval(args: OdoEvalArgs) -> Result<std::process::ExitCode> {
         segments: rows.iter().filter(|r| r.pose.has_pose()).map(|r| r.pose.segment).max().map_or(0, |s| s + 1),
         recoveries: counters.recoveries.load(std::sync::atomic::Ordering::Relaxed),
         fallbacks: counters.fallbacks.load(std::sync::atomic::Ordering::Relaxed),
+        anchor: (
+            counters.anchor_scaled.load(std::sync::atomic::Ordering::Relaxed),
+            counters.anchor_missed.load(std::sync::atomic::Ordering::Relaxed),
+        ),
     };
     print!("{summary}");
     if args.json {

@@ -34,6 +34,10 @@ pub struct TrajectoryErrors {
     pub rpe_rot_deg: f64,
     /// Consecutive pairs that went into the RPE.
     pub rpe_pairs: usize,
+    /// The estimate's spread about its centroid (RMS distance of the positions) over the
+    /// truth's: 1 for a trajectory at the true scale, whatever its drift; `None` for a camera
+    /// that hardly moved (a true spread under 0.1 mm).
+    pub scale_ratio: Option<f64>,
 }
 
 /// ATE and RPE of `pairs` (in frame order). Only the largest segment is aligned and compared,
@@ -60,6 +64,12 @@ pub fn trajectory_errors(pairs: &[PosePair]) -> TrajectoryErrors {
         sq += d * d;
         max = max.max(d);
     }
+    let spread = |p: &[Point3<f64>]| {
+        let c = p.iter().fold(nalgebra::Vector3::zeros(), |a, q| a + q.coords) / p.len() as f64;
+        (p.iter().map(|q| (q.coords - c).norm_squared()).sum::<f64>() / p.len() as f64).sqrt()
+    };
+    let true_spread = spread(&tru);
+    let scale_ratio = (true_spread >= 0.1).then(|| spread(&est) / true_spread);
     let (mut tsq, mut rsq, mut n) = (0.0, 0.0, 0usize);
     for w in sel.windows(2) {
         if w[1].seq != w[0].seq + 1 {
@@ -79,6 +89,7 @@ pub fn trajectory_errors(pairs: &[PosePair]) -> TrajectoryErrors {
         rpe_trans_mm: if n > 0 { (tsq / n as f64).sqrt() } else { 0.0 },
         rpe_rot_deg: if n > 0 { (rsq / n as f64).sqrt() } else { 0.0 },
         rpe_pairs: n,
+        scale_ratio,
     }
 }
 
@@ -107,6 +118,20 @@ mod tests {
         let e = trajectory_errors(&pairs);
         assert!(e.ate_rmse_mm < 1e-9 && e.rpe_trans_mm < 1e-9, "{e:?}");
         assert_eq!((e.poses, e.rpe_pairs), (50, 49));
+        assert!((e.scale_ratio.expect("it moves") - 1.0).abs() < 1e-9, "{e:?}");
+        // The same path at 1.5 times its size.
+        let larger: Vec<_> = pairs
+            .iter()
+            .map(|p| {
+                let mut q = *p;
+                q.estimate.translation.vector *= 1.5;
+                q
+            })
+            .collect();
+        assert!((trajectory_errors(&larger).scale_ratio.expect("it moves") - 1.5).abs() < 1e-9);
+        // A camera that stays put has no scale to compare.
+        let still: Vec<_> = (0..10).map(|i| PosePair { seq: i, segment: 0, ..pairs[0] }).collect();
+        assert_eq!(trajectory_errors(&still).scale_ratio, None);
         // Every estimate from frame 25 on moved 1 mm along the world's x: one jump.
         let bumped: Vec<_> = pairs
             .iter()

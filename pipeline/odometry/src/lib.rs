@@ -3,7 +3,7 @@
 //!
 //! Keypoints and descriptors ([`features`]), matching ([`matcher`]), depth ([`depth`]: the
 //! network's or the light's own stage and the providers the tracker reads; [`shading`]: depth
-//! from the light's fall-off), Kabsch inside RANSAC ([`kabsch`]), direct image alignment
+//! from the light's fall-off; [`anchor`]: its metric scale from an instrument shaft), Kabsch inside RANSAC ([`kabsch`]), direct image alignment
 //! against the keyframe ([`direct`]),
 //! and the tracker stage with keyframes and loss recovery ([`tracker`]). The camera model lives
 //! in `endo_core::camera`, shared with the map; trajectory metrics in `endo-eval`.
@@ -13,6 +13,7 @@
 //! intrinsics, relative pose by Kabsch, poses chained from the first frame.
 #![forbid(unsafe_code)]
 
+pub mod anchor;
 pub mod depth;
 pub mod direct;
 pub mod features;

@@ -20,6 +20,7 @@
 //! Everything is allocated in [`Tracker::new`]; `process` allocates nothing with ground-truth
 //! depth (tract allocates inside a network run).
 
+use crate::anchor::AnchorScale;
 use crate::depth::DepthProvider;
 use crate::direct::{DirectAligner, DirectParams};
 use crate::features::{Descriptor, Detector, DetectorParams, Keypoint, PATCH_RADIUS};
@@ -53,6 +54,11 @@ pub struct TrackerCounters {
     /// Poses on which direct alignment ran but whose feature pose was kept (too few pixels, no
     /// lower error, or an implausible step).
     pub direct_declined: AtomicU64,
+    /// Segments whose metric scale was measured on the instrument shaft
+    /// (`odometry.anchor_diameter_mm`).
+    pub anchor_scaled: AtomicU64,
+    /// Segments that started without a shaft measurement (the previous scale kept).
+    pub anchor_missed: AtomicU64,
 }
 
 /// The keypoints of one frame with their descriptors and 3D points (camera frame).
@@ -143,8 +149,14 @@ pub struct Tracker {
     intrinsics: IntrinsicsSource,
     camera: CameraModel,
     depth: Box<dyn DepthProvider>,
-    /// The factor given to the current frame's depth (`PoseEstimate::depth_scale`).
+    /// The factor given to the current frame's depth to match its reference (1 unless
+    /// `odometry.depth_scale = "segment"`).
     cur_scale: f64,
+    /// The metric factor from the instrument shaft, applied to every frame's estimated depth
+    /// before anything else (1 until measured; `odometry.anchor_diameter_mm`).
+    metric: f64,
+    /// The shaft measurement, with estimated depth and `odometry.anchor_diameter_mm` set.
+    anchor_scale: Option<AnchorScale>,
     /// Rescale estimated depth to the reference's scale (`odometry.depth_scale = "segment"`).
     rescale: bool,
     /// The final fit, `auto` resolved.
@@ -231,6 +243,8 @@ impl Tracker {
             "keypoint detection's pixel loops dispatched"
         );
         let rescale = cfg.depth_scale == DepthScale::Segment && !depth.metric();
+        let anchor_scale = (cfg.anchor_diameter_mm > 0.0 && !depth.metric())
+            .then(|| AnchorScale::new(cfg.anchor_diameter_mm, cfg.specular_level));
         let refine = match cfg.refine {
             PoseRefine::Auto if depth.metric() => PoseRefine::Kabsch,
             PoseRefine::Auto => PoseRefine::Reprojection,
@@ -255,6 +269,8 @@ impl Tracker {
             camera,
             depth,
             cur_scale: 1.0,
+            metric: 1.0,
+            anchor_scale,
             rescale,
             refine,
             direct,
@@ -362,7 +378,10 @@ impl Tracker {
             let ray = self.camera.undistort(f64::from(u), f64::from(v));
             self.cur.rays.push(ray);
             let p = match self.depth.depth_at(frame, u, v) {
-                Some(z) => Point3::new(ray.0 * f64::from(z), ray.1 * f64::from(z), f64::from(z)),
+                Some(z) => {
+                    let z = f64::from(z) * self.metric;
+                    Point3::new(ray.0 * z, ray.1 * z, z)
+                }
                 None => nan_point(),
             };
             let valid = p.coords.iter().all(|c| c.is_finite());
@@ -536,6 +555,42 @@ impl Tracker {
             && step.rotation.angle().to_degrees() <= self.cfg.max_step_deg
     }
 
+    /// At a segment's start, with `odometry.anchor_diameter_mm`: the metric factor measured on
+    /// the instrument shaft, the current frame's points brought to it; where the shaft cannot be
+    /// measured the factor stays as it was.
+    fn measure_metric_scale(&mut self, frame: &Frame) {
+        let Some(a) = &mut self.anchor_scale else { return };
+        match a.measure(frame, &self.camera, self.depth.as_ref()) {
+            Ok(m) => {
+                let step = m.factor / self.metric;
+                for p in &mut self.cur.pts {
+                    p.coords *= step;
+                }
+                self.metric = m.factor;
+                self.counters.anchor_scaled.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(
+                    segment = self.segment,
+                    factor = format_args!("{:.4}", m.factor),
+                    shaft_distance_mm = format_args!("{:.1}", m.shaft.distance_mm()),
+                    slices = m.slices,
+                    edge_rms_px = format_args!("{:.2}", m.edge_rms_px),
+                    samples = m.samples,
+                    spread = format_args!("{:.3}", m.spread),
+                    "metric scale from the instrument shaft"
+                );
+            }
+            Err(why) => {
+                self.counters.anchor_missed.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(
+                    segment = self.segment,
+                    factor = format_args!("{:.4}", self.metric),
+                    reason = why.reason(),
+                    "no shaft measurement at the segment's start; the scale stays"
+                );
+            }
+        }
+    }
+
     fn make_keyframe(&mut self, frame: &Frame, pose: Isometry3<f64>) -> u32 {
         self.kf.feats.copy_from(&self.cur);
         self.kf.pose = pose;
@@ -545,7 +600,7 @@ impl Tracker {
         self.kf.base_inliers = 0;
         self.kf.scale = self.cur_scale;
         if let Some(d) = &mut self.direct {
-            d.keep_as_reference(frame, self.depth.as_ref(), &self.camera, self.cur_scale);
+            d.keep_as_reference(frame, self.depth.as_ref(), &self.camera, self.cur_scale * self.metric);
         }
         self.next_kf_id = self.next_kf_id.wrapping_add(1);
         self.counters.keyframes.fetch_add(1, Ordering::Relaxed);
@@ -610,8 +665,11 @@ impl Tracker {
             self.started = true;
             self.counters.segments.fetch_add(1, Ordering::Relaxed);
             let pose = self.last_pose;
-            // The segment's scale is the estimator's at its first keyframe.
+            // The segment's scale is the estimator's at its first keyframe, made metric by the
+            // instrument shaft where it can be measured.
+            self.measure_metric_scale(frame);
             self.cur_scale = 1.0;
+            out.depth_scale = self.metric as f32;
             out.keyframe_id = self.make_keyframe(frame, pose);
             out.keyframe = true;
             out.state = TrackState::Initialised;
@@ -663,7 +721,7 @@ impl Tracker {
             }
         }
         self.cur_scale = r.scale;
-        out.depth_scale = r.scale as f32;
+        out.depth_scale = (r.scale * self.metric) as f32;
         out.state = TrackState::Tracking;
         // Every pose is a product of products of unit quaternions, whose norm drifts.
         pose.rotation.renormalize();
@@ -761,6 +819,10 @@ impl std::fmt::Display for TrackerCounters {
         let (refined, declined) = (get(&self.direct_refined), get(&self.direct_declined));
         if refined + declined > 0 {
             write!(f, ", {refined} of {} poses refined directly", refined + declined)?;
+        }
+        let (scaled, missed) = (get(&self.anchor_scaled), get(&self.anchor_missed));
+        if scaled + missed > 0 {
+            write!(f, ", metric scale from the shaft in {scaled} of {} segments", scaled + missed)?;
         }
         Ok(())
     }
