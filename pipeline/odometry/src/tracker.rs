@@ -560,7 +560,10 @@ impl Tracker {
     /// measured the factor stays as it was.
     fn measure_metric_scale(&mut self, frame: &Frame) {
         let Some(a) = &mut self.anchor_scale else { return };
-        match a.measure(frame, &self.camera, self.depth.as_ref()) {
+        let t0 = std::time::Instant::now();
+        let measured = a.measure(frame, &self.camera, self.depth.as_ref());
+        let ms = format_args!("{:.1}", t0.elapsed().as_secs_f64() * 1e3);
+        match measured {
             Ok(m) => {
                 let step = m.factor / self.metric;
                 for p in &mut self.cur.pts {
@@ -576,6 +579,7 @@ impl Tracker {
                     edge_rms_px = format_args!("{:.2}", m.edge_rms_px),
                     samples = m.samples,
                     spread = format_args!("{:.3}", m.spread),
+                    ms,
                     "metric scale from the instrument shaft"
                 );
             }
@@ -585,6 +589,7 @@ impl Tracker {
                     segment = self.segment,
                     factor = format_args!("{:.4}", self.metric),
                     reason = why.reason(),
+                    ms,
                     "no shaft measurement at the segment's start; the scale stays"
                 );
             }
