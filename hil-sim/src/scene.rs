@@ -71,7 +71,7 @@ pub(crate) struct Detail4 {
 /// Which instrument the tool is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ToolKind {
-    /// A linear stapler: a 5 mm shaft, an anvil and a staple cartridge 30 mm long.
+    /// A linear stapler: a 10 mm shaft, an anvil and a staple cartridge 30 mm long.
     Stapler,
     /// A grasper: a thin shaft and two serrated jaws 16 mm long, opened a little.
     Grasper,
