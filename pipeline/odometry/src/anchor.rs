@@ -42,6 +42,9 @@ pub enum AnchorReject {
     FewDepths,
     /// The estimated depth on the shaft disagrees with a cylinder (the ratios spread widely).
     Incoherent,
+    /// The factor is beyond [`MAX_FACTOR`] either way: the estimator's unit or the configured
+    /// diameter is wrong, not worth correcting silently.
+    Implausible,
 }
 
 impl AnchorReject {
@@ -55,6 +58,7 @@ impl AnchorReject {
             Self::Geometry => "the edges do not describe a shaft in front of the camera",
             Self::FewDepths => "too few estimated depths on the shaft",
             Self::Incoherent => "the estimated depth on the shaft disagrees with its shape",
+            Self::Implausible => "the factor is over 20 either way (check depth.scale_mm and the diameter)",
         }
     }
 }
@@ -195,6 +199,8 @@ const MAX_EDGE_RMS_PX: f64 = 0.6;
 const RIM_PX: f64 = 6.0;
 /// Darker pixels are not taken for a black shaft (sensor black, the optics' rim).
 const DARK_MIN_LUMA: u8 = 6;
+/// Largest factor either way (20 or 1/20) that a measurement may give.
+pub const MAX_FACTOR: f64 = 20.0;
 /// Largest fraction of a shaft section's slices that a gap may split.
 const MAX_SPLIT: f64 = 0.2;
 /// Fewest shaft pixels with a depth ratio.
@@ -331,6 +337,9 @@ impl AnchorScale {
         }
         if spread > MAX_SPREAD {
             return Err(AnchorReject::Incoherent);
+        }
+        if !(1.0 / MAX_FACTOR..=MAX_FACTOR).contains(&med) {
+            return Err(AnchorReject::Implausible);
         }
         Ok(AnchorMeasurement {
             factor: med,

@@ -97,6 +97,14 @@ fn the_grasper_shaft_gives_the_metric_scale_from_colour_alone() {
 }
 
 #[test]
+fn a_factor_beyond_twenty_is_refused() {
+    let (cfg, sim) = surgical(2);
+    assert!(measure(&cfg, &sim, 0, true, 15.0).is_ok());
+    assert_eq!(measure(&cfg, &sim, 0, true, 25.0), Err(AnchorReject::Implausible));
+    assert_eq!(measure(&cfg, &sim, 0, true, 1.0 / 25.0), Err(AnchorReject::Implausible));
+}
+
+#[test]
 fn jaws_taken_for_the_shaft_are_off_by_their_width_at_most() {
     // The classic look shows the stapler's jaws (boxes 7.6 and 8.6 mm wide, 9.2 mm high
     // together) and collar without its 10 mm shaft. A silhouette cannot tell a box from a
