@@ -37,6 +37,7 @@ pub use surgical::SurgicalOptions;
 use config::{SimConfig, SimLook};
 use endo_core::frame::Intrinsics;
 use nalgebra::Isometry3;
+use std::sync::Mutex;
 
 /// The simulated endoscope: a scene, a lens and a camera path.
 pub struct Simulator {
@@ -211,7 +212,13 @@ impl Simulator {
     }
 }
 
-/// Renders `view` into full-image buffers, splitting rows across `threads` scoped threads.
+/// Renders `view` into full-image buffers on `threads` scoped threads.
+///
+/// The rows are handed out one block of [`render::GUESS_BLOCK`] rows at a time to whichever
+/// thread is free, not as one fixed band per thread: the work per row varies a lot (a near
+/// organ, the tool, the deep cavity behind the liver in the surgical look), and with fixed bands
+/// one thread would wait for the other. Blocks restart the ray cast's guesses, so the bytes do
+/// not depend on which thread renders which block.
 pub fn render_parallel(
     renderer: &Renderer<'_>,
     view: &View,
@@ -222,32 +229,37 @@ pub fn render_parallel(
     threads: usize,
 ) {
     let (w, h) = (view.intrinsics.width as usize, view.intrinsics.height as usize);
-    let threads = threads.clamp(1, h.max(1));
-    if threads == 1 {
+    let block = render::GUESS_BLOCK as usize;
+    let threads = threads.clamp(1, h.div_ceil(block).max(1));
+    if threads == 1 || w == 0 {
         let mut t = Target { rgb, depth, mask };
         renderer.render_rows(view, rays, 0, h as u32, &mut t);
         return;
     }
-    // Bands of whole guess blocks keep the output independent of the thread count.
-    let block = render::GUESS_BLOCK as usize;
-    let rows = h.div_ceil(threads).div_ceil(block) * block;
-    let mut depth_chunks: Vec<Option<&mut [f32]>> = match depth {
-        Some(d) => d.chunks_mut(rows * w).map(Some).collect(),
-        None => (0..threads).map(|_| None).collect(),
-    };
-    let mut mask_chunks: Vec<Option<&mut [u8]>> = match mask {
-        Some(m) => m.chunks_mut(rows * w).map(Some).collect(),
-        None => (0..threads).map(|_| None).collect(),
-    };
+    let blocks = Mutex::new(row_blocks(w, rgb, depth, mask));
     std::thread::scope(|s| {
-        for (i, rgb) in rgb.chunks_mut(rows * w * 3).enumerate() {
-            let depth = depth_chunks.get_mut(i).and_then(Option::take);
-            let mask = mask_chunks.get_mut(i).and_then(Option::take);
-            let n = (rgb.len() / (w * 3)) as u32;
-            s.spawn(move || {
-                let mut t = Target { rgb, depth, mask };
-                renderer.render_rows(view, rays, (i * rows) as u32, n, &mut t);
+        for _ in 0..threads {
+            s.spawn(|| {
+                renderer.render_bands(view, rays, || blocks.lock().ok()?.next());
             });
         }
     });
+}
+
+/// The image's blocks of [`render::GUESS_BLOCK`] rows in order: each block's first row, its row
+/// count and its part of the buffers (images `w` pixels wide).
+pub(crate) fn row_blocks<'t>(
+    w: usize,
+    rgb: &'t mut [u8],
+    depth: Option<&'t mut [f32]>,
+    mask: Option<&'t mut [u8]>,
+) -> impl Iterator<Item = (u32, u32, Target<'t>)> + Send {
+    let block = render::GUESS_BLOCK as usize * w.max(1);
+    let depth =
+        depth.into_iter().flat_map(move |d| d.chunks_mut(block)).map(Some).chain(std::iter::repeat_with(|| None));
+    let mask = mask.into_iter().flat_map(move |m| m.chunks_mut(block)).map(Some).chain(std::iter::repeat_with(|| None));
+    rgb.chunks_mut(block * 3).zip(depth).zip(mask).enumerate().map(move |(i, ((rgb, depth), mask))| {
+        let rows = (rgb.len() / (3 * w.max(1))) as u32;
+        ((i * render::GUESS_BLOCK as usize) as u32, rows, Target { rgb, depth, mask })
+    })
 }

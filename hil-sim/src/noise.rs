@@ -168,9 +168,9 @@ impl RowRng4 {
         x ^= x >> 17;
         x ^= x << 5;
         self.0 = x;
-        let lo = (x & wide::u32x4::splat(0xffff)).to_array();
-        let hi = (x >> 16u32).to_array();
-        let sum = wide::f32x4::new([0, 1, 2, 3].map(|l| (lo[l] + hi[l]) as f32));
+        // Under 2^17: exact as i32 and as f32.
+        let sum = ((x & wide::u32x4::splat(0xffff)) + (x >> 16u32)).to_array().map(|v| v as i32);
+        let sum = wide::f32x4::from_i32x4(wide::i32x4::new(sum));
         (sum * wide::f32x4::splat(1.0 / 65_536.0) - wide::f32x4::ONE) * wide::f32x4::splat(2.449_489_7)
     }
 }

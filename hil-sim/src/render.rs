@@ -14,7 +14,7 @@ use std::f32::consts::PI;
 
 /// Light power: a face-on wall at 60 mm with albedo 0.8 renders at about 60% of white.
 const LIGHT: f32 = 2600.0;
-/// Rows between restarts of the ray-cast guesses; bands of rows are split on multiples of it.
+/// Rows between restarts of the ray-cast guesses: the blocks of rows that threads share out.
 pub const GUESS_BLOCK: u32 = 16;
 /// Widest image rendered (4× of 1024 columns).
 pub const MAX_WIDTH: usize = 4096;
@@ -111,7 +111,7 @@ struct WallGeometry4 {
 
 /// Linear light to sRGB-like 8-bit, through a table.
 struct Tone {
-    lut: Vec<u8>,
+    lut: Box<[u8; TONE_STEPS]>,
 }
 
 const TONE_STEPS: usize = 4096;
@@ -120,13 +120,39 @@ const TONE_MAX: f32 = 1.0;
 
 impl Tone {
     fn new() -> Self {
-        let lut = (0..TONE_STEPS)
-            .map(|i| {
-                let x = i as f32 / (TONE_STEPS - 1) as f32 * TONE_MAX;
-                (255.0 * x.powf(1.0 / 2.2) + 0.5).min(255.0) as u8
-            })
-            .collect();
+        let lut = Box::new(std::array::from_fn(|i| {
+            let x = i as f32 / (TONE_STEPS - 1) as f32 * TONE_MAX;
+            (255.0 * x.powf(1.0 / 2.2) + 0.5).min(255.0) as u8
+        }));
         Self { lut }
+    }
+}
+
+/// What one row's tone pass shares.
+struct ToneRow<'a> {
+    lut: &'a [u8; TONE_STEPS],
+    sigma: F4,
+    noisy: bool,
+    scale: F4,
+    top: F4,
+}
+
+impl ToneRow<'_> {
+    /// Four linear channel values toned and noised to bytes; `inside` is 1 in the lanes inside
+    /// the optics, 0 outside.
+    #[inline(always)]
+    fn four(&self, rad: F4, inside: F4, rng: &mut RowRng4) -> [u8; 4] {
+        let idx = (rad * self.scale).max(F4::ZERO).min(self.top).to_array();
+        // The indices are within the table (clamped above); the mask only spares the checks.
+        let v = F4::new(idx.map(|i| f32::from(self.lut[i as usize & (TONE_STEPS - 1)]))) * inside;
+        let mut x = v + F4::splat(0.5);
+        if self.noisy {
+            // Inside the optics the noise grows with the signal; outside, a dark floor.
+            let amp = inside.simd_gt(F4::ZERO).select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
+            x += self.sigma * amp * rng.noise4();
+        }
+        // Clamped to [0.5, 255.5): truncation then gives the rounded byte.
+        x.max(F4::splat(0.5)).min(F4::splat(255.5)).trunc_int().to_array().map(|b| b as u8)
     }
 }
 
@@ -268,6 +294,25 @@ impl RowScratch {
     }
 }
 
+/// What the bands of one blurred view share: every sub-exposure's setup, its guesses from the
+/// rows above, and the row's summed radiance.
+struct Blur<'s> {
+    subs: Vec<ViewSetup<'s>>,
+    guesses: Vec<(Vec<f32>, Vec<f32>)>,
+    sum: Vec<[f32; 3]>,
+}
+
+impl<'s> Blur<'s> {
+    /// The sub-exposures of `view` over `shutter`, all with the light of the frame's own setup
+    /// `mid` (its gain, the automatic exposure included, holds for the whole exposure).
+    fn new(r: &Renderer<'s>, view: &View, rays: &RayTable, mid: &ViewSetup<'_>, shutter: &Shutter) -> Self {
+        let subs: Vec<ViewSetup<'s>> =
+            shutter.samples().iter().map(|(p, t)| r.setup(view, rays, p, *t, mid.gain)).collect();
+        let w = mid.w;
+        Self { guesses: vec![(vec![0f32; w], vec![0f32; w]); subs.len()], sum: vec![[0f32; 3]; w], subs }
+    }
+}
+
 /// `[f(0), f(1), f(2), f(3)]`, inlined (array `map` is not, in these loops).
 #[inline(always)]
 fn map4<T>(f: impl Fn(usize) -> T) -> [T; 4] {
@@ -355,9 +400,29 @@ impl<'s> Renderer<'s> {
     /// camera rays of `rays` (made for `view.intrinsics` and `view.fov_radius_px`). Images wider
     /// than [`MAX_WIDTH`] are not rendered (the target is left black).
     pub fn render_rows(&self, view: &View, rays: &RayTable, y0: u32, rows: u32, target: &mut Target<'_>) {
+        let target =
+            Target { rgb: &mut *target.rgb, depth: target.depth.as_deref_mut(), mask: target.mask.as_deref_mut() };
+        let mut band = Some((y0, rows, target));
+        self.render_bands(view, rays, || band.take());
+    }
+
+    /// Renders the bands of rows that `next` hands out, one after another until it returns
+    /// `None`: each is its first row, its row count and its target (sized for those rows). What
+    /// every row of the view shares (the pose, the exposure, the scratch rows) is set up once for
+    /// all of them, so a thread can take many small bands of one frame at little cost. Bands
+    /// that start on multiples of [`GUESS_BLOCK`] render the same bytes in any order and on any
+    /// thread.
+    pub fn render_bands<'t>(
+        &self,
+        view: &View,
+        rays: &RayTable,
+        mut next: impl FnMut() -> Option<(u32, u32, Target<'t>)>,
+    ) {
         let k = &view.intrinsics;
         if k.width as usize > MAX_WIDTH {
-            target.rgb.fill(0);
+            while let Some((_, _, target)) = next() {
+                target.rgb.fill(0);
+            }
             return;
         }
         let v = self.setup(view, rays, &view.world_from_camera, view.time_s, 1.0);
@@ -365,23 +430,41 @@ impl<'s> Renderer<'s> {
             Some(sg) => ViewSetup { gain: sg.light_gain * self.exposure(&v, rays), ..v },
             None => v,
         };
-        if let Some(shutter) = &view.shutter {
-            self.render_rows_blurred(view, rays, y0, rows, target, &v, shutter);
-            return;
-        }
+        // On the stack: a frame allocates nothing unless its shutter is open.
         let mut sc = RowScratch::new();
+        let mut blur = view.shutter.as_ref().map(|shutter| Blur::new(self, view, rays, &v, shutter));
+        while let Some((y0, rows, mut target)) = next() {
+            match blur.as_mut() {
+                Some(blur) => self.band_blurred(view, rays, y0, rows, &mut target, blur, &mut sc),
+                None => self.band(view, rays, &v, y0, rows, &mut target, &mut sc),
+            }
+        }
+    }
+
+    /// The rows of one band of a view without motion blur.
+    #[allow(clippy::too_many_arguments)] // One call per band from `render_bands`.
+    fn band(
+        &self,
+        view: &View,
+        rays: &RayTable,
+        v: &ViewSetup<'_>,
+        y0: u32,
+        rows: u32,
+        target: &mut Target<'_>,
+        sc: &mut RowScratch,
+    ) {
         for row in 0..rows {
             let y = y0 + row;
-            if y.is_multiple_of(GUESS_BLOCK) {
+            if row == 0 || y.is_multiple_of(GUESS_BLOCK) {
                 // Restart the row-to-row guesses at fixed rows, so that any split of the image
                 // into bands of whole blocks renders the same bytes.
                 sc.above.fill(0.0);
                 sc.above2.fill(0.0);
             }
             let mut rng = RowRng4::new(view.noise_key ^ hash(y));
-            let walls = self.geometry_pass(&v, rays, y, row, target, &mut sc);
-            self.wall_pass(&v, rays, y, row, walls, target, &mut sc);
-            self.tone_pass(view, row, v.w, &mut rng, target, &sc);
+            let walls = self.geometry_pass(v, rays, y, row, target, sc);
+            self.wall_pass(v, rays, y, row, walls, target, sc);
+            self.tone_pass(view, row, v.w, &mut rng, target, sc);
         }
     }
 
@@ -412,35 +495,29 @@ impl<'s> Renderer<'s> {
         }
     }
 
-    /// [`Renderer::render_rows`] with the shutter open over `shutter`: each row is cast and
-    /// shaded from every sub-exposure's pose (each with its own row-to-row guesses), its mean
-    /// radiance toned once (one sensor read, one noise draw); depth and mask are the middle
-    /// sub-exposure's, which is the frame's pose. `mid` is the frame's own setup (its light
-    /// gain, the automatic exposure included, holds for the whole exposure).
-    #[allow(clippy::too_many_arguments)] // The arguments of `render_rows`, and what it derived.
-    fn render_rows_blurred(
+    /// One band of [`Renderer::render_bands`] with the shutter open (`blur`): each row is cast
+    /// and shaded from every sub-exposure's pose (each with its own row-to-row guesses), its
+    /// mean radiance toned once (one sensor read, one noise draw); depth and mask are the middle
+    /// sub-exposure's, which is the frame's pose.
+    #[allow(clippy::too_many_arguments)] // One call per band from `render_bands`.
+    fn band_blurred(
         &self,
         view: &View,
         rays: &RayTable,
         y0: u32,
         rows: u32,
         target: &mut Target<'_>,
-        mid: &ViewSetup<'_>,
-        shutter: &Shutter,
+        blur: &mut Blur<'_>,
+        sc: &mut RowScratch,
     ) {
-        let subs: Vec<ViewSetup<'_>> =
-            shutter.samples().iter().map(|(p, t)| self.setup(view, rays, p, *t, mid.gain)).collect();
+        let Blur { subs, guesses, sum } = blur;
         let middle = subs.len() / 2;
-        let mut sc = Box::new(RowScratch::new());
-        let w = mid.w;
-        // Each sub-exposure's guesses from the rows above, swapped into the scratch for its pass.
-        let mut guesses = vec![(vec![0f32; w], vec![0f32; w]); subs.len()];
-        let mut sum = vec![[0f32; 3]; w];
+        let w = subs[middle].w;
         let inv = 1.0 / subs.len() as f32;
         for row in 0..rows {
             let y = y0 + row;
-            if y.is_multiple_of(GUESS_BLOCK) {
-                for (a, b) in &mut guesses {
+            if row == 0 || y.is_multiple_of(GUESS_BLOCK) {
+                for (a, b) in guesses.iter_mut() {
                     a.fill(0.0);
                     b.fill(0.0);
                 }
@@ -451,8 +528,8 @@ impl<'s> Renderer<'s> {
                 sc.above2[..w].copy_from_slice(&guesses[i].1);
                 let mut none = Target { rgb: &mut [], depth: None, mask: None };
                 let t = if i == middle { &mut *target } else { &mut none };
-                let walls = self.geometry_pass(v, rays, y, row, t, &mut sc);
-                self.wall_pass(v, rays, y, row, walls, t, &mut sc);
+                let walls = self.geometry_pass(v, rays, y, row, t, sc);
+                self.wall_pass(v, rays, y, row, walls, t, sc);
                 guesses[i].0.copy_from_slice(&sc.above[..w]);
                 guesses[i].1.copy_from_slice(&sc.above2[..w]);
                 for (s, (r, &vig)) in sum.iter_mut().zip(sc.radiance[..w].iter().zip(&sc.vigs[..w])) {
@@ -463,9 +540,9 @@ impl<'s> Renderer<'s> {
                     }
                 }
             }
-            sc.radiance[..w].copy_from_slice(&sum);
+            sc.radiance[..w].copy_from_slice(sum);
             let mut rng = RowRng4::new(view.noise_key ^ hash(y));
-            self.tone_pass(view, row, w, &mut rng, target, &sc);
+            self.tone_pass(view, row, w, &mut rng, target, sc);
         }
     }
 
@@ -573,34 +650,39 @@ impl<'s> Renderer<'s> {
         }
     }
 
-    /// Pass 3 of a row: tone, sensor noise, 8-bit output, four values at a time (the row's
-    /// 3·w channel values are contiguous).
+    /// Pass 3 of a row: tone, sensor noise, 8-bit output, four channel values at a time (the
+    /// row's 3·w channel values are contiguous): three groups of four per four pixels, then the
+    /// row's last pixels.
     fn tone_pass(&self, view: &View, row: u32, w: usize, rng: &mut RowRng4, target: &mut Target<'_>, sc: &RowScratch) {
-        let sigma = F4::splat(view.noise_sigma);
-        let noisy = view.noise_sigma > 0.0;
+        let tone = ToneRow {
+            lut: &self.tone.lut,
+            sigma: F4::splat(view.noise_sigma),
+            noisy: view.noise_sigma > 0.0,
+            scale: F4::splat((TONE_STEPS - 1) as f32 / TONE_MAX),
+            top: F4::splat((TONE_STEPS - 1) as f32),
+        };
         let out_row = &mut target.rgb[row as usize * w * 3..(row as usize + 1) * w * 3];
         let flat = sc.radiance[..w].as_flattened();
-        let scale = F4::splat((TONE_STEPS - 1) as f32 / TONE_MAX);
-        let top = F4::splat((TONE_STEPS - 1) as f32);
-        for (k, (out, rad)) in out_row.chunks_mut(4).zip(flat.chunks(4)).enumerate() {
+        let vigs = &sc.vigs[..w];
+        let quads = w / 4;
+        let inside = |v: f32| if v > 0.0 { 1.0f32 } else { 0.0 };
+        for ((out, rad), vig) in out_row.chunks_exact_mut(12).zip(flat.chunks_exact(12)).zip(vigs.chunks_exact(4)) {
+            let [i0, i1, i2, i3] = [0, 1, 2, 3].map(|p| inside(vig[p]));
+            let masks = [[i0, i0, i0, i1], [i1, i1, i2, i2], [i2, i3, i3, i3]];
+            for (g, mask) in masks.into_iter().enumerate() {
+                let lanes = [rad[4 * g], rad[4 * g + 1], rad[4 * g + 2], rad[4 * g + 3]];
+                let bytes = tone.four(F4::new(lanes), F4::new(mask), rng);
+                out[4 * g..4 * g + 4].copy_from_slice(&bytes);
+            }
+        }
+        // The last w mod 4 pixels, in groups of up to four channel values.
+        let done = quads * 12;
+        for (k, (out, rad)) in out_row[done..].chunks_mut(4).zip(flat[done..].chunks(4)).enumerate() {
             let n = rad.len();
             let lanes = map4(|l| if l < n { rad[l] } else { 0.0 });
-            let inside = map4(|l| if l < n && sc.vigs[(k * 4 + l) / 3] > 0.0 { 1.0f32 } else { 0.0 });
-            let idx = (F4::new(lanes) * scale).max(F4::ZERO).min(top).to_array();
-            let v = F4::new(map4(|l| f32::from(self.tone.lut[idx[l] as usize]))) * F4::new(inside);
-            let mut x = v + F4::splat(0.5);
-            if noisy {
-                // Inside the optics the noise grows with the signal; outside, a dark floor.
-                let amp = F4::new(inside)
-                    .simd_gt(F4::ZERO)
-                    .select(F4::splat(0.5) + v * F4::splat(0.5 / 255.0), F4::splat(0.25));
-                x += sigma * amp * rng.noise4();
-            }
-            // Clamped to [0.5, 255.5): truncation then gives the rounded byte.
-            let x = x.max(F4::splat(0.5)).min(F4::splat(255.5)).trunc_int().to_array();
-            for l in 0..n {
-                out[l] = x[l] as u8;
-            }
+            let mask = map4(|l| if l < n { inside(vigs[(done + k * 4 + l) / 3]) } else { 0.0 });
+            let bytes = tone.four(F4::new(lanes), F4::new(mask), rng);
+            out.copy_from_slice(&bytes[..n]);
         }
     }
 

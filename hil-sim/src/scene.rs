@@ -414,29 +414,21 @@ impl Scene {
     /// bottom-right) of four lanes, and the fractions between them.
     #[inline]
     fn corners4(phi: wide::f32x4, v: wide::f32x4) -> ([[usize; 4]; 4], wide::f32x4, wide::f32x4) {
-        use wide::f32x4;
+        use wide::{f32x4, i32x4};
         let x = (phi + f32x4::splat(PI)) * f32x4::splat(MAP_W as f32 / (2.0 * PI));
         let y = ((v + f32x4::ONE) * f32x4::splat(0.5 * (MAP_H - 1) as f32))
             .max(f32x4::ZERO)
             .min(f32x4::splat((MAP_H - 1) as f32 - 1e-3));
-        let (xa, ya) = (x.to_array(), y.to_array());
-        let mut idx = [[0usize; 4]; 4];
-        let mut frac = [[0f32; 4]; 2];
-        for l in 0..4 {
-            // Both coordinates are non-negative here: truncation is the floor.
-            let (xi, yi) = (xa[l] as usize, ya[l] as usize);
-            frac[0][l] = xa[l] - xi as f32;
-            frac[1][l] = ya[l] - yi as f32;
-            let i0 = xi & (MAP_W - 1);
-            let i1 = (i0 + 1) & (MAP_W - 1);
-            let j0 = yi.min(MAP_H - 1);
-            let j1 = (j0 + 1).min(MAP_H - 1);
-            idx[0][l] = j0 * MAP_W + i0;
-            idx[1][l] = j0 * MAP_W + i1;
-            idx[2][l] = j1 * MAP_W + i0;
-            idx[3][l] = j1 * MAP_W + i1;
-        }
-        (idx, f32x4::new(frac[0]), f32x4::new(frac[1]))
+        // Both coordinates are non-negative here: truncation is the floor.
+        let (xi, yi) = (x.fast_trunc_int(), y.fast_trunc_int());
+        let (tx, ty) = (x - xi.round_float(), y - yi.round_float());
+        let wrap = i32x4::splat(MAP_W as i32 - 1);
+        let (i0, last) = (xi & wrap, i32x4::splat(MAP_H as i32 - 1));
+        let i1 = (i0 + i32x4::ONE) & wrap;
+        let j0 = yi.max(i32x4::ZERO).min(last);
+        let (r0, r1) = (j0 * i32x4::splat(MAP_W as i32), (j0 + i32x4::ONE).min(last) * i32x4::splat(MAP_W as i32));
+        let idx = [r0 + i0, r0 + i1, r1 + i0, r1 + i1].map(|k| k.to_array().map(|k| k as usize));
+        (idx, tx, ty)
     }
 
     /// Four lanes of [`Scene::sample_r`].
@@ -489,24 +481,21 @@ impl Scene {
     /// lanes: corners gathered per lane, interpolated in SIMD.
     #[inline]
     pub(crate) fn detail4(&self, a: wide::f32x4, b: wide::f32x4) -> Detail4 {
-        use wide::f32x4;
+        use wide::{f32x4, i32x4};
         let k = f32x4::splat(DETAIL_TEXELS as f32 / DETAIL_MM);
-        let (xa, ya) = ((a * k).to_array(), (b * k).to_array());
-        let m = DETAIL_TEXELS - 1;
-        let mut idx = [[0usize; 4]; 4];
-        let mut frac = [[0f32; 4]; 2];
-        for l in 0..4 {
-            let (xi, yi) = (crate::noise::floor_i(xa[l]), crate::noise::floor_i(ya[l]));
-            frac[0][l] = xa[l] - xi as f32;
-            frac[1][l] = ya[l] - yi as f32;
-            let (i0, j0) = ((xi as usize) & m, (yi as usize) & m);
-            let (i1, j1) = ((i0 + 1) & m, (j0 + 1) & m);
-            idx[0][l] = j0 * DETAIL_TEXELS + i0;
-            idx[1][l] = j0 * DETAIL_TEXELS + i1;
-            idx[2][l] = j1 * DETAIL_TEXELS + i0;
-            idx[3][l] = j1 * DETAIL_TEXELS + i1;
-        }
-        let (tx, ty) = (f32x4::new(frac[0]), f32x4::new(frac[1]));
+        let (x, y) = (a * k, b * k);
+        // Floors (truncation, one less where that rounded up), wrapped onto the periodic tile.
+        let floor = |x: f32x4| {
+            let t = x.fast_trunc_int();
+            t + wide::bytemuck::cast::<f32x4, i32x4>(x.simd_lt(t.round_float()))
+        };
+        let (xi, yi) = (floor(x), floor(y));
+        let (tx, ty) = (x - xi.round_float(), y - yi.round_float());
+        let m = i32x4::splat(DETAIL_TEXELS as i32 - 1);
+        let (i0, j0) = (xi & m, yi & m);
+        let (i1, j1) = ((i0 + i32x4::ONE) & m, (j0 + i32x4::ONE) & m);
+        let (r0, r1) = (j0 * i32x4::splat(DETAIL_TEXELS as i32), j1 * i32x4::splat(DETAIL_TEXELS as i32));
+        let idx = [r0 + i0, r0 + i1, r1 + i0, r1 + i1].map(|k| k.to_array().map(|k| k as usize));
         let t = &self.detail_tile;
         let row = |c: usize| [&t[idx[c][0]], &t[idx[c][1]], &t[idx[c][2]], &t[idx[c][3]]];
         let tex: [[&DetailTexel; 4]; 4] = [row(0), row(1), row(2), row(3)];

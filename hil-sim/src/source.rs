@@ -1,23 +1,29 @@
 //! The simulator as a pipeline source.
 //!
-//! Rendering can be split over several threads by row bands: helper threads, started once,
-//! render their bands into buffers of their own while the source thread renders the first band
-//! straight into the pooled frame, then the bands are copied in. Hand-offs use a mutex and a
-//! condition variable, so no frame allocates.
+//! Rendering can be split over several threads: helper threads, started once, and the source
+//! thread take the frame's blocks of [`GUESS_BLOCK`] rows one at a time from a shared counter,
+//! the source thread rendering straight into the pooled frame and the helpers into buffers of
+//! their own, from which their blocks are then copied in. Handing out small blocks instead of
+//! one fixed band per thread keeps the threads equally busy where the work per row varies (a near
+//! organ, the tool, the deep cavity behind the liver). Hand-offs use a mutex and a condition
+//! variable, so no frame allocates.
 
-use crate::{RayTable, Renderer, Simulator, Target, View};
+use crate::render::GUESS_BLOCK;
+use crate::{Renderer, Simulator, View, row_blocks};
 use endo_core::frame::Frame;
 use endo_core::source::{Filled, FrameSource, Pacing, SourceError};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
-/// A band's buffers and the job it was last given.
+/// A helper's buffers (laid out as the whole frame, only its blocks written) and the job it
+/// was last given.
 struct Band {
-    y0: u32,
-    rows: u32,
     rgb: Vec<u8>,
     depth: Vec<f32>,
     mask: Vec<u8>,
+    /// The blocks it rendered for the job, by index.
+    blocks: Vec<usize>,
     /// The view to render next, set by the source thread; taken by the helper.
     job: Option<View>,
     /// Set by the helper when the band holds the job's result.
@@ -34,9 +40,16 @@ struct Helper {
 pub struct SimSource {
     sim: Arc<Simulator>,
     name: String,
-    /// Rows the source thread renders itself.
-    own_rows: u32,
+    /// The next block of the frame being rendered that no thread has taken yet.
+    next: Arc<AtomicUsize>,
     helpers: Vec<Helper>,
+}
+
+/// Takes the next block of a frame of `blocks` blocks from `next`, if one is left. Every thread's
+/// blocks come in increasing order.
+fn claim(next: &AtomicUsize, blocks: usize) -> Option<usize> {
+    let b = next.fetch_add(1, Ordering::Relaxed);
+    (b < blocks).then_some(b)
 }
 
 impl SimSource {
@@ -51,35 +64,28 @@ impl SimSource {
         let sim = Arc::new(sim);
         let name = format!("hil-sim:{}", sim.motion().profile().name());
         let k = sim.intrinsics();
-        let threads = threads.clamp(1, (k.height as usize / 8).max(1));
-        // Bands of whole guess blocks keep the output independent of the thread count.
-        let per = k.height.div_ceil(threads as u32).div_ceil(crate::render::GUESS_BLOCK) * crate::render::GUESS_BLOCK;
+        let blocks = k.height.div_ceil(GUESS_BLOCK) as usize;
+        let threads = threads.clamp(1, blocks.max(1));
+        let next = Arc::new(AtomicUsize::new(0));
+        let px = (k.width * k.height) as usize;
         let mut helpers = Vec::new();
-        for t in 1..threads as u32 {
-            let y0 = (t * per).min(k.height);
-            let rows = per.min(k.height - y0);
-            if rows == 0 {
-                break;
-            }
-            let px = (k.width * rows) as usize;
+        for t in 1..threads {
             let band = Arc::new((
                 Mutex::new(Band {
-                    y0,
-                    rows,
                     rgb: vec![0; px * 3],
                     depth: vec![0.0; px],
                     mask: vec![0; px],
+                    blocks: Vec::with_capacity(blocks),
                     job: None,
                     done: false,
                     quit: false,
                 }),
                 Condvar::new(),
             ));
-            let worker_band = Arc::clone(&band);
-            let worker_sim = Arc::clone(&sim);
+            let (worker_band, worker_sim, worker_next) = (Arc::clone(&band), Arc::clone(&sim), Arc::clone(&next));
             let thread = std::thread::Builder::new()
                 .name(format!("hil-sim-render-{t}"))
-                .spawn(move || helper_loop(&worker_sim, &worker_band))
+                .spawn(move || helper_loop(&worker_sim, &worker_band, &worker_next))
                 .ok();
             helpers.push(Helper { band, thread });
         }
@@ -88,8 +94,7 @@ impl SimSource {
             stop_helpers(&mut helpers);
             helpers.clear();
         }
-        let own_rows = helpers.first().map_or(k.height, |h| h.band.0.lock().map_or(k.height, |b| b.y0));
-        Self { sim, name, own_rows, helpers }
+        Self { sim, name, next, helpers }
     }
 
     /// The simulator.
@@ -98,8 +103,10 @@ impl SimSource {
     }
 }
 
-fn helper_loop(sim: &Simulator, band: &(Mutex<Band>, Condvar)) {
+fn helper_loop(sim: &Simulator, band: &(Mutex<Band>, Condvar), next: &AtomicUsize) {
     let (lock, cv) = band;
+    let k = sim.intrinsics();
+    let (w, blocks) = (k.width as usize, k.height.div_ceil(GUESS_BLOCK) as usize);
     let Ok(mut b) = lock.lock() else { return };
     loop {
         while b.job.is_none() && !b.quit {
@@ -112,9 +119,19 @@ fn helper_loop(sim: &Simulator, band: &(Mutex<Band>, Condvar)) {
             return;
         }
         let Some(view) = b.job.take() else { continue };
-        let Band { y0, rows, rgb, depth, mask, .. } = &mut *b;
-        let mut target = Target { rgb, depth: Some(depth), mask: Some(mask) };
-        Renderer::new(sim.scene()).render_rows(&view, sim.rays(), *y0, *rows, &mut target);
+        {
+            let Band { rgb, depth, mask, blocks: mine, .. } = &mut *b;
+            mine.clear();
+            let mut parts = row_blocks(w, rgb, Some(depth), Some(mask));
+            let mut taken = 0;
+            Renderer::new(sim.scene()).render_bands(&view, sim.rays(), || {
+                let i = claim(next, blocks)?;
+                let part = parts.nth(i - taken)?;
+                taken = i + 1;
+                mine.push(i);
+                Some(part)
+            });
+        }
         b.done = true;
         cv.notify_all();
     }
@@ -168,30 +185,43 @@ impl FrameSource for SimSource {
         }
         truth.depth_mm.resize(px, 0.0);
         truth.tool_mask.resize(px, 0);
+        let blocks = k.height.div_ceil(GUESS_BLOCK) as usize;
+        // No helper is rendering now (each finished the last frame): the count starts again.
+        self.next.store(0, Ordering::Relaxed);
         for h in &self.helpers {
             let mut b = h.band.0.lock().map_err(|_| fatal("a render helper failed".into()))?;
             b.job = Some(view);
             b.done = false;
             h.band.1.notify_all();
         }
-        let own_px = self.own_rows as usize * w;
-        let mut target = Target {
-            rgb: &mut frame.raw.as_bytes_mut()[..own_px * 3],
-            depth: Some(&mut truth.depth_mm[..own_px]),
-            mask: Some(&mut truth.tool_mask[..own_px]),
-        };
-        render_band(&self.sim, self.sim.rays(), &view, self.own_rows, &mut target);
+        {
+            let mut parts = row_blocks(
+                w,
+                &mut frame.raw.as_bytes_mut()[..px * 3],
+                Some(&mut truth.depth_mm[..px]),
+                Some(&mut truth.tool_mask[..px]),
+            );
+            let mut taken = 0;
+            Renderer::new(self.sim.scene()).render_bands(&view, self.sim.rays(), || {
+                let i = claim(&self.next, blocks)?;
+                let part = parts.nth(i - taken)?;
+                taken = i + 1;
+                Some(part)
+            });
+        }
         for h in &self.helpers {
             let (lock, cv) = &*h.band;
             let mut b = lock.lock().map_err(|_| fatal("a render helper failed".into()))?;
             while !b.done {
                 b = cv.wait(b).map_err(|_| fatal("a render helper failed".into()))?;
             }
-            let start = b.y0 as usize * w;
-            let n = b.rows as usize * w;
-            frame.raw.as_bytes_mut()[start * 3..(start + n) * 3].copy_from_slice(&b.rgb);
-            truth.depth_mm[start..start + n].copy_from_slice(&b.depth);
-            truth.tool_mask[start..start + n].copy_from_slice(&b.mask);
+            let block = GUESS_BLOCK as usize * w;
+            for &i in &b.blocks {
+                let (start, end) = (i * block, ((i + 1) * block).min(px));
+                frame.raw.as_bytes_mut()[start * 3..end * 3].copy_from_slice(&b.rgb[start * 3..end * 3]);
+                truth.depth_mm[start..end].copy_from_slice(&b.depth[start..end]);
+                truth.tool_mask[start..end].copy_from_slice(&b.mask[start..end]);
+            }
         }
         truth.world_from_camera = view.world_from_camera;
         truth.intrinsics = k;
@@ -199,8 +229,4 @@ impl FrameSource for SimSource {
         frame.stamp.t_source_s = view.time_s;
         Ok(Filled::Frame)
     }
-}
-
-fn render_band(sim: &Simulator, rays: &RayTable, view: &View, rows: u32, target: &mut Target<'_>) {
-    Renderer::new(sim.scene()).render_rows(view, rays, 0, rows, target);
 }

@@ -125,7 +125,8 @@ pub struct SimConfig {
     /// and pivots about where it enters the cavity (periods and phases per seed). Default false:
     /// held still, a rigid part of the scene (anchored odometry needs that).
     pub tool_moves: bool,
-    /// Threads that render each frame, 1 to 16 (row bands). Default 2.
+    /// Threads that render each frame, 1 to 16 (blocks of 16 rows, each taken by whichever
+    /// thread is free). Default 2.
     pub render_threads: u32,
     /// Light every surface evenly, without the lens light's falloff, shading and highlights
     /// and without vignetting, so a surface point looks the same from every pose (texture experiments:
