@@ -98,8 +98,6 @@ const METAL_SHEEN: [f32; 3] = [1.0, 0.8, 0.74];
 struct WallGeometry4 {
     smp: WallSample4,
     det: Detail4,
-    phi: F4,
-    v: F4,
     nb: [F4; 3],
     nb_inv: F4,
     ktp: F4,
@@ -854,7 +852,7 @@ impl<'s> Renderer<'s> {
         let amp = F4::splat(0.09) * bump_w;
         let nb: [F4; 3] = map3(|c| n[c] - (x_phi[c] * ktp * b0 + x_v[c] * ktv * b1) * amp);
         let nb_inv = one / norm(&nb);
-        WallGeometry4 { smp, det, phi: lane(|i| hit[i].phi), v, nb, nb_inv, ktp, ktv, fp, s, d: [dx, dy, dz] }
+        WallGeometry4 { smp, det, nb, nb_inv, ktp, ktv, fp, s, d: [dx, dy, dz] }
     }
 
     /// The classic look's wall: two pinks, drawn vessels, the lens light.
@@ -911,9 +909,9 @@ impl<'s> Renderer<'s> {
     /// sheen beside the glints, the look's light, and smoke.
     #[inline]
     fn surgical_wall4(&self, sg: &Surgical, g: &WallGeometry4, gain: f32) -> [[f32; 3]; 4] {
-        let WallGeometry4 { smp, det, phi, v, nb, nb_inv, ktp, ktv, fp, s, d: [dx, dy, dz] } = *g;
+        let WallGeometry4 { smp, det, nb, nb_inv, ktp, ktv, fp, s, d: [dx, dy, dz] } = *g;
         let one = F4::splat(1.0);
-        let mat = self.scene.material4(sg, phi, v);
+        let mat = self.scene.material4(sg, &smp.corners);
         let mottle = one + F4::splat(0.12) * det.mottle;
         let mut alb: [F4; 3] = map3(|c| mat[c] * mottle);
         // Vessels seen through the serosa: wider, softer and bluer than drawn lines, and only

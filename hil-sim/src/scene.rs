@@ -26,6 +26,7 @@ const BREATH_AMPLITUDE: f32 = 0.012;
 
 /// One texel of the wall table: radius, its derivatives in φ and v, and a low-frequency tint.
 #[derive(Debug, Clone, Copy, Default)]
+#[repr(C)] // The fields in this order, so that the first four load as one vector.
 pub(crate) struct WallTexel {
     pub r: f32,
     pub dr_dphi: f32,
@@ -44,6 +45,7 @@ pub(crate) const DETAIL_FREQ: f32 = 0.5;
 /// One texel of the periodic fine-detail tile: capillary field and gradient (per mm), mucosal
 /// bump gradient (per lattice unit) and mottling.
 #[derive(Debug, Clone, Copy, Default)]
+#[repr(C)] // The fields in this order, so that the first four load as one vector.
 pub(crate) struct DetailTexel {
     pub capillary: (f32, f32, f32),
     pub bump: (f32, f32),
@@ -58,6 +60,17 @@ pub(crate) struct WallSample4 {
     pub dr_dv: wide::f32x4,
     pub tint: wide::f32x4,
     pub vessel: [(wide::f32x4, wide::f32x4, wide::f32x4); 2],
+    /// Where in the table the sample was taken (for the tables of the same layout).
+    pub corners: Corners4,
+}
+
+/// The bilinear corners of four lanes in the wall table: their indices (top-left, top-right,
+/// bottom-left, bottom-right; `idx[corner][lane]`) and the fractions between them.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Corners4 {
+    pub idx: [[usize; 4]; 4],
+    pub tx: wide::f32x4,
+    pub ty: wide::f32x4,
 }
 
 /// Four lanes of [`DetailTexel`], interpolated.
@@ -347,30 +360,18 @@ impl Scene {
         self.surgical.is_some()
     }
 
-    /// Bilinear sample of the surgical materials at four lanes (the surgical look only): the
-    /// albedo's three channels, the gloss and the vessels' visibility.
+    /// Bilinear sample of the surgical materials (the surgical look only) at the corners of a
+    /// wall sample (they share the wall table's layout): the albedo's three channels, the gloss
+    /// and the vessels' visibility.
     #[inline]
-    pub(crate) fn material4(&self, sg: &Surgical, phi: wide::f32x4, v: wide::f32x4) -> [wide::f32x4; 5] {
+    pub(crate) fn material4(&self, sg: &Surgical, at: &Corners4) -> [wide::f32x4; 5] {
         use wide::f32x4;
-        let (idx, tx, ty) = Self::corners4(phi, v);
-        let m = &sg.material;
-        // [corner][field][lane]
-        let mut f = [[[0f32; 4]; 5]; 4];
-        for (c, corner) in idx.iter().enumerate() {
-            for (l, &k) in corner.iter().enumerate() {
-                let t = &m[k];
-                f[c][0][l] = t.alb[0];
-                f[c][1][l] = t.alb[1];
-                f[c][2][l] = t.alb[2];
-                f[c][3][l] = t.gloss;
-                f[c][4][l] = t.vessel;
-            }
-        }
-        std::array::from_fn(|k| {
-            let [a, b, c, d] = [0, 1, 2, 3].map(|c| f32x4::new(f[c][k]));
-            let top = a + (b - a) * tx;
-            top + (c + (d - c) * tx - top) * ty
-        })
+        let Corners4 { idx, tx, ty } = *at;
+        let (first, second) = mix_lanes(&sg.material, &idx, tx, ty, |t| {
+            (f32x4::new([t.alb[0], t.alb[1], t.alb[2], t.gloss]), f32x4::new([t.vessel, 0.0, 0.0, 0.0]))
+        });
+        let [r, g, b, gloss] = f32x4::transpose(first);
+        [r, g, b, gloss, f32x4::transpose(second)[0]]
     }
 
     /// The tool, when the scene has one.
@@ -410,10 +411,9 @@ impl Scene {
         top + (c + (d - c) * tx - top) * ty
     }
 
-    /// Table indices of the four bilinear corners (top-left, top-right, bottom-left,
-    /// bottom-right) of four lanes, and the fractions between them.
+    /// The bilinear corners of four lanes in the wall table.
     #[inline]
-    fn corners4(phi: wide::f32x4, v: wide::f32x4) -> ([[usize; 4]; 4], wide::f32x4, wide::f32x4) {
+    fn corners4(phi: wide::f32x4, v: wide::f32x4) -> Corners4 {
         use wide::{f32x4, i32x4};
         let x = (phi + f32x4::splat(PI)) * f32x4::splat(MAP_W as f32 / (2.0 * PI));
         let y = ((v + f32x4::ONE) * f32x4::splat(0.5 * (MAP_H - 1) as f32))
@@ -428,13 +428,13 @@ impl Scene {
         let j0 = yi.max(i32x4::ZERO).min(last);
         let (r0, r1) = (j0 * i32x4::splat(MAP_W as i32), (j0 + i32x4::ONE).min(last) * i32x4::splat(MAP_W as i32));
         let idx = [r0 + i0, r0 + i1, r1 + i0, r1 + i1].map(|k| k.to_array().map(|k| k as usize));
-        (idx, tx, ty)
+        Corners4 { idx, tx, ty }
     }
 
     /// Four lanes of [`Scene::sample_r`].
     #[inline]
     pub(crate) fn sample_r4(&self, phi: wide::f32x4, v: wide::f32x4) -> wide::f32x4 {
-        let (idx, tx, ty) = Self::corners4(phi, v);
+        let Corners4 { idx, tx, ty } = Self::corners4(phi, v);
         let r = &self.radius;
         let [a, b, c, d] = idx.map(|k| wide::f32x4::new([r[k[0]], r[k[1]], r[k[2]], r[k[3]]]));
         let top = a + (b - a) * tx;
@@ -442,39 +442,36 @@ impl Scene {
     }
 
     /// Bilinear sample of every field of the wall table at longitudes `phi` (radians) and heights
-    /// `v`, four lanes: corners gathered per lane, interpolated in SIMD.
+    /// `v`, four lanes: each lane's corners loaded as vectors of their fields and mixed, then
+    /// the lanes transposed into one vector per field.
     #[inline]
     pub(crate) fn sample4(&self, phi: wide::f32x4, v: wide::f32x4) -> WallSample4 {
         use wide::f32x4;
-        let (idx, tx, ty) = Self::corners4(phi, v);
-        let w = &self.wall;
-        let row = |c: usize| [&w[idx[c][0]], &w[idx[c][1]], &w[idx[c][2]], &w[idx[c][3]]];
-        let t: [[&WallTexel; 4]; 4] = [row(0), row(1), row(2), row(3)];
-        macro_rules! field {
-            ($($f:tt)+) => {{
-                let c = |k: usize| f32x4::new([t[k][0].$($f)+, t[k][1].$($f)+, t[k][2].$($f)+, t[k][3].$($f)+]);
-                [c(0), c(1), c(2), c(3)]
-            }};
-        }
-        let mix = |[a, b, c, d]: [f32x4; 4]| {
-            let top = a + (b - a) * tx;
-            top + (c + (d - c) * tx - top) * ty
+        let corners = Self::corners4(phi, v);
+        let Corners4 { idx, tx, ty } = corners;
+        let (txa, tya) = (tx.to_array(), ty.to_array());
+        let fields = |t: &WallTexel| {
+            (f32x4::new([t.r, t.dr_dphi, t.dr_dv, t.tint]), f32x4::new([t.vessel[0], t.vessel[1], 0.0, 0.0]))
         };
+        // Per lane: the first vector mixed; the vessel fields mixed with their derivatives in
+        // the two fractions.
+        let (mut first, mut value, mut d_tx, mut d_ty) =
+            ([f32x4::ZERO; 4], [f32x4::ZERO; 4], [f32x4::ZERO; 4], [f32x4::ZERO; 4]);
+        for l in 0..4 {
+            let at = |k: usize| fields(&self.wall[idx[k][l]]);
+            let [a, b, c, d] = [at(0), at(1), at(2), at(3)];
+            let (tx, ty) = (f32x4::splat(txa[l]), f32x4::splat(tya[l]));
+            first[l] = bilinear(a.0, b.0, c.0, d.0, tx, ty);
+            let (a, b, c, d) = (a.1, b.1, c.1, d.1);
+            value[l] = bilinear(a, b, c, d, tx, ty);
+            d_tx[l] = (f32x4::ONE - ty) * (b - a) + ty * (d - c);
+            d_ty[l] = (f32x4::ONE - tx) * (c - a) + tx * (d - b);
+        }
+        let [r, dr_dphi, dr_dv, tint] = f32x4::transpose(first);
+        let ([v0, v1, ..], [x0, x1, ..], [y0, y1, ..]) =
+            (f32x4::transpose(value), f32x4::transpose(d_tx), f32x4::transpose(d_ty));
         let (sx, sy) = (f32x4::splat(MAP_W as f32 / (2.0 * PI)), f32x4::splat((MAP_H - 1) as f32 / 2.0));
-        let grad = |[a, b, c, d]: [f32x4; 4]| {
-            let top = a + (b - a) * tx;
-            let value = top + (c + (d - c) * tx - top) * ty;
-            let d_tx = (f32x4::ONE - ty) * (b - a) + ty * (d - c);
-            let d_ty = (f32x4::ONE - tx) * (c - a) + tx * (d - b);
-            (value, d_tx * sx, d_ty * sy)
-        };
-        WallSample4 {
-            r: mix(field!(r)),
-            dr_dphi: mix(field!(dr_dphi)),
-            dr_dv: mix(field!(dr_dv)),
-            tint: mix(field!(tint)),
-            vessel: [grad(field!(vessel[0])), grad(field!(vessel[1]))],
-        }
+        WallSample4 { r, dr_dphi, dr_dv, tint, vessel: [(v0, x0 * sx, y0 * sy), (v1, x1 * sx, y1 * sy)], corners }
     }
 
     /// Bilinear sample of the fine-detail tile at surface coordinates `(a, b)` in mm, four
@@ -496,22 +493,12 @@ impl Scene {
         let (i1, j1) = ((i0 + i32x4::ONE) & m, (j0 + i32x4::ONE) & m);
         let (r0, r1) = (j0 * i32x4::splat(DETAIL_TEXELS as i32), j1 * i32x4::splat(DETAIL_TEXELS as i32));
         let idx = [r0 + i0, r0 + i1, r1 + i0, r1 + i1].map(|k| k.to_array().map(|k| k as usize));
-        let t = &self.detail_tile;
-        let row = |c: usize| [&t[idx[c][0]], &t[idx[c][1]], &t[idx[c][2]], &t[idx[c][3]]];
-        let tex: [[&DetailTexel; 4]; 4] = [row(0), row(1), row(2), row(3)];
-        macro_rules! field {
-            ($($f:tt)+) => {{
-                let c = |k: usize| f32x4::new([tex[k][0].$($f)+, tex[k][1].$($f)+, tex[k][2].$($f)+, tex[k][3].$($f)+]);
-                let (a, b, c, d) = (c(0), c(1), c(2), c(3));
-                let top = a + (b - a) * tx;
-                top + (c + (d - c) * tx - top) * ty
-            }};
-        }
-        Detail4 {
-            capillary: (field!(capillary.0), field!(capillary.1), field!(capillary.2)),
-            bump: (field!(bump.0), field!(bump.1)),
-            mottle: field!(mottle),
-        }
+        let (first, second) = mix_lanes(&self.detail_tile, &idx, tx, ty, |t| {
+            let (c, b) = (t.capillary, t.bump);
+            (f32x4::new([c.0, c.1, c.2, b.0]), f32x4::new([b.1, t.mottle, 0.0, 0.0]))
+        });
+        let ([c0, c1, c2, b0], [b1, mottle, ..]) = (f32x4::transpose(first), f32x4::transpose(second));
+        Detail4 { capillary: (c0, c1, c2), bump: (b0, b1), mottle }
     }
 
     /// [`Scene::wall_residual`] for a precomputed breathing phase (inner loops).
@@ -739,6 +726,46 @@ fn ray_cylinder_x(o: &Point3<f32>, d: &Vector3<f32>, r: f32, x0: f32, x1: f32) -
         }
     }
     best
+}
+
+/// `a` to `b` along `tx`, `c` to `d` along `tx`, and between the two along `ty`: the bilinear
+/// mix of four corners (top-left, top-right, bottom-left, bottom-right).
+#[inline(always)]
+fn bilinear(
+    a: wide::f32x4,
+    b: wide::f32x4,
+    c: wide::f32x4,
+    d: wide::f32x4,
+    tx: wide::f32x4,
+    ty: wide::f32x4,
+) -> wide::f32x4 {
+    let top = a + (b - a) * tx;
+    top + (c + (d - c) * tx - top) * ty
+}
+
+/// Bilinear samples of a table at four lanes, texel by texel: each lane's four corners
+/// (`idx[corner][lane]`) loaded as the two vectors of fields that `fields` makes of a texel,
+/// and mixed with that lane's fractions. Returns the lanes' two mixed vectors, lane by lane
+/// (transpose them for one vector per field). Each field goes through the same operations as
+/// when the fields are gathered across the lanes first, so the results are the same, bit for
+/// bit, with a quarter of the loads.
+#[inline(always)]
+fn mix_lanes<T>(
+    table: &[T],
+    idx: &[[usize; 4]; 4],
+    tx: wide::f32x4,
+    ty: wide::f32x4,
+    fields: impl Fn(&T) -> (wide::f32x4, wide::f32x4),
+) -> ([wide::f32x4; 4], [wide::f32x4; 4]) {
+    let (txa, tya) = (tx.to_array(), ty.to_array());
+    let lane = |l: usize| {
+        let at = |k: usize| fields(&table[idx[k][l]]);
+        let [a, b, c, d] = [at(0), at(1), at(2), at(3)];
+        let (tx, ty) = (wide::f32x4::splat(txa[l]), wide::f32x4::splat(tya[l]));
+        (bilinear(a.0, b.0, c.0, d.0, tx, ty), bilinear(a.1, b.1, c.1, d.1, tx, ty))
+    };
+    let [l0, l1, l2, l3] = [lane(0), lane(1), lane(2), lane(3)];
+    ([l0.0, l1.0, l2.0, l3.0], [l0.1, l1.1, l2.1, l3.1])
 }
 
 /// Ray against an axis-aligned box (slab method), with the normal of the face hit.

@@ -29,6 +29,7 @@ pub struct SurgicalOptions {
 
 /// What a wall texel is made of.
 #[derive(Debug, Clone, Copy, Default)]
+#[repr(C)] // The fields in this order, so that the first four load as one vector.
 pub(crate) struct Material {
     /// Linear albedo.
     pub alb: [f32; 3],
