@@ -17,11 +17,17 @@
 #      would measure the browsers, not the appliance, on a 2-core machine.
 # Prints the machine (CPU model, numpy sgemm) first. Needs ./scripts/setup.sh.
 # Usage: scripts/bench-viewer.sh [S]
+# With ENDO_EDGE=FILE it runs that binary instead of building this tree's (to time two builds
+# one after the other in one command).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-30}
-cargo build -q --release -p firmware-app
-bin=target/release/endo-edge
+if [ -n "${ENDO_EDGE:-}" ]; then
+    bin=$ENDO_EDGE
+else
+    cargo build -q --release -p firmware-app
+    bin=target/release/endo-edge
+fi
 py=target/interop-venv/bin/python
 tmp=$(mktemp -d)
 trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$tmp"' EXIT
