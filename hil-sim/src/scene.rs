@@ -45,7 +45,10 @@ pub(crate) const DETAIL_FREQ: f32 = 0.5;
 /// One texel of the periodic fine-detail tile: capillary field and gradient (per mm), mucosal
 /// bump gradient (per lattice unit) and mottling.
 #[derive(Debug, Clone, Copy, Default)]
-#[repr(C)] // The fields in this order, so that the first four load as one vector.
+// The fields in this order (each tuple's own layout is the compiler's; for three or two f32 it
+// is contiguous in practice), so that the first four can load as one vector. Only speed depends
+// on it: the samples read the fields by name.
+#[repr(C)]
 pub(crate) struct DetailTexel {
     pub capillary: (f32, f32, f32),
     pub bump: (f32, f32),
