@@ -16,7 +16,7 @@ echo "package: $deb"
 dpkg-deb --info "$deb"
 contents=$(dpkg-deb --contents "$deb" | awk '{ print $6 }')
 for path in ./usr/bin/endo-edge ./lib/systemd/system/endo-edge.service ./etc/endo-edge/endo-edge.toml \
-    ./usr/share/endo-edge/models/MANIFEST.toml ./usr/share/endo-edge/models/depth/depth-sim-half16-160x120.onnx \
+    ./usr/share/endo-edge/models/MANIFEST.toml ./usr/share/endo-edge/models/depth/depth-sim-half16-160x120.onnx ./usr/share/endo-edge/models/depth/depth-real-half16-160x120.onnx \
     ./usr/share/endo-edge/config/zenoh/tls-server.json5 ./usr/share/doc/endo-edge/RELIABILITY.md; do
     if ! grep -qx -- "$path" <<<"$contents"; then
         echo "package: $path is missing from $deb" >&2

@@ -967,6 +967,59 @@ fn depth_writes_one_map_per_frame_and_names_a_missing_or_corrupt_model() {
 }
 
 #[test]
+fn a_range_network_gives_z_depth_through_the_lens() {
+    // config/replay-phantom.toml runs the network trained on real video, whose output is the
+    // range along each ray (`depth.output = "range"`), through a 70-degree pinhole. The same
+    // network read as z-depth must differ from it by the cosine of each ray's angle to the axis.
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let text = std::fs::read_to_string("config/replay-phantom.toml").expect("config");
+    assert!(text.contains("\noutput = \"range\""), "config/replay-phantom.toml reads its network as range");
+    let as_depth = tmp.path().join("as-depth.toml");
+    std::fs::write(&as_depth, text.replace("\noutput = \"range\"", "\noutput = \"depth\"")).expect("write");
+    let maps = |config: &Path, dir: &str| {
+        let out_dir = tmp.path().join(dir);
+        let out = bin()
+            .args(["depth", "--images"])
+            .arg(phantom_dir())
+            .arg("--out")
+            .arg(&out_dir)
+            .arg("--config")
+            .arg(config)
+            .output()
+            .expect("runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        let img = image::open(out_dir.join("frame_0200.png")).expect("a map");
+        let image::DynamicImage::ImageLuma16(d) = img else { panic!("not 16-bit grey") };
+        (d, stdout)
+    };
+    let (range, says) = maps(Path::new("config/replay-phantom.toml"), "range");
+    assert!(says.contains("ranges made z-depth through the lens of [camera]"), "{says}");
+    let (depth, _) = maps(&as_depth, "depth");
+    // Median ratio over a 9 x 9 patch about (u, v), against the cosine at its centre.
+    let ratio = |u: u32, v: u32| {
+        let mut r: Vec<f64> = (v - 4..=v + 4)
+            .flat_map(|y| (u - 4..=u + 4).map(move |x| (x, y)))
+            .filter_map(|(x, y)| {
+                let (a, b) = (range.get_pixel(x, y).0[0], depth.get_pixel(x, y).0[0]);
+                (a > 0 && b > 0).then(|| f64::from(a) / f64::from(b))
+            })
+            .collect();
+        assert!(r.len() > 40, "depth about ({u}, {v})");
+        r.sort_by(f64::total_cmp);
+        r[r.len() / 2]
+    };
+    let cos = |u: u32, v: u32| {
+        let (x, y) = ((f64::from(u) - 159.5) / 228.5, (f64::from(v) - 119.5) / 228.5);
+        1.0 / (1.0 + x * x + y * y).sqrt()
+    };
+    for (u, v) in [(160, 120), (20, 120), (160, 12), (20, 12), (300, 228)] {
+        let (got, want) = (ratio(u, v), cos(u, v));
+        assert!((got - want).abs() < 0.02, "at ({u}, {v}): range / depth {got:.3}, cosine {want:.3}");
+    }
+}
+
+#[test]
 fn replay_real_tracks_maps_publishes_and_writes_poses_on_real_frames() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let (mesh, poses, stats) = (tmp.path().join("map.glb"), tmp.path().join("poses.txt"), tmp.path().join("s.json"));

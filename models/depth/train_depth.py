@@ -183,6 +183,22 @@ def metrics(net, x, y):
     return {"abs_rel": abs_rel / n, "rmse_mm": math.sqrt(sq / n), "delta_1_25": d125 / n}
 
 
+def cosine_lr(opt, base, frac):
+    """Sets every parameter group's learning rate on a cosine from `base` (frac 0) to 0 (frac 1)."""
+    for g in opt.param_groups:
+        g["lr"] = base * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+
+
+def contract(out: Path, kind="z-depth"):
+    """The report's description of the exported file `out`: name, checksum, input and output."""
+    return {
+        "file": out.name,
+        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "input": {"name": "rgb", "shape": [1, 3, H, W], "range": "RGB in [0, 1]"},
+        "output": {"name": "depth", "shape": [1, 1, H, W], "unit_mm": UNIT_MM, "kind": kind},
+    }
+
+
 def export_onnx(net, out: Path) -> float:
     """Writes `net` (in eval mode, on the CPU) to `out` with the appliance's contract (`rgb`
     1x3xHxW in, `depth` out) and returns the largest difference between onnxruntime and PyTorch
@@ -243,8 +259,7 @@ def main():
     t_start = time.time() - done_s
     while time.time() - t_start < budget:
         frac = (time.time() - t_start) / budget
-        for g in opt.param_groups:
-            g["lr"] = a.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+        cosine_lr(opt, a.lr, frac)
         idx = torch.randint(0, xt.shape[0], (a.batch,), generator=gen)
         x, y = augment(xt[idx], yt[idx], gen)
         loss = loss_fn(net(x.to(a.device)), y.to(a.device))
@@ -267,10 +282,7 @@ def main():
 
     max_diff = export_onnx(net, out)
     report = {
-        "file": out.name,
-        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
-        "input": {"name": "rgb", "shape": [1, 3, H, W], "range": "RGB in [0, 1]"},
-        "output": {"name": "depth", "shape": [1, 1, H, W], "unit_mm": UNIT_MM, "kind": "z-depth"},
+        **contract(out),
         "parameters": params,
         "arch": a.arch,
         "width": a.width,

@@ -29,7 +29,6 @@ Usage:
       --init models/depth/depth-sim-half16-160x120.onnx --minutes 30 --threads 2 --out OUT.onnx
 """
 import argparse
-import hashlib
 import json
 import math
 import sys
@@ -42,7 +41,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_depth import ARCHS, H, W, UNIT_MM, augment, export_onnx, load_all, loss_fn, metrics  # noqa: E402
+from train_depth import (  # noqa: E402
+    ARCHS, H, W, augment, contract, cosine_lr, export_onnx, load_all, loss_fn, metrics,
+)
 
 
 def load_video(paths, step):
@@ -216,8 +217,7 @@ def main():
     budget, start, step, log = a.minutes * 60.0, time.time(), 0, []
     while time.time() - start < budget:
         frac = (time.time() - start) / budget
-        for g in opt.param_groups:
-            g["lr"] = a.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+        cosine_lr(opt, a.lr, frac)
         idx = torch.randint(0, xs.shape[0], (a.batch,), generator=gen)
         x, y = augment(xs[idx], ys[idx], gen)
         sup = loss_fn(net(x), y)
@@ -247,10 +247,7 @@ def main():
     out = Path(a.out)
     max_diff = export_onnx(net.cpu(), out)
     report = {
-        "file": out.name,
-        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
-        "input": {"name": "rgb", "shape": [1, 3, H, W], "range": "RGB in [0, 1]"},
-        "output": {"name": "depth", "shape": [1, 1, H, W], "unit_mm": UNIT_MM, "kind": "z-depth"},
+        **contract(out),
         "initialised_from": Path(a.init).name,
         "arch": next(k for k, v in ARCHS.items() if type(net) is v),
         "width": net.e0[0].out_channels,

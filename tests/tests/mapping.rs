@@ -157,7 +157,7 @@ fn the_real_phantom_sequence_is_meshed_with_the_learned_depth() {
     cfg.replay.dir = Some(dir.clone());
     cfg.replay.looping = false;
     cfg.pipeline.lockstep = true;
-    cfg.depth.model = root.join("models/depth/depth-sim-half16-160x120.onnx");
+    cfg.depth.model = root.join("models/depth/depth-real-half16-160x120.onnx");
     let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
     let std = endo_graph::standard_pipeline(&cfg, Box::new(source)).expect("standard pipeline");
     let mapper = std.mapping.expect("the map runs");

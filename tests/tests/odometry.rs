@@ -229,7 +229,7 @@ fn the_real_phantom_sequence_runs_through_with_the_learned_depth() {
     cfg.replay.dir = Some(dir.clone());
     cfg.replay.looping = false;
     cfg.pipeline.lockstep = true;
-    cfg.depth.model = repo().join("models/depth/depth-sim-half16-160x120.onnx");
+    cfg.depth.model = repo().join("models/depth/depth-real-half16-160x120.onnx");
     assert_eq!(cfg.depth.kind, DepthKind::Model);
     let source = ReplaySource::open(&dir, 25.0, false).expect("opens");
     let rows = Arc::new(Mutex::new(Vec::new()));

@@ -118,6 +118,11 @@ pub enum DepthOutput {
     Depth,
     /// Inverse depth (disparity-like): millimetres = `scale_mm` / output.
     InverseDepth,
+    /// Range: the distance along each pixel's ray from the lens, millimetres = output ×
+    /// `scale_mm`, turned into z-depth by the cosine of the ray's angle to the optical axis for
+    /// the lens of `[camera]` (with no lens known, the range is taken for the depth). A network
+    /// that learns range does not learn the lens it was trained through.
+    Range,
 }
 
 /// `[depth]`

@@ -8,13 +8,15 @@
 //! as `[preprocess.fov]` fixes it), outside `depth.min_mm`..`depth.max_mm`, or beyond the
 //! format's range. The network's map (its input size, covering the whole frame) is enlarged
 //! bilinearly; a pixel whose four map neighbours are not all valid is 0. The metric scale is the
-//! configured one (`depth.scale_mm`, `depth.output`), as on the live path.
+//! configured one (`depth.scale_mm`, `depth.output`), as on the live path; a network's ranges
+//! (`depth.output = "range"`) become z-depth through the lens of `[camera]`, and image files
+//! have no lens of their own (`camera.intrinsics = "source"` keeps the range).
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use config::{Config, DepthKind, DepthOutput, FovMode};
 use endo_core::image::RgbImage;
-use endo_odometry::ShadingDepth;
+use endo_odometry::{RayCosine, ShadingDepth};
 use models::DepthNet;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -106,12 +108,14 @@ pub fn field_of_view(cfg: &Config, img: &RgbImage, points: &mut Vec<(f64, f64)>)
 }
 
 /// The network's output in millimetres (0 where it is not a valid depth).
-pub fn to_millimetres(out: &[f32], cfg: &config::DepthConfig, mm: &mut Vec<f32>) {
+/// `cos` holds each value's range-to-depth cosine (`RayCosine::table`), for `output = "range"`.
+pub fn to_millimetres(out: &[f32], cos: &[f32], cfg: &config::DepthConfig, mm: &mut Vec<f32>) {
     let (scale, lo, hi) = (cfg.scale_mm as f32, cfg.min_mm as f32, cfg.max_mm as f32);
     mm.clear();
-    mm.extend(out.iter().map(|&o| {
+    mm.extend(out.iter().enumerate().map(|(i, &o)| {
         let d = match cfg.output {
             DepthOutput::Depth => o * scale,
+            DepthOutput::Range => o * scale * cos.get(i).copied().unwrap_or(1.0),
             DepthOutput::InverseDepth if o > 1e-9 => scale / o,
             DepthOutput::InverseDepth => 0.0,
         };
@@ -169,7 +173,7 @@ fn decode(path: &Path) -> Result<RgbImage> {
 
 /// What computes the maps.
 enum Estimator {
-    Net(Box<DepthNet>),
+    Net(Box<DepthNet>, Box<RayCosine>),
     Shading(Box<ShadingDepth>),
 }
 
@@ -178,9 +182,10 @@ impl Estimator {
     fn run(&mut self, frame: &RgbImage, cfg: &config::DepthConfig, mm: &mut Vec<f32>) -> Result<(u32, u32)> {
         let (w, h) = (frame.width(), frame.height());
         match self {
-            Self::Net(net) => {
+            Self::Net(net, ray) => {
+                let cos = ray.table(net.size(), (w, h));
                 let out = net.run(frame.as_bytes(), w, h)?;
-                to_millimetres(out, cfg, mm);
+                to_millimetres(out, cos, cfg, mm);
                 Ok(net.size())
             }
             Self::Shading(s) => {
@@ -216,7 +221,8 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
                 cfg.depth.model.display()
             );
         }
-        Estimator::Net(Box::new(net))
+        let cells = net.size().0 as usize * net.size().1 as usize;
+        Estimator::Net(Box::new(net), Box::new(RayCosine::new(Some(cfg.camera.clone()), cells)))
     };
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out {}: cannot create", args.out.display()))?;
     let (mut written, mut failed, mut ms) = (0usize, 0usize, Vec::with_capacity(files.len()));
@@ -248,11 +254,19 @@ pub fn depth(args: DepthArgs) -> Result<ExitCode> {
     ms.sort_by(f64::total_cmp);
     let median = ms.get(ms.len() / 2).copied().unwrap_or(0.0);
     let what = match &estimator {
-        Estimator::Net(net) => format!("{} x {} network", net.size().0, net.size().1),
+        Estimator::Net(net, _) => format!("{} x {} network", net.size().0, net.size().1),
         Estimator::Shading(s) => format!("{} x {} shading map", s.size().0, s.size().1),
     };
     let source = match &estimator {
-        Estimator::Net(_) => format!("model {}", cfg.depth.model.display()),
+        Estimator::Net(..) if cfg.depth.output == DepthOutput::Range => {
+            let lens = if cfg.camera.intrinsics == config::IntrinsicsSource::Source {
+                "no lens for image files (camera.intrinsics = \"source\"): range along each ray, not z-depth"
+            } else {
+                "ranges made z-depth through the lens of [camera]"
+            };
+            format!("model {}; {lens}", cfg.depth.model.display())
+        }
+        Estimator::Net(..) => format!("model {}", cfg.depth.model.display()),
         Estimator::Shading(_) => {
             let lens = if cfg.camera.intrinsics == config::IntrinsicsSource::Source {
                 "; no lens for image files (camera.intrinsics = \"source\"): range along each ray, not z-depth"
@@ -305,10 +319,14 @@ mod tests {
     fn the_configured_output_kind_scale_and_range_apply() {
         let mut cfg = config::DepthConfig { scale_mm: 100.0, min_mm: 5.0, max_mm: 300.0, ..Default::default() };
         let mut mm = Vec::new();
-        to_millimetres(&[0.5, 0.01, 4.0, f32::NAN], &cfg, &mut mm);
+        to_millimetres(&[0.5, 0.01, 4.0, f32::NAN], &[], &cfg, &mut mm);
         assert_eq!(mm, [50.0, 0.0, 0.0, 0.0]);
         cfg.output = DepthOutput::InverseDepth;
-        to_millimetres(&[2.0, 0.0, -1.0], &cfg, &mut mm);
+        to_millimetres(&[2.0, 0.0, -1.0], &[], &cfg, &mut mm);
         assert_eq!(mm, [50.0, 0.0, 0.0]);
+        // A range along a ray at 60 degrees to the axis is half as deep.
+        cfg.output = DepthOutput::Range;
+        to_millimetres(&[1.0, 1.0], &[1.0, 0.5], &cfg, &mut mm);
+        assert_eq!(mm, [100.0, 50.0]);
     }
 }

@@ -188,7 +188,7 @@ fn depth_stage(
     let source: Box<dyn endo_odometry::DepthMapSource> = match cfg.depth.kind {
         DepthKind::Truth => return Ok((b, endo_odometry::depth::provider(&cfg.depth, &cfg.camera, truth)?)),
         DepthKind::Model => {
-            let model = endo_odometry::ModelDepth::new(&cfg.depth)?;
+            let model = endo_odometry::ModelDepth::new(&cfg.depth)?.with_camera(&cfg.camera);
             check_listed(cfg, "depth.model", &cfg.depth.model, model.verified())?;
             Box::new(model)
         }

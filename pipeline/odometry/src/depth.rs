@@ -3,7 +3,8 @@
 //! - [`TruthDepth`]: the simulator's ground truth, the oracle for evaluation;
 //! - [`ModelDepth`]: a monocular network run by tract ([`models::DepthNet`]), its output turned
 //!   into millimetres by the configured metric scale (`depth.scale_mm`; `depth.output` says
-//!   whether the network predicts depth or inverse depth);
+//!   whether the network predicts depth, inverse depth or the range along each ray, which
+//!   [`RayCosine`] turns into z-depth through the lens);
 //! - [`ShadingDepth`](crate::shading::ShadingDepth): depth from the light's fall-off.
 //!
 //! The network and the shading compute a map per frame ([`DepthMapSource`]), in a
@@ -13,7 +14,8 @@
 //! half onto the tool, half onto the wall behind it): the 3×3 neighbourhood must be valid and
 //! within a relative tolerance of its centre, and the depth is then interpolated bilinearly.
 
-use config::{DepthConfig, DepthKind, DepthOutput};
+use config::{CameraConfig, DepthConfig, DepthKind, DepthOutput, IntrinsicsSource};
+use endo_core::camera::CameraModel;
 use endo_core::frame::Frame;
 use models::DepthNet;
 
@@ -136,11 +138,80 @@ impl DepthProvider for TruthDepth {
     }
 }
 
+/// What a [`RayCosine`] table was built for: map size, frame size, lens.
+type RayKey = ((u32, u32), (u32, u32), Option<CameraModel>);
+
+/// Per cell of a depth map that covers the whole frame: the cosine of the cell's ray's angle
+/// to the optical axis, which turns a range (distance from the lens along the ray) into
+/// z-depth. The light's fall-off measures range, and so does a network trained on range
+/// (`depth.output = "range"`).
+///
+/// The lens is `[camera]`'s: its focal lengths and principal point (`"config"`), a pinhole of
+/// its field of view at the frame's size (`"fov"`), or the lens the source reports with each
+/// frame (`"source"`, the simulator; frames without one keep the range). Lens distortion is
+/// undone for each cell's centre. The table is built again only when the map size, the frame
+/// size or the lens change, into storage reserved up front.
+#[derive(Debug)]
+pub struct RayCosine {
+    lens: Option<CameraConfig>,
+    /// The lens the source reported with the last frame.
+    pub(crate) source: Option<CameraModel>,
+    built_for: Option<RayKey>,
+    table: Vec<f32>,
+}
+
+impl RayCosine {
+    /// A table for maps of up to `cells` cells through `lens` (`None`: no lens, every cosine 1).
+    pub fn new(lens: Option<CameraConfig>, cells: usize) -> Self {
+        Self { lens, source: None, built_for: None, table: Vec::with_capacity(cells) }
+    }
+
+    /// Takes the lens the source reported with `frame`, for `camera.intrinsics = "source"`.
+    pub fn observe(&mut self, frame: &Frame) {
+        self.source = frame.truth.valid.then(|| CameraModel::from_intrinsics(&frame.truth.intrinsics));
+    }
+
+    /// The lens for frames of `fw × fh`, if known.
+    pub fn camera_for(&self, fw: u32, fh: u32) -> Option<CameraModel> {
+        let lens = self.lens.as_ref()?;
+        match lens.intrinsics {
+            IntrinsicsSource::Source => self.source,
+            IntrinsicsSource::Config => Some(CameraModel::from_config(lens)),
+            IntrinsicsSource::Fov => Some(CameraModel::from_config(&lens.resolve(fw, fh))),
+        }
+    }
+
+    /// The cosines of a `w × h` map over an `fw × fh` frame, row by row.
+    pub fn table(&mut self, (w, h): (u32, u32), (fw, fh): (u32, u32)) -> &[f32] {
+        let camera = self.camera_for(fw, fh);
+        if self.built_for != Some(((w, h), (fw, fh), camera)) {
+            self.built_for = Some(((w, h), (fw, fh), camera));
+            self.table.clear();
+            for cy in 0..h {
+                for cx in 0..w {
+                    let c = camera.map_or(1.0, |cam| {
+                        // The cell's centre in frame pixels (pixel centres at integers).
+                        let u = (f64::from(cx) + 0.5) * f64::from(fw) / f64::from(w) - 0.5;
+                        let v = (f64::from(cy) + 0.5) * f64::from(fh) / f64::from(h) - 0.5;
+                        let (x, y) = cam.undistort(u, v);
+                        let c = 1.0 / (1.0 + x * x + y * y).sqrt();
+                        if c.is_finite() { c as f32 } else { 1.0 }
+                    });
+                    self.table.push(c);
+                }
+            }
+        }
+        &self.table
+    }
+}
+
 /// A depth network, with its output in millimetres at the network's resolution.
 #[derive(Debug)]
 pub struct ModelDepth {
     net: DepthNet,
     output: DepthOutput,
+    /// Range to z-depth, for `output = "range"` (no lens until [`ModelDepth::with_camera`]).
+    ray: RayCosine,
     scale: f32,
     min: f32,
     max: f32,
@@ -158,6 +229,7 @@ impl ModelDepth {
         Ok(Self {
             net,
             output: cfg.output,
+            ray: RayCosine::new(None, w as usize * h as usize),
             scale: cfg.scale_mm as f32,
             min: cfg.min_mm.max(1e-3) as f32,
             max: cfg.max_mm as f32,
@@ -166,6 +238,14 @@ impl ModelDepth {
             frame_h: 0,
             rel_error: cfg.model_rel_error,
         })
+    }
+
+    /// The same network, knowing the lens of `camera`: with `output = "range"` its ranges
+    /// become z-depth along the optical axis ([`RayCosine`]). Other outputs are depth already.
+    pub fn with_camera(mut self, camera: &CameraConfig) -> Self {
+        let (w, h) = self.net.size();
+        self.ray = RayCosine::new(Some(camera.clone()), w as usize * h as usize);
+        self
     }
 
     /// How the network's file was checked against the model manifest.
@@ -193,13 +273,20 @@ impl DepthProvider for ModelDepth {
         let out = self.net.run(raw.as_bytes(), raw.width(), raw.height())?;
         for (m, &o) in self.map.iter_mut().zip(out) {
             *m = match self.output {
-                DepthOutput::Depth => o * self.scale,
+                DepthOutput::Depth | DepthOutput::Range => o * self.scale,
                 DepthOutput::InverseDepth if o > 1e-9 => self.scale / o,
                 DepthOutput::InverseDepth => 0.0,
             };
         }
         self.frame_w = raw.width();
         self.frame_h = raw.height();
+        if self.output == DepthOutput::Range {
+            self.ray.observe(frame);
+            let cos = self.ray.table(self.net.size(), (self.frame_w, self.frame_h));
+            for (m, &c) in self.map.iter_mut().zip(cos) {
+                *m *= c;
+            }
+        }
         Ok(())
     }
     fn depth_at(&self, _frame: &Frame, u: f32, v: f32) -> Option<f32> {

@@ -22,6 +22,6 @@ pub mod matcher;
 pub mod shading;
 pub mod tracker;
 
-pub use depth::{DepthError, DepthMapSource, DepthProvider, DepthStage, FrameDepth, ModelDepth, TruthDepth};
+pub use depth::{DepthError, DepthMapSource, DepthProvider, DepthStage, FrameDepth, ModelDepth, RayCosine, TruthDepth};
 pub use shading::ShadingDepth;
 pub use tracker::{Tracker, TrackerCounters};

@@ -21,9 +21,8 @@
 //! Cells whose surroundings are mostly dark (outside the scope's circle) have no depth (0); an
 //! isolated dark speck keeps its depth.
 
-use crate::depth::{DepthError, DepthProvider, sample_scaled};
-use config::{CameraConfig, DepthConfig, IntrinsicsSource};
-use endo_core::camera::CameraModel;
+use crate::depth::{DepthError, DepthProvider, RayCosine, sample_scaled};
+use config::{CameraConfig, DepthConfig};
 use endo_core::frame::Frame;
 
 /// The largest map, width × height; a frame of another aspect ratio gets the largest map of its
@@ -75,14 +74,9 @@ pub struct ShadingDepth {
     scratch: Vec<f32>,
     /// The depth map, millimetres, 0 where unknown.
     map: Vec<f32>,
-    /// The lens as configured (`None`: unknown, the range is taken for depth).
-    lens: Option<CameraConfig>,
-    /// The lens the source reported with the last frame (`camera.intrinsics = "source"`).
-    source_camera: Option<CameraModel>,
-    /// Per cell: the cosine of its ray's angle to the optical axis (range to z-depth), for the
-    /// frame size and lens in `cos_for`.
-    ray_cos: Vec<f32>,
-    cos_for: Option<((u32, u32), Option<CameraModel>)>,
+    /// Per cell: the cosine of its ray's angle to the optical axis (range to z-depth); no
+    /// lens until [`ShadingDepth::with_camera`], and the range is taken for depth.
+    ray: RayCosine,
 }
 
 impl ShadingDepth {
@@ -111,10 +105,7 @@ impl ShadingDepth {
             kernel: Vec::new(),
             scratch: Vec::with_capacity(n),
             map: Vec::with_capacity(n),
-            lens: None,
-            source_camera: None,
-            ray_cos: Vec::with_capacity(n),
-            cos_for: None,
+            ray: RayCosine::new(None, n),
         }
     }
 
@@ -122,42 +113,8 @@ impl ShadingDepth {
     /// optical axis. `camera.intrinsics = "source"` takes the lens the source reports with each
     /// frame (see [`DepthProvider::prepare`]); a frame without one keeps the range.
     pub fn with_camera(mut self, camera: &CameraConfig) -> Self {
-        self.lens = Some(camera.clone());
+        self.ray = RayCosine::new(Some(camera.clone()), (MAP_MAX.0 * MAP_MAX.1) as usize);
         self
-    }
-
-    /// The lens for frames of `fw × fh`, if known.
-    fn camera_for(&self, fw: u32, fh: u32) -> Option<CameraModel> {
-        let lens = self.lens.as_ref()?;
-        match lens.intrinsics {
-            IntrinsicsSource::Source => self.source_camera,
-            IntrinsicsSource::Config => Some(CameraModel::from_config(lens)),
-            IntrinsicsSource::Fov => Some(CameraModel::from_config(&lens.resolve(fw, fh))),
-        }
-    }
-
-    /// Fills [`Self::ray_cos`] for the current map and lens, if either changed.
-    fn update_ray_cos(&mut self) {
-        let camera = self.camera_for(self.frame.0, self.frame.1);
-        if self.cos_for == Some((self.frame, camera)) {
-            return;
-        }
-        self.cos_for = Some((self.frame, camera));
-        let ((w, h), (fw, fh)) = (self.size, self.frame);
-        self.ray_cos.clear();
-        for cy in 0..h {
-            for cx in 0..w {
-                let c = camera.map_or(1.0, |cam| {
-                    // The cell's centre in frame pixels (pixel centres at integers).
-                    let u = (f64::from(cx) + 0.5) * f64::from(fw) / f64::from(w) - 0.5;
-                    let v = (f64::from(cy) + 0.5) * f64::from(fh) / f64::from(h) - 0.5;
-                    let (x, y) = cam.undistort(u, v);
-                    let c = 1.0 / (1.0 + x * x + y * y).sqrt();
-                    if c.is_finite() { c as f32 } else { 1.0 }
-                });
-                self.ray_cos.push(c);
-            }
-        }
     }
 
     /// The map size for a `w × h` frame: the largest within [`MAP_MAX`] with the frame's aspect
@@ -280,9 +237,9 @@ impl ShadingDepth {
         let median = *self.scratch.select_nth_unstable_by(mid, f32::total_cmp).1;
         let inv = 1.0 / median;
         // Range along each ray, relative, then z-depth; then the frame's median depth to scale_mm.
-        self.update_ray_cos();
+        let cos = self.ray.table(self.size, self.frame);
         self.scratch.clear();
-        for (m, &c) in self.map.iter_mut().zip(&self.ray_cos) {
+        for (m, &c) in self.map.iter_mut().zip(cos) {
             if *m > 0.0 {
                 let d = (*m * inv).powf(-self.exponent) * c;
                 *m = if d.is_finite() && d > 0.0 { d } else { 0.0 };
@@ -339,7 +296,7 @@ impl DepthProvider for ShadingDepth {
         "shading"
     }
     fn prepare(&mut self, frame: &Frame) -> Result<(), DepthError> {
-        self.source_camera = frame.truth.valid.then(|| CameraModel::from_intrinsics(&frame.truth.intrinsics));
+        self.ray.observe(frame);
         let raw = &frame.raw;
         self.compute(raw.as_bytes(), raw.width(), raw.height())
     }
@@ -447,7 +404,7 @@ mod tests {
         let (w, h) = (320, 240);
         let frame = two_distances(w, h, 50.0, 50.0);
         let lens = CameraConfig {
-            intrinsics: IntrinsicsSource::Config,
+            intrinsics: config::IntrinsicsSource::Config,
             fx: 160.0,
             fy: 160.0,
             cx: 159.5,
@@ -473,8 +430,8 @@ mod tests {
         assert!((flat.map()[0] - flat.map()[60 * 160 + 80]).abs() < 0.01);
         // A lens the source reports: none with a frame that has no ground truth.
         let mut source = ShadingDepth::new(&cfg()).with_camera(&CameraConfig::default());
-        assert_eq!(source.camera_for(w, h), None);
-        source.source_camera = Some(CameraModel::from_config(&lens));
+        assert_eq!(source.ray.camera_for(w, h), None);
+        source.ray.source = Some(endo_core::camera::CameraModel::from_config(&lens));
         source.compute(&frame, w, h).expect("computes");
         assert!((source.map()[0] / source.map()[60 * 160 + 80] - cos(cx, cy)).abs() < 0.01);
     }
