@@ -972,7 +972,7 @@ fn a_range_network_gives_z_depth_through_the_lens() {
     // range along each ray (`depth.output = "range"`), through a 70-degree pinhole. The same
     // network read as z-depth must differ from it by the cosine of each ray's angle to the axis.
     let tmp = tempfile::tempdir().expect("tempdir");
-    let text = std::fs::read_to_string("config/replay-phantom.toml").expect("config");
+    let text = std::fs::read_to_string(repo_root().join("config/replay-phantom.toml")).expect("config");
     assert!(text.contains("\noutput = \"range\""), "config/replay-phantom.toml reads its network as range");
     let as_depth = tmp.path().join("as-depth.toml");
     std::fs::write(&as_depth, text.replace("\noutput = \"range\"", "\noutput = \"depth\"")).expect("write");
