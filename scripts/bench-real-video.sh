@@ -9,19 +9,23 @@
 #       centres, as a fraction of the path, beside a still camera;
 #     - `endo-edge photo-eval --gap 3` on the same run, and through the same depth maps with the
 #       SfM poses instead of the tracker's (which separates the depth's error from the poses');
-#   the real phantom frames (../shared/data): tracked fraction and `photo-eval --gap 3`.
-# Needs numpy and pillow in $PYTHON (default python3; models/requirements.txt pins them).
+#   the real phantom frames (../shared/data): tracked fraction and `photo-eval --gap 3`;
+#   last, the reference: `photo-eval` through the SfM's own geometry (its points' depth
+#   interpolated per frame, `eval_sfm.py --sfm-depth-out`) and its poses, the score a depth
+#   network's warp is measured against.
+# Needs numpy, pillow and scipy in $PYTHON (default python3; models/requirements.txt pins them).
 # Usage: [BASE_CONFIG=FILE] scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [shading|MODEL.onnx ...]
-#        (default: `shading`, the light's fall-off of BASE_CONFIG's [depth], then the shipped depth
-#        network; name your own exports to compare them in one run; BASE_CONFIG, default
+#        (default: `shading`, the light's fall-off of BASE_CONFIG's [depth], then the two shipped depth
+#        networks; name your own exports to compare them in one run; BASE_CONFIG, default
 #        config/replay-real.toml, is the configuration every replay starts from: a network
-#        replaces its `[depth] kind` with "model" and nothing else)
+#        replaces its `[depth] kind` with "model", and sets `output = "range"` where the
+#        network's training report, MODEL.json, says it predicts range)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seq=${1:?usage: scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [MODEL.onnx ...]}
 shift
 models=("$@")
-[ ${#models[@]} -gt 0 ] || models=(shading models/depth/depth-sim-half16-160x120.onnx)
+[ ${#models[@]} -gt 0 ] || models=(shading models/depth/depth-sim-half16-160x120.onnx models/depth/depth-real-half16-160x120.onnx)
 py=${PYTHON:-python3}
 base=${BASE_CONFIG:-config/replay-real.toml}
 cargo build -q --release -p firmware-app
@@ -41,7 +45,10 @@ for model in "${models[@]}"; do
         depth_sed=(-e "s|^kind = \"model\".*|kind = \"shading\"|")   # the [depth] table's kinds
     else
         name=$(basename "$model" .onnx)
-        depth_sed=(-e "s#^kind = \"\(shading\|model\)\".*#kind = \"model\"\nmodel = \"$model\"#")
+        # A network whose training report says it predicts range along each ray reads as range.
+        output=""
+        if grep -q '"kind": "range' "${model%.onnx}.json" 2>/dev/null; then output='\noutput = "range"'; fi
+        depth_sed=(-e "s#^kind = \"\(shading\|model\)\".*#kind = \"model\"\nmodel = \"$model\"$output#")
     fi
     echo "== $name"
     sed -e "s|^intrinsics = \"fov\".*|intrinsics = \"config\"\nfx = $f\nfy = $f\ncx = $cx\ncy = $cy|" \
@@ -65,3 +72,10 @@ for model in "${models[@]}"; do
     "$bin" photo-eval --config "$tmp/phantom.toml" --images "$phantom" --depth "$tmp/pdepth-$name" \
         --poses "$tmp/pposes-$name.txt" --gap 3 | sed 's/^/phantom /'
 done
+
+echo "== the SfM's own geometry (reference)"
+"$py" models/depth/eval_sfm.py --seq "$seq" --median-mm 40 --sfm-poses-out "$tmp/sfm-ref-poses.txt" \
+    --sfm-depth-out "$tmp/depth-sfm" | sed 's/^/sinus /'
+"$py" models/depth/eval_sfm.py --seq "$seq" --depth "$tmp/depth-sfm" | sed 's/^/sinus /'
+"$bin" photo-eval --config "$tmp/sinus.toml" --images "$tmp/frames" --depth "$tmp/depth-sfm" \
+    --poses "$tmp/sfm-ref-poses.txt" --pose-unit-mm 1 --gap 3 | sed 's/^/sinus, SfM depth and poses: /'

@@ -1126,42 +1126,53 @@ fn photo_eval_finds_true_geometry_better_than_none_and_a_constant_depth() {
     let poses = tmp.path().join("gt.txt");
     std::fs::write(&poses, named).expect("write");
     // The simulator's lens is the 70-degree pinhole of config/replay-real.toml's `fov`.
-    let out = bin()
-        .args(["photo-eval", "--gap", "5", "--depth-unit-mm", "0.1", "--pose-unit-mm", "1", "--json", "--images"])
-        .arg(seq.join("rgb"))
-        .arg("--depth")
-        .arg(seq.join("depth"))
-        .arg("--poses")
-        .arg(&poses)
-        .output()
-        .expect("runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("json")).expect("json");
-    // Fast panning over the deformable wall, lit from the moving tip: on both figures the true
-    // geometry beats no warp and the constant depth of the same pixels.
-    assert_eq!(v["pairs"].as_u64(), Some(55), "{v}");
-    for figure in ["rgb", "texture"] {
-        let e = &v[figure];
-        let (none, constant, depth) = (e["unwarped"].as_f64(), e["constant"].as_f64(), e["depth"].as_f64());
-        let (none, constant, depth) = (none.expect("unwarped"), constant.expect("constant"), depth.expect("depth"));
-        assert!(depth < 0.95 * none && depth < 0.95 * constant, "{figure}: {v}");
-    }
-    // A pose file that names a frame not in the folder, and a malformed line: named.
-    for (text, named) in [
-        ("999999.png 0 0 0 0 0 0 1\n", "`999999.png` is not in --images"),
-        ("000000.png 0 0 zero 0 0 0 1\n", "gt.txt line 1"),
-    ] {
-        std::fs::write(&poses, text).expect("write");
-        let out = bin()
-            .args(["photo-eval", "--images"])
+    let run = |extra: &[&str]| {
+        bin()
+            .args(["photo-eval", "--gap", "5", "--depth-unit-mm", "0.1", "--pose-unit-mm", "1", "--json"])
+            .args(extra)
+            .arg("--images")
             .arg(seq.join("rgb"))
             .arg("--depth")
             .arg(seq.join("depth"))
             .arg("--poses")
             .arg(&poses)
             .output()
-            .expect("runs");
+            .expect("runs")
+    };
+    let photo_eval = |extra: &[&str]| -> serde_json::Value {
+        let out = run(extra);
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_str(stdout.lines().last().expect("json")).expect("json")
+    };
+    let beats = |v: &serde_json::Value, figures: &[&str]| {
+        for figure in figures {
+            let e = &v[figure];
+            let (none, constant, depth) = (e["unwarped"].as_f64(), e["constant"].as_f64(), e["depth"].as_f64());
+            let (none, constant, depth) = (none.expect("unwarped"), constant.expect("constant"), depth.expect("depth"));
+            assert!(depth < 0.95 * none && depth < 0.95 * constant, "{figure}: {v}");
+        }
+    };
+    // Fast panning over the deformable wall, lit from the moving tip: on every figure the true
+    // geometry beats no warp and the constant depth of the same pixels. 160 x 120 frames are
+    // analysed as they are.
+    let v = photo_eval(&[]);
+    assert_eq!(v["pairs"].as_u64(), Some(55), "{v}");
+    assert_eq!(v["analysed"]["width"].as_u64(), Some(160), "{v}");
+    beats(&v, &["rgb", "texture", "textured"]);
+    // Analysed at half the size (frames, depth maps and lens scaled together), the true geometry
+    // still wins on the texture.
+    let half = photo_eval(&["--width", "80"]);
+    assert_eq!((half["analysed"]["width"].as_u64(), half["analysed"]["height"].as_u64()), (Some(80), Some(60)));
+    assert!(half["pixels"].as_u64() < v["pixels"].as_u64().map(|n| n / 3), "{half}");
+    beats(&half, &["texture", "textured"]);
+    // A pose file that names a frame not in the folder, and a malformed line: named.
+    for (text, named) in [
+        ("999999.png 0 0 0 0 0 0 1\n", "`999999.png` is not in --images"),
+        ("000000.png 0 0 zero 0 0 0 1\n", "gt.txt line 1"),
+    ] {
+        std::fs::write(&poses, text).expect("write");
+        let out = run(&[]);
         assert_eq!(out.status.code(), Some(2), "{text}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(named), "{text}: {err}");

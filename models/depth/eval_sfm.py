@@ -15,6 +15,13 @@ sequence in the layout of the sinus endoscopy data of DenseDescriptorLearning-Py
   similarity alignment (Umeyama): ATE RMSE in SfM units and as a fraction of the SfM path length,
   beside the same figure for a camera that does not move; and the fraction of frames tracked.
 
+With `--sfm-depth-out DIR` it writes the SfM's own geometry as depth maps in `endo-edge depth`'s
+layout (16-bit PNG per frame, 0.01 mm, 0 outside the sequence's `undistorted_mask.bmp`), at the
+scale of `--sfm-poses-out`: per frame, the SfM points seen in it, interpolated linearly in inverse
+depth between them (nearest point beyond their hull). `photo-eval` with these maps and the SfM
+poses shows what the reconstruction's own geometry scores in a warp, the reference a network's
+depth is measured against (its shape between the points is an interpolation, not a measurement).
+
 With `--sfm-poses-out FILE` it also writes the SfM camera poses in the layout `endo-edge
 photo-eval --poses` reads (TUM, `frame tx ty tz qx qy qz qw`, world from camera, frames by
 stem), in millimetres: at the scale of `--depth`'s maps (the median over frames of a frame's
@@ -25,7 +32,7 @@ poses'.
 
 Usage:
   python eval_sfm.py --seq SEQ_DIR [--depth DEPTH_DIR] [--poses POSES.txt]
-                     [--sfm-poses-out FILE [--median-mm MM]] [--json]
+                     [--sfm-poses-out FILE [--median-mm MM]] [--sfm-depth-out DIR] [--json]
 """
 
 import argparse
@@ -131,6 +138,41 @@ def write_sfm_poses(path, seq, views, poses, mm, result):
     result["sfm_poses_out"] = {"path": str(path), "mm_per_sfm_unit": mm}
 
 
+def write_sfm_depth(out, seq, views, poses, pts, per_view, f, cx, cy, mm, min_points):
+    """Per view, the depth of its SfM points (millimetres, `mm` per SfM unit) interpolated over the
+    frame: linear in inverse depth on a 4-pixel grid, the nearest point beyond their hull."""
+    from scipy.interpolate import griddata
+
+    mask_path = seq / "undistorted_mask.bmp"
+    frame = next(iter(sorted(seq.glob("*.jpg"))), None)
+    if frame is None:
+        fail(f"--seq {seq}: no frames (*.jpg) to size the depth maps")
+    w, h = Image.open(frame).size
+    mask = np.asarray(Image.open(mask_path).convert("L")) > 0 if mask_path.is_file() else np.ones((h, w), bool)
+    if mask.shape != (h, w):
+        fail(f"{mask_path}: {mask.shape[1]}x{mask.shape[0]}, the frames are {w}x{h}")
+    out.mkdir(parents=True, exist_ok=True)
+    gy, gx = np.mgrid[0:h:4, 0:w:4]
+    written = 0
+    for i, v in enumerate(views):
+        r, t = poses[i]
+        xc = (pts[per_view[v]] - t) @ r
+        z = xc[:, 2]
+        keep = z > 1e-9
+        u, q, z = f * xc[keep, 0] / z[keep] + cx, f * xc[keep, 1] / z[keep] + cy, z[keep]
+        inside = (u >= 0) & (q >= 0) & (u < w) & (q < h)
+        if inside.sum() < max(min_points, 3):
+            continue
+        uv, inv = np.stack([u[inside], q[inside]], 1), 1.0 / z[inside]
+        lin = griddata(uv, inv, (gx, gy), method="linear")
+        inv_grid = np.where(np.isnan(lin), griddata(uv, inv, (gx, gy), method="nearest"), lin)
+        full = np.asarray(Image.fromarray((1.0 / inv_grid).astype(np.float32)).resize((w, h), Image.BILINEAR))
+        d = np.where(mask, np.clip(full * mm * 100.0, 1, 65535), 0).astype(np.uint16)
+        Image.fromarray(d).save(out / f"{v:08d}.png")
+        written += 1
+    return written
+
+
 def umeyama(src, dst):
     """Similarity (s, R, t) minimising |dst - (s R src + t)|."""
     mu_s, mu_d = src.mean(0), dst.mean(0)
@@ -155,6 +197,8 @@ def main():
     ap.add_argument("--sfm-poses-out", type=pathlib.Path, help="write the SfM poses in millimetres (TUM, stems)")
     ap.add_argument("--median-mm", type=float,
                     help="for --sfm-poses-out: the median SfM depth in millimetres (default: the scale of --depth)")
+    ap.add_argument("--sfm-depth-out", type=pathlib.Path,
+                    help="write the SfM points' depth interpolated per frame, at the scale of --sfm-poses-out")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     seq = args.seq
@@ -168,6 +212,8 @@ def main():
     f, cx, cy = (float(v) for v in (seq / "camera_intrinsics_per_view").read_text().split()[:3])
     result = {"sequence": str(seq), "views": len(views), "intrinsics": {"f": f, "cx": cx, "cy": cy}}
 
+    if args.sfm_depth_out and not args.sfm_poses_out:
+        fail("--sfm-depth-out needs --sfm-poses-out (the maps are at its scale)")
     if args.depth or args.sfm_poses_out:
         pts = read_points(seq / "structure.ply")
         seen = read_visibility(seq / "view_indexes_per_point", len(pts))
@@ -227,6 +273,11 @@ def main():
         if args.sfm_poses_out and args.median_mm is None:
             write_sfm_poses(args.sfm_poses_out, seq, views, poses, float(np.median(scales)), result)
 
+    if args.sfm_depth_out:
+        mm = result["sfm_poses_out"]["mm_per_sfm_unit"]
+        n = write_sfm_depth(args.sfm_depth_out, seq, views, poses, pts, per_view, f, cx, cy, mm, args.min_points)
+        result["sfm_depth_out"] = {"path": str(args.sfm_depth_out), "frames": n}
+
     if args.poses:
         ours = {}
         for n, line in enumerate(args.poses.read_text().splitlines(), 1):
@@ -261,6 +312,10 @@ def main():
         print(f"motion: {m['tracked']} of {m['frames']} frames tracked ({100 * m['tracked_fraction']:.1f}%); ATE after "
               f"similarity alignment {m['ate_sfm_units']:.4f} SfM units = {100 * m['ate_fraction_of_path']:.1f}% of the "
               f"path ({m['sfm_path_length']:.3f}); a still camera: {100 * m['still_fraction_of_path']:.1f}%")
+    if "sfm_depth_out" in result:
+        o = result["sfm_depth_out"]
+        print(f"SfM depth: {o['frames']} maps written to {o['path']} "
+              f"({result['sfm_poses_out']['mm_per_sfm_unit']:.4g} mm per SfM unit)")
     if args.json:
         print(json.dumps(result))
 

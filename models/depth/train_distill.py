@@ -26,6 +26,13 @@ Steps:
   python models/depth/train_distill.py train --sim DIR... --val DIR... --frames FRAMES \
       --teacher TEACHER --init models/depth/depth-sim-half16-160x120.onnx --minutes 30 --out OUT.onnx
 
+With `--video CLIP.mp4...` each step adds a third batch: triplets of frames 2-6 apart (`--gap`)
+from the same clips (the teacher check's held-out clips left out), with train_selfsup.py's
+photometric loss (a pose network, per-pixel minimum, auto-masking, a gain and offset for the
+light); a range network's output is made z-depth through the clips' guessed lens (`--hfov-deg`,
+`--aspect`) for the warp. Forty minutes of it from the shipped real-video network changed neither
+its AbsRel on the sinus video nor its photo-eval figures (BENCHMARKS.md).
+
 Real video (public, fetched by the user; never shipped with endo-edge): the laparoscopic
 cholecystectomy clips of YimingRen111/Low-Light-Enhancement-for-Surgical-Videos at commit e4884ae,
 dataset/video/train/high/*.mp4 (MIT licence; models/MANIFEST.toml).
@@ -44,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_depth import (  # noqa: E402
     ARCHS, H, W, augment, contract, cosine_lr, export_onnx, load_sequence, loss_fn, metrics,
 )
-from train_selfsup import init_from_onnx, net_for  # noqa: E402
+from train_selfsup import PoseNet, clip_lens, init_from_onnx, load_video, net_for, selfsup_loss  # noqa: E402
 
 
 def extract(a):
@@ -199,17 +206,35 @@ def train(a):
           f"{xrv.shape[0]} real held-out frames ({len(names)} clips, {len(held)} held out) in "
           f"{time.time() - t0:.1f} s", flush=True)
 
+    video = None
+    if a.video:
+        # The same clips held out as for the teacher check.
+        train_clips = [p for p in sorted(a.video) if Path(p).stem not in held]
+        video, vclips = load_video(train_clips, 1)
+        gmax = a.gap[1]
+        centres = np.concatenate([np.arange(s + gmax, e - gmax) for s, e in vclips])
+        k = clip_lens(a.hfov_deg, a.aspect)
+        # Range along each ray to z-depth through the clips' lens, for the warp.
+        vcos = None
+        if a.target == "range":
+            vcos = torch.from_numpy(ray_cos(k[0], k[1], k[2], k[3], W, H))[None, None]
+        print(f"loaded {video.shape[0]} video frames of {len(vclips)} clips for self-supervision", flush=True)
+
     net = net_for(a.init)
     init_from_onnx(net, a.init)
     before = {**metrics(net, xv, yv), **teacher_agreement(net, xrv, yrv)}
     print("validation before:", json.dumps(before), flush=True)
-    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
+    pose = PoseNet()
+    params = list(net.parameters()) + (list(pose.parameters()) if video is not None else [])
+    opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=1e-4)
     out = Path(a.out)
     ckpt = out.with_suffix(".pt")
     budget, step, log, done_s = a.minutes * 60.0, 0, [], 0.0
     if a.resume and ckpt.exists():
         state = torch.load(ckpt)
         net.load_state_dict(state["net"])
+        if "pose" in state:
+            pose.load_state_dict(state["pose"])
         opt.load_state_dict(state["opt"])
         step, log, done_s = state["step"], state["log"], state["seconds"]
         gen.set_state(state["gen"])
@@ -225,6 +250,15 @@ def train(a):
         x2, y2 = augment(xr[ridx], yr[ridx], gen)
         real, kept = teacher_loss(net(x2), y2, x2)
         loss = sup + a.real_weight * real
+        photo_kept = None
+        if video is not None:
+            c = centres[torch.randint(0, len(centres), (a.selfsup_batch,), generator=gen).numpy()]
+            g = torch.randint(a.gap[0], a.gap[1] + 1, (a.selfsup_batch,), generator=gen).numpy()
+            tgt = torch.from_numpy(video[c]).float() / 255
+            prev = torch.from_numpy(video[c - g]).float() / 255
+            nxt = torch.from_numpy(video[c + g]).float() / 255
+            photo, photo_kept = selfsup_loss(net, pose, tgt, [prev, nxt], k, vcos)
+            loss = loss + a.selfsup_weight * photo
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -232,10 +266,13 @@ def train(a):
         if step % 100 == 0:
             entry = {"step": step, "seconds": round(time.time() - start, 1), "supervised": round(sup.item(), 5),
                      "teacher": round(real.item(), 5), "kept": round(kept, 3)}
+            if photo_kept is not None:
+                entry.update({"photometric": round(photo.item(), 5), "photometric_kept": round(photo_kept, 3)})
             if step % 500 == 0:
                 entry.update(metrics(net, xv, yv))
                 entry.update(teacher_agreement(net, xrv, yrv))
-                torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "step": step, "log": log + [entry],
+                torch.save({"net": net.state_dict(), "pose": pose.state_dict(), "opt": opt.state_dict(),
+                            "step": step, "log": log + [entry],
                             "seconds": time.time() - start, "gen": gen.get_state()}, ckpt)
             log.append(entry)
             print(json.dumps(entry), flush=True)
@@ -257,6 +294,10 @@ def train(a):
         "real_held_out_frames": int(xrv.shape[0]),
         "real_clips": len(names) - len(held),
         "teacher": "depth.kind = \"shading\" (endo-edge depth)",
+        "self_supervised": None if video is None else {
+            "clips": len(vclips), "frames": int(video.shape[0]), "gap": a.gap, "weight": a.selfsup_weight,
+            "batch": a.selfsup_batch, "lens": {"hfov_deg": a.hfov_deg, "aspect": a.aspect},
+        },
         "steps": step,
         "batch": a.batch,
         "train_seconds": round(train_s, 1),
@@ -291,6 +332,14 @@ def main():
     t.add_argument("--batch", type=int, default=12)
     t.add_argument("--lr", type=float, default=1e-3)
     t.add_argument("--real-weight", type=float, default=1.0)
+    t.add_argument("--video", nargs="+", help="clips of the same video (MP4) for photometric self-supervision"
+                   " between frames of a clip (train_selfsup.py's loss); the teacher's held-out clips are left out")
+    t.add_argument("--gap", type=int, nargs=2, default=[2, 6], metavar=("MIN", "MAX"),
+                   help="frames between the target and each neighbour, drawn per sample")
+    t.add_argument("--selfsup-weight", type=float, default=1.0)
+    t.add_argument("--selfsup-batch", type=int, default=6)
+    t.add_argument("--hfov-deg", type=float, default=70.0, help="the clips' horizontal field of view")
+    t.add_argument("--aspect", type=float, default=16 / 9, help="width / height of the scene the clips show")
     t.add_argument("--threads", type=int, default=2)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint beside --out (.pt)")

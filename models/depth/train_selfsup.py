@@ -69,6 +69,15 @@ def load_video(paths, step):
     return np.stack(frames), clips
 
 
+def clip_lens(hfov_deg, aspect):
+    """(fx, fy, cx, cy) of a clip resized to the network's W x H: a pinhole lens with `hfov_deg`
+    across a scene `aspect` times as wide as high. The frames are squashed to W x H whatever their
+    shape, so a pixel is `aspect * H / W` times as tall as wide in the scene (4:3 for 16:9 video at
+    160 x 120)."""
+    fx = (W / 2) / math.tan(math.radians(hfov_deg) / 2)
+    return fx, fx * aspect * H / W, (W - 1) / 2, (H - 1) / 2
+
+
 class PoseNet(nn.Module):
     """Frame t and a neighbour in, axis-angle rotation, translation (100 mm units) and the
     neighbour's log-gain and offset out."""
@@ -139,8 +148,12 @@ def smoothness(depth, img):
     return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
 
 
-def selfsup_loss(net, pose, target, sources, k):
+def selfsup_loss(net, pose, target, sources, k, cos=None):
+    """Photometric loss of `sources` warped into `target` through the network's depth; `cos`
+    (1 x 1 x H x W) turns a network that predicts range along each ray into z-depth."""
     depth = net(target)
+    if cos is not None:
+        depth = depth * cos
     luma = target.mean(1, keepdim=True)
     valid = (luma > 0.06) & (target.max(1, keepdim=True)[0] < 0.94)  # field of view, no highlights
     reproj, ident = [], []
@@ -186,7 +199,8 @@ def main():
     ap.add_argument("--frame-step", type=int, default=2, help="keep every Nth video frame")
     ap.add_argument("--gap", type=int, default=1, help="kept frames between t and its neighbours")
     ap.add_argument("--hfov-deg", type=float, default=70.0)
-    ap.add_argument("--aspect", type=float, default=16 / 9, help="fy / fx of the clips (squashed 16:9)")
+    ap.add_argument("--aspect", type=float, default=16 / 9,
+                    help="width / height of the scene the clips show (16:9 video squashed to a square)")
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=5e-4)
@@ -205,8 +219,7 @@ def main():
     video, clips = load_video(a.video, a.frame_step)
     print(f"loaded {xs.shape[0]} sim, {xv.shape[0]} validation and {video.shape[0]} video frames "
           f"({len(clips)} clips) in {time.time() - t0:.1f} s", flush=True)
-    fx = (W / 2) / math.tan(math.radians(a.hfov_deg) / 2)
-    k = (fx, fx * a.aspect, (W - 1) / 2, (H - 1) / 2)
+    k = clip_lens(a.hfov_deg, a.aspect)
     centres = np.concatenate([np.arange(s + a.gap, e - a.gap) for s, e in clips])
 
     net, pose = net_for(a.init), PoseNet()

@@ -9,7 +9,10 @@
 //! G and B (0–255); and `texture`, the absolute difference of luminance minus its mean over the
 //! surrounding 11 × 11 pixels — the light of an endoscope moves with the camera, so a surface
 //! point's brightness changes as it crosses the view, and the texture figure leaves out that
-//! slow change. The set of pixels is those of `i` with depth, inside the field of view, whose
+//! slow change. A third figure, `textured`, is the texture error over the tenth of the pixels
+//! where frame `i`'s texture is steepest, where a warp that is off shows most. Frames wider than
+//! `--width` (default 480) are analysed at that width: at the full size of a high-definition
+//! endoscope the image is soft at the scale of the texture window. The set of pixels is those of `i` with depth, inside the field of view, whose
 //! warps (with the depth and with the constant) both land inside `j`'s field of view: a warp
 //! into the black border around an endoscope's round image compares tissue with black, an
 //! error of the image's frame and not of the geometry, and on such video a few per cent of
@@ -60,6 +63,14 @@ pub struct PhotoEvalArgs {
     /// least half of up to 32 frames spread over the sequence.
     #[arg(long)]
     mask: Option<PathBuf>,
+    /// Analyse frames wider than this at this width (area-averaged; depth maps and the mask
+    /// sampled at the nearest pixel, the intrinsics scaled with them); 0 for the frames' own size.
+    /// High-resolution endoscope frames are soft at the scale of single pixels: at 1920 × 1080 the
+    /// 11 × 11 texture window sees little but sensor noise and compression, and no depth,
+    /// not even a structure-from-motion reconstruction's own, warps measurably better than a
+    /// constant one (docs/depth-model.md).
+    #[arg(long, default_value_t = 480)]
+    width: u32,
     /// Print the result as one JSON object, as the last line.
     #[arg(long)]
     json: bool,
@@ -125,20 +136,34 @@ pub struct PairErrors {
     pub rgb: Errors,
     /// Mean absolute difference of luminance less its local mean.
     pub texture: Errors,
+    /// Pixels in [`PairErrors::textured`].
+    pub textured_pixels: u64,
+    /// The texture error over the tenth of the compared pixels of each pair where frame `i`'s
+    /// texture changes fastest ([`TEXTURED_SHARE`]): where a wrong shift of the image shows.
+    /// On smooth tissue any warp that is roughly right matches, whatever the depth.
+    pub textured: Errors,
 }
+
+/// The share of a pair's compared pixels, those of the steepest texture gradient in frame `i`,
+/// that the `textured` figure is taken over.
+pub const TEXTURED_SHARE: f64 = 0.1;
 
 impl PairErrors {
     fn add(&mut self, o: &PairErrors) {
-        let n = (self.pixels + o.pixels).max(1) as f64;
-        let (a, b) = (self.pixels as f64 / n, o.pixels as f64 / n);
-        let mix = |x: &Errors, y: &Errors| Errors {
-            unwarped: x.unwarped * a + y.unwarped * b,
-            constant: x.constant * a + y.constant * b,
-            depth: x.depth * a + y.depth * b,
+        let mix = |x: &Errors, nx: u64, y: &Errors, ny: u64| {
+            let n = (nx + ny).max(1) as f64;
+            let (a, b) = (nx as f64 / n, ny as f64 / n);
+            Errors {
+                unwarped: x.unwarped * a + y.unwarped * b,
+                constant: x.constant * a + y.constant * b,
+                depth: x.depth * a + y.depth * b,
+            }
         };
-        self.rgb = mix(&self.rgb, &o.rgb);
-        self.texture = mix(&self.texture, &o.texture);
+        self.rgb = mix(&self.rgb, self.pixels, &o.rgb, o.pixels);
+        self.texture = mix(&self.texture, self.pixels, &o.texture, o.pixels);
+        self.textured = mix(&self.textured, self.textured_pixels, &o.textured, o.textured_pixels);
         self.pixels += o.pixels;
+        self.textured_pixels += o.textured_pixels;
         self.outside += o.outside;
     }
 }
@@ -261,6 +286,17 @@ pub fn texture(rgb: &Rgb<'_>) -> Vec<f32> {
     out
 }
 
+/// Squared magnitude of the gradient (central differences, one-sided at the edge) of a `w × h`
+/// map, at pixel `(x, y)`.
+fn gradient2(map: &[f32], w: usize, h: usize, x: usize, y: usize) -> f64 {
+    let m = |x: usize, y: usize| f64::from(map[y * w + x]);
+    let (xa, xb) = (x.saturating_sub(1), (x + 1).min(w - 1));
+    let (ya, yb) = (y.saturating_sub(1), (y + 1).min(h - 1));
+    let gx = (m(xb, y) - m(xa, y)) / (xb - xa).max(1) as f64;
+    let gy = (m(x, yb) - m(x, ya)) / (yb - ya).max(1) as f64;
+    gx * gx + gy * gy
+}
+
 /// Bilinear sample of a one-channel `w × h` map at `(u, v)` (inside, as checked by the caller).
 fn sample_map(map: &[f32], w: usize, h: usize, u: f64, v: f64) -> f64 {
     let (x0, y0) = (u.floor() as usize, v.floor() as usize);
@@ -310,6 +346,8 @@ pub fn pair_errors(
     let constant = f64::from(*valid.select_nth_unstable_by(mid, f32::total_cmp).1);
     let (ti, tj) = (texture(i), texture(j));
     let (mut sum, mut tex, mut n, mut outside) = ([0.0f64; 3], [0.0f64; 3], 0u64, 0u64);
+    // Per compared pixel: the gradient of `i`'s texture there and the three texture errors.
+    let mut per_pixel: Vec<(f64, [f64; 3])> = Vec::new();
     for y in 0..h {
         for x in 0..w {
             let d = f64::from(depth_mm[y * w + x]);
@@ -335,15 +373,37 @@ pub fn pair_errors(
             sum[1] += l1(with_constant);
             sum[2] += l1(with_depth);
             let t = f64::from(ti[y * w + x]);
-            tex[0] += (f64::from(tj[y * w + x]) - t).abs();
-            tex[1] += (sample_map(&tj, w, h, b.0, b.1) - t).abs();
-            tex[2] += (sample_map(&tj, w, h, a.0, a.1) - t).abs();
+            let e = [
+                (f64::from(tj[y * w + x]) - t).abs(),
+                (sample_map(&tj, w, h, b.0, b.1) - t).abs(),
+                (sample_map(&tj, w, h, a.0, a.1) - t).abs(),
+            ];
+            (0..3).for_each(|c| tex[c] += e[c]);
+            per_pixel.push((gradient2(&ti, w, h, x, y), e));
             n += 1;
         }
     }
-    let m = n.max(1) as f64;
-    let errors = |s: [f64; 3]| Errors { unwarped: s[0] / m, constant: s[1] / m, depth: s[2] / m };
-    PairErrors { pixels: n, outside, rgb: errors(sum), texture: errors(tex) }
+    let errors = |s: [f64; 3], n: u64| {
+        let m = n.max(1) as f64;
+        Errors { unwarped: s[0] / m, constant: s[1] / m, depth: s[2] / m }
+    };
+    // The steepest tenth: partition by gradient, largest first.
+    let keep = ((n as f64 * TEXTURED_SHARE).ceil() as usize).min(per_pixel.len());
+    let mut steep = [0.0f64; 3];
+    if keep > 0 {
+        per_pixel.select_nth_unstable_by(keep - 1, |a, b| b.0.total_cmp(&a.0));
+        for (_, e) in &per_pixel[..keep] {
+            (0..3).for_each(|c| steep[c] += e[c]);
+        }
+    }
+    PairErrors {
+        pixels: n,
+        outside,
+        rgb: errors(sum, n),
+        texture: errors(tex, n),
+        textured_pixels: keep as u64,
+        textured: errors(steep, keep as u64),
+    }
 }
 
 /// The self-supervised reprojection error of a depth map (Monodepth2's photometric term): frame
@@ -450,13 +510,73 @@ fn load_rgb(path: &Path) -> Result<image::RgbImage> {
     Ok(image::open(path).map_err(|e| anyhow::anyhow!("{}: not a readable image: {e}", path.display()))?.into_rgb8())
 }
 
-fn load_depth(path: &Path, unit_mm: f64, (w, h): (u32, u32)) -> Result<Vec<f32>> {
+/// The size frames of `fw × fh` are analysed at: at most `max_width` wide (0: no limit), the
+/// aspect ratio kept, never upscaled.
+pub fn analysis_size(fw: u32, fh: u32, max_width: u32) -> (u32, u32) {
+    if max_width == 0 || fw <= max_width {
+        return (fw, fh);
+    }
+    let h = (f64::from(fh) * f64::from(max_width) / f64::from(fw)).round().max(1.0) as u32;
+    (max_width, h)
+}
+
+/// `[camera]` of `fw × fh` frames for the same frames resized to `w × h`: focal lengths and
+/// principal point scaled (pixel centres kept), distortion unchanged (it acts on normalised
+/// coordinates).
+pub fn scale_camera(c: &config::CameraConfig, (fw, fh): (u32, u32), (w, h): (u32, u32)) -> config::CameraConfig {
+    let (sx, sy) = (f64::from(w) / f64::from(fw), f64::from(h) / f64::from(fh));
+    config::CameraConfig {
+        fx: c.fx * sx,
+        fy: c.fy * sy,
+        cx: (c.cx + 0.5) * sx - 0.5,
+        cy: (c.cy + 0.5) * sy - 0.5,
+        ..c.clone()
+    }
+}
+
+/// The pixel of a `fw × fh` row-major map nearest to the centre of each cell of a `w × h` grid
+/// over it (a depth map's zeros, "no depth", are not mixed into their neighbours).
+fn nearest<T: Copy>(map: &[T], (fw, fh): (u32, u32), (w, h): (u32, u32)) -> Vec<T> {
+    if (fw, fh) == (w, h) {
+        return map.to_vec();
+    }
+    let (fw, fh, w, h) = (fw as usize, fh as usize, w as usize, h as usize);
+    let col: Vec<usize> = (0..w).map(|x| ((2 * x + 1) * fw / (2 * w)).min(fw - 1)).collect();
+    (0..h)
+        .flat_map(|y| {
+            let row = ((2 * y + 1) * fh / (2 * h)).min(fh - 1) * fw;
+            col.iter().map(move |&c| map[row + c])
+        })
+        .collect()
+}
+
+/// A frame of `frame` size, checked, resized (area-weighted) to `size`.
+fn load_frame(path: &Path, frame: (u32, u32), size: (u32, u32)) -> Result<image::RgbImage> {
+    let img = load_rgb(path)?;
+    if img.dimensions() != frame {
+        bail!(
+            "--images: frames of different sizes ({} is {}x{}, the first {}x{})",
+            path.display(),
+            img.width(),
+            img.height(),
+            frame.0,
+            frame.1
+        );
+    }
+    Ok(if frame == size {
+        img
+    } else {
+        image::imageops::resize(&img, size.0, size.1, image::imageops::FilterType::Triangle)
+    })
+}
+
+fn load_depth(path: &Path, unit_mm: f64, frame: (u32, u32), size: (u32, u32)) -> Result<Vec<f32>> {
     let img = image::open(path).map_err(|e| anyhow::anyhow!("{}: not a readable depth PNG: {e}", path.display()))?;
     let d = img.into_luma16();
-    if d.dimensions() != (w, h) {
-        bail!("{}: {}x{} depth for a {w}x{h} frame", path.display(), d.width(), d.height());
+    if d.dimensions() != frame {
+        bail!("{}: {}x{} depth for a {}x{} frame", path.display(), d.width(), d.height(), frame.0, frame.1);
     }
-    Ok(d.as_raw().iter().map(|&v| (f64::from(v) * unit_mm) as f32).collect())
+    Ok(nearest(d.as_raw(), frame, size).iter().map(|&v| (f64::from(v) * unit_mm) as f32).collect())
 }
 
 /// Runs the comparison over every pair that has poses and depth, prints it, and fails when
@@ -487,34 +607,28 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
             }
         }
     }
-    let (w, h) = image::image_dimensions(&files[0]).with_context(|| files[0].display().to_string())?;
+    let (fw, fh) = image::image_dimensions(&files[0]).with_context(|| files[0].display().to_string())?;
     if cfg.camera.intrinsics == config::IntrinsicsSource::Source {
         bail!("{}: camera.intrinsics = \"source\"; photo-eval needs \"config\" or \"fov\"", args.config.display());
     }
-    let cam = CameraModel::from_config(&cfg.camera.resolve(w, h));
+    let (w, h) = analysis_size(fw, fh, args.width);
+    let cam = CameraModel::from_config(&scale_camera(&cfg.camera.resolve(fw, fh), (fw, fh), (w, h)));
     let (fov, fov_from) = match &args.mask {
         Some(path) => {
             let m = image::open(path)
                 .map_err(|e| anyhow::anyhow!("--mask {}: not a readable image: {e}", path.display()))?
                 .into_luma8();
-            if m.dimensions() != (w, h) {
-                bail!("--mask {}: {}x{} for {w}x{h} frames", path.display(), m.width(), m.height());
+            if m.dimensions() != (fw, fh) {
+                bail!("--mask {}: {}x{} for {fw}x{fh} frames", path.display(), m.width(), m.height());
             }
-            (m.as_raw().iter().map(|&v| v > 0).collect::<Vec<bool>>(), format!("--mask {}", path.display()))
+            let inside: Vec<bool> = m.as_raw().iter().map(|&v| v > 0).collect();
+            (nearest(&inside, (fw, fh), (w, h)), format!("--mask {}", path.display()))
         }
         None => {
             let take = files.len().min(FIELD_OF_VIEW_FRAMES);
             let mut count = LitCount::new(w as usize * h as usize);
             for s in 0..take {
-                let f = &files[s * files.len() / take];
-                let img = load_rgb(f)?;
-                if img.dimensions() != (w, h) {
-                    bail!(
-                        "--images: frames of different sizes ({} is {:?}, the first {w}x{h})",
-                        f.display(),
-                        img.dimensions()
-                    );
-                }
+                let img = load_frame(&files[s * files.len() / take], (fw, fh), (w, h))?;
                 count.add(&Rgb { width: w, height: h, data: img.as_raw() });
             }
             (count.mask(), format!("lit in at least half of {take} frames"))
@@ -535,15 +649,9 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
         if !dpath.is_file() {
             continue;
         }
-        let (a, b) = (load_rgb(&files[k])?, load_rgb(&files[k + gap])?);
-        if a.dimensions() != (w, h) || b.dimensions() != (w, h) {
-            bail!(
-                "--images: frames of different sizes ({} is {:?}, the first {w}x{h})",
-                files[k].display(),
-                a.dimensions()
-            );
-        }
-        let depth = load_depth(&dpath, args.depth_unit_mm, (w, h))?;
+        let a = load_frame(&files[k], (fw, fh), (w, h))?;
+        let b = load_frame(&files[k + gap], (fw, fh), (w, h))?;
+        let depth = load_depth(&dpath, args.depth_unit_mm, (fw, fh), (w, h))?;
         let j_from_i = pj.inverse() * pi;
         let e = pair_errors(
             &cam,
@@ -561,16 +669,17 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
     if pairs == 0 {
         bail!("no frame pair {gap} apart has poses for both and a depth map for the first; nothing to compare");
     }
+    let at = if (w, h) == (fw, fh) { format!("{w}x{h}") } else { format!("{w}x{h} (frames {fw}x{fh})") };
     println!(
-        "photo-eval: {pairs} pairs {gap} frames apart, {} pixels compared; field of view {:.1}% of the frame ({fov_from}), {} pixels ({:.1}%) left out as their warp leaves it",
+        "photo-eval: {pairs} pairs {gap} frames apart at {at}, {} pixels compared; field of view {:.1}% of the frame ({fov_from}), {} pixels ({:.1}%) left out as their warp leaves it",
         total.pixels,
         100.0 * inside as f64 / fov.len() as f64,
         total.outside,
         100.0 * total.outside as f64 / (total.pixels + total.outside).max(1) as f64
     );
-    for (name, e) in [("rgb    ", &total.rgb), ("texture", &total.texture)] {
+    for (name, e) in [("rgb     ", &total.rgb), ("texture ", &total.texture), ("textured", &total.textured)] {
         println!(
-            "  {name} mean error: unwarped {:.3}, constant depth {:.3}, depth and poses {:.3} ({:.0}% of unwarped, {:.0}% of constant)",
+            "  {name} mean error: unwarped {:.3}, constant depth {:.3}, depth and poses {:.3} ({:.1}% of unwarped, {:.1}% of constant)",
             e.unwarped,
             e.constant,
             e.depth,
@@ -582,6 +691,8 @@ pub fn photo_eval(args: PhotoEvalArgs) -> Result<ExitCode> {
         let v = serde_json::json!({
             "pairs": pairs, "gap": gap, "pixels": total.pixels, "outside": total.outside,
             "field_of_view": inside as f64 / fov.len() as f64, "rgb": total.rgb, "texture": total.texture,
+            "textured": total.textured, "textured_pixels": total.textured_pixels,
+            "analysed": { "width": w, "height": h, "frames_width": fw, "frames_height": fh },
         });
         println!("{v}");
     }
@@ -663,10 +774,47 @@ mod tests {
             None,
         );
         assert!(e.pixels > 2000, "{e:?}");
-        for x in [e.rgb, e.texture] {
+        for x in [e.rgb, e.texture, e.textured] {
             assert!(x.depth < 0.5 * x.unwarped && x.depth < 0.5 * x.constant, "{e:?}");
-            assert!(x.depth < 3.0, "{e:?}");
         }
+        assert!(e.rgb.depth < 3.0 && e.texture.depth < 3.0, "{e:?}");
+        // The textured figure is over the steepest tenth, where a wrong warp costs most.
+        assert_eq!(e.textured_pixels, (e.pixels as f64 * TEXTURED_SHARE).ceil() as u64);
+        assert!(e.textured.constant > e.texture.constant, "{e:?}");
+    }
+
+    #[test]
+    fn the_analysis_size_keeps_the_aspect_and_never_upscales() {
+        assert_eq!(analysis_size(1920, 1080, 480), (480, 270));
+        assert_eq!(analysis_size(1280, 720, 480), (480, 270));
+        assert_eq!(analysis_size(320, 240, 480), (320, 240));
+        assert_eq!(analysis_size(1920, 1080, 0), (1920, 1080));
+        // Zeros (no depth) stay zeros, and a cell takes the pixel at its centre.
+        let map: Vec<u16> = (0..16).map(|k| if k % 4 == 0 { 0 } else { k }).collect();
+        assert_eq!(nearest(&map, (4, 4), (2, 2)), vec![5, 7, 13, 15]);
+        assert_eq!(nearest(&map, (4, 4), (4, 4)), map);
+    }
+
+    #[test]
+    fn a_scaled_camera_sees_a_point_where_the_resized_frame_shows_it() {
+        let full = config::CameraConfig {
+            intrinsics: config::IntrinsicsSource::Config,
+            fx: 920.0,
+            fy: 910.0,
+            cx: 966.0,
+            cy: 542.0,
+            k1: -0.1,
+            ..config::CameraConfig::default()
+        };
+        let half = scale_camera(&full, (1920, 1080), (480, 270));
+        let (a, b) = (CameraModel::from_config(&full), CameraModel::from_config(&half));
+        for (x, y) in [(0.0, 0.0), (0.3, -0.2), (-0.5, 0.4)] {
+            let (p, q) = (a.project_normalised(x, y), b.project_normalised(x, y));
+            // Pixel centres: full-resolution pixel u is at (u + 0.5) / 4 - 0.5 at a quarter.
+            assert!(((p.x + 0.5) / 4.0 - 0.5 - q.x).abs() < 1e-9, "{p} {q}");
+            assert!(((p.y + 0.5) / 4.0 - 0.5 - q.y).abs() < 1e-9, "{p} {q}");
+        }
+        assert_eq!(half.k1, full.k1);
     }
 
     /// Black outside a disc, as an endoscope's round image.
