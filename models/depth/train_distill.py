@@ -51,7 +51,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_depth import (  # noqa: E402
     ARCHS, H, W, augment, contract, cosine_lr, export_onnx, load_sequence, loss_fn, metrics,
 )
-from train_selfsup import PoseNet, clip_lens, init_from_onnx, load_video, net_for, selfsup_loss  # noqa: E402
+from train_selfsup import (  # noqa: E402
+    PoseNet, clip_lens, init_from_onnx, load_video, net_for, selfsup_loss, triplets,
+)
 
 
 def extract(a):
@@ -252,11 +254,8 @@ def train(a):
         loss = sup + a.real_weight * real
         photo_kept = None
         if video is not None:
-            c = centres[torch.randint(0, len(centres), (a.selfsup_batch,), generator=gen).numpy()]
             g = torch.randint(a.gap[0], a.gap[1] + 1, (a.selfsup_batch,), generator=gen).numpy()
-            tgt = torch.from_numpy(video[c]).float() / 255
-            prev = torch.from_numpy(video[c - g]).float() / 255
-            nxt = torch.from_numpy(video[c + g]).float() / 255
+            tgt, prev, nxt = triplets(video, centres, a.selfsup_batch, g, gen)
             photo, photo_kept = selfsup_loss(net, pose, tgt, [prev, nxt], k, vcos)
             loss = loss + a.selfsup_weight * photo
         opt.zero_grad()

@@ -78,6 +78,17 @@ def clip_lens(hfov_deg, aspect):
     return fx, fx * aspect * H / W, (W - 1) / 2, (H - 1) / 2
 
 
+def triplets(video, centres, batch, gap, gen):
+    """`batch` (target, previous, next) frames in [0, 1]: targets drawn from `centres`, each with
+    its neighbours `gap` frames away (an int, or one gap per sample)."""
+    c = centres[torch.randint(0, len(centres), (batch,), generator=gen).numpy()]
+
+    def frame(i):
+        return torch.from_numpy(video[i]).float() / 255
+
+    return frame(c), frame(c - gap), frame(c + gap)
+
+
 class PoseNet(nn.Module):
     """Frame t and a neighbour in, axis-angle rotation, translation (100 mm units) and the
     neighbour's log-gain and offset out."""
@@ -234,10 +245,7 @@ def main():
         idx = torch.randint(0, xs.shape[0], (a.batch,), generator=gen)
         x, y = augment(xs[idx], ys[idx], gen)
         sup = loss_fn(net(x), y)
-        c = centres[torch.randint(0, len(centres), (a.batch,), generator=gen).numpy()]
-        tgt = torch.from_numpy(video[c]).float() / 255
-        prev = torch.from_numpy(video[c - a.gap]).float() / 255
-        nxt = torch.from_numpy(video[c + a.gap]).float() / 255
+        tgt, prev, nxt = triplets(video, centres, a.batch, a.gap, gen)
         self_l, kept = selfsup_loss(net, pose, tgt, [prev, nxt], k)
         loss = sup + a.selfsup_weight * self_l
         opt.zero_grad()
