@@ -189,6 +189,21 @@ def cosine_lr(opt, base, frac):
         g["lr"] = base * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
 
 
+def resume(ckpt: Path, net, opt, gen, map_location=None, extra=None):
+    """Restores a checkpoint written during training (network, optimiser, random generator and,
+    for each `extra` name, that module's state where the checkpoint holds it); returns the step,
+    the log and the seconds already trained."""
+    state = torch.load(ckpt, map_location=map_location)
+    net.load_state_dict(state["net"])
+    for name, module in (extra or {}).items():
+        if name in state:
+            module.load_state_dict(state[name])
+    opt.load_state_dict(state["opt"])
+    gen.set_state(state["gen"])
+    print(f"resumed from {ckpt} at step {state['step']} ({state['seconds']:.0f} s)", flush=True)
+    return state["step"], state["log"], state["seconds"]
+
+
 def contract(out: Path, kind="z-depth"):
     """The report's description of the exported file `out`: name, checksum, input and output."""
     return {
@@ -250,12 +265,7 @@ def main():
     ckpt = out.with_suffix(".pt")
     step, log, done_s = 0, [], 0.0
     if a.resume and ckpt.exists():
-        state = torch.load(ckpt, map_location=a.device)
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        step, log, done_s = state["step"], state["log"], state["seconds"]
-        gen.set_state(state["gen"])
-        print(f"resumed from {ckpt} at step {step} ({done_s:.0f} s)", flush=True)
+        step, log, done_s = resume(ckpt, net, opt, gen, map_location=a.device)
     t_start = time.time() - done_s
     while time.time() - t_start < budget:
         frac = (time.time() - t_start) / budget

@@ -49,7 +49,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_depth import (  # noqa: E402
-    ARCHS, H, W, augment, contract, cosine_lr, export_onnx, load_sequence, loss_fn, metrics,
+    ARCHS, H, W, augment, contract, cosine_lr, export_onnx, load_sequence, loss_fn, metrics, resume,
 )
 from train_selfsup import (  # noqa: E402
     PoseNet, clip_lens, init_from_onnx, load_video, net_for, selfsup_loss, triplets,
@@ -233,14 +233,7 @@ def train(a):
     ckpt = out.with_suffix(".pt")
     budget, step, log, done_s = a.minutes * 60.0, 0, [], 0.0
     if a.resume and ckpt.exists():
-        state = torch.load(ckpt)
-        net.load_state_dict(state["net"])
-        if "pose" in state:
-            pose.load_state_dict(state["pose"])
-        opt.load_state_dict(state["opt"])
-        step, log, done_s = state["step"], state["log"], state["seconds"]
-        gen.set_state(state["gen"])
-        print(f"resumed from {ckpt} at step {step} ({done_s:.0f} s)", flush=True)
+        step, log, done_s = resume(ckpt, net, opt, gen, extra={"pose": pose})
     start = time.time() - done_s
     while time.time() - start < budget:
         frac = (time.time() - start) / budget
