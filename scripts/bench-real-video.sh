@@ -4,15 +4,18 @@
 #   models/MANIFEST.toml; fetch it yourself and pass its sequence folder):
 #     - `endo-edge depth` -> AbsRel at the SfM points after per-frame median scaling, beside a
 #       constant depth (models/depth/eval_sfm.py);
-#     - `endo-edge run --lockstep --poses-out` on the 1920x1080 frames (the sequence's own
-#       intrinsics) -> tracked fraction, ATE after similarity alignment against the SfM camera
-#       centres, as a fraction of the path, beside a still camera;
+#     - `endo-edge run --lockstep --poses-out --mesh-out` on the 1920x1080 frames (the sequence's
+#       own intrinsics) -> tracked fraction, ATE after similarity alignment against the SfM camera
+#       centres, as a fraction of the path, beside a still camera; the map against the SfM points
+#       (accuracy, completeness, precision and recall within a tenth of the scene depth, extent),
+#       and the same for the depth maps lifted with the poses before fusion (`--unfused`);
 #     - `endo-edge photo-eval --gap 3` on the same run, and through the same depth maps with the
 #       SfM poses instead of the tracker's (which separates the depth's error from the poses');
 #   the real phantom frames (../shared/data): tracked fraction and `photo-eval --gap 3`;
 #   last, the reference: `photo-eval` through the SfM's own geometry (its points' depth
 #   interpolated per frame, `eval_sfm.py --sfm-depth-out`) and its poses, the score a depth
-#   network's warp is measured against.
+#   network's warp is measured against, and the same geometry lifted unfused: the map figures'
+#   reference.
 # Needs numpy, pillow and scipy in $PYTHON (default python3; models/requirements.txt pins them).
 # Usage: [BASE_CONFIG=FILE] scripts/bench-real-video.sh SINUS_SEQUENCE_DIR [shading|MODEL.onnx ...]
 #        (default: `shading`, the light's fall-off of BASE_CONFIG's [depth], then the two shipped depth
@@ -59,9 +62,10 @@ for model in "${models[@]}"; do
     printf '\n[models]\nallow_unlisted = true\n' | tee -a "$tmp/sinus.toml" >> "$tmp/phantom.toml"
     "$bin" depth --config "$tmp/sinus.toml" --images "$tmp/frames" --out "$tmp/depth-$name" | sed 's/^/sinus /'
     "$bin" run --config "$tmp/sinus.toml" --replay-dir "$tmp/frames" --lockstep --no-publish \
-        --poses-out "$tmp/poses-$name.txt" 2>/dev/null | grep -E "^tracking:|frames in" | sed 's/^/sinus /'
+        --poses-out "$tmp/poses-$name.txt" --mesh-out "$tmp/mesh-$name.glb" 2>/dev/null \
+        | grep -E "^tracking:|^map:|frames in" | sed -e 's/; textured.*//' -e 's/^/sinus /'
     "$py" models/depth/eval_sfm.py --seq "$seq" --depth "$tmp/depth-$name" --poses "$tmp/poses-$name.txt" \
-        --sfm-poses-out "$tmp/sfm-poses.txt" | sed 's/^/sinus /'
+        --mesh "$tmp/mesh-$name.glb" --unfused 10 --sfm-poses-out "$tmp/sfm-poses.txt" | sed 's/^/sinus /'
     "$bin" photo-eval --config "$tmp/sinus.toml" --images "$tmp/frames" --depth "$tmp/depth-$name" \
         --poses "$tmp/poses-$name.txt" --gap 3 | sed 's/^/sinus /'
     "$bin" photo-eval --config "$tmp/sinus.toml" --images "$tmp/frames" --depth "$tmp/depth-$name" \
@@ -76,6 +80,7 @@ done
 echo "== the SfM's own geometry (reference)"
 "$py" models/depth/eval_sfm.py --seq "$seq" --median-mm 40 --sfm-poses-out "$tmp/sfm-ref-poses.txt" \
     --sfm-depth-out "$tmp/depth-sfm" | sed 's/^/sinus /'
-"$py" models/depth/eval_sfm.py --seq "$seq" --depth "$tmp/depth-sfm" | sed 's/^/sinus /'
+"$py" models/depth/eval_sfm.py --seq "$seq" --depth "$tmp/depth-sfm" --poses "$tmp/sfm-ref-poses.txt" \
+    --pose-unit-mm 1 --unfused 10 | grep -v "^motion:" | sed 's/^/sinus /'
 "$bin" photo-eval --config "$tmp/sinus.toml" --images "$tmp/frames" --depth "$tmp/depth-sfm" \
     --poses "$tmp/sfm-ref-poses.txt" --pose-unit-mm 1 --gap 3 | sed 's/^/sinus, SfM depth and poses: /'

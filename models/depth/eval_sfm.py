@@ -22,6 +22,19 @@ depth between them (nearest point beyond their hull). `photo-eval` with these ma
 poses shows what the reconstruction's own geometry scores in a warp, the reference a network's
 depth is measured against (its shape between the points is an interpolation, not a measurement).
 
+With `--mesh MESH.glb` (and `--poses`, `--depth` of the same run) it measures the map that
+`endo-edge run --mesh-out` wrote against the SfM points: the run's camera poses are aligned to
+the SfM's by a similarity (their centres, and a point on each optical axis at the median scene
+depth, so that the turn about the path is fixed too), the mesh's vertices are carried along, and
+nearest-neighbour distances give accuracy (mesh vertex to SfM point), completeness (SfM point to
+mesh vertex), the shares within a tenth of the scene depth both ways, and the extent of both
+(2nd to 98th percentile along the SfM's principal axes), all in units of the median scene depth.
+A mesh of overlapping, misplaced surfaces (a smear) scores low precision and an extent larger
+than the SfM's. `--unfused STEP` gives the same figures for the depth maps themselves (every
+STEP-th frame lifted with the poses, no fusion): with the SfM's own depth and poses it is the
+reference, and beside a run's mesh it shows what fusion added or lost. The SfM points are sparse: their own spacing, printed beside, is the floor of the
+accuracy figure.
+
 With `--sfm-poses-out FILE` it also writes the SfM camera poses in the layout `endo-edge
 photo-eval --poses` reads (TUM, `frame tx ty tz qx qy qz qw`, world from camera, frames by
 stem), in millimetres: at the scale of `--depth`'s maps (the median over frames of a frame's
@@ -32,13 +45,15 @@ poses'.
 
 Usage:
   python eval_sfm.py --seq SEQ_DIR [--depth DEPTH_DIR] [--poses POSES.txt]
-                     [--sfm-poses-out FILE [--median-mm MM]] [--sfm-depth-out DIR] [--json]
+                     [--sfm-poses-out FILE [--median-mm MM]] [--sfm-depth-out DIR]
+                     [--mesh MESH.glb] [--unfused STEP] [--pose-unit-mm MM] [--json]
 """
 
 import argparse
 import json
 import math
 import pathlib
+import struct
 import sys
 
 import numpy as np
@@ -173,6 +188,133 @@ def write_sfm_depth(out, seq, views, poses, pts, per_view, f, cx, cy, mm, min_po
     return written
 
 
+def read_glb_positions(path):
+    """Every vertex of a GLB's mesh primitives (float VEC3 POSITION accessors) as stored in its
+    buffer: endo-edge keeps world millimetres there and converts to glTF's metres and axes in the
+    root node, so the stored positions are in the frame of `--poses-out`."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        fail(f"--mesh {path}: {e.strerror}")
+    if len(data) < 20 or data[:4] != b"glTF":
+        fail(f"--mesh {path}: not a GLB file")
+    length = min(struct.unpack_from("<I", data, 8)[0], len(data))
+    doc, blob, off = None, b"", 12
+    while off + 8 <= length:
+        n, kind = struct.unpack_from("<II", data, off)
+        body = data[off + 8:off + 8 + n]
+        if kind == 0x4E4F534A:
+            try:
+                doc = json.loads(body)
+            except ValueError:
+                fail(f"--mesh {path}: its JSON chunk does not parse")
+        elif kind == 0x004E4942:
+            blob = body
+        off += 8 + n
+    if doc is None:
+        fail(f"--mesh {path}: no JSON chunk")
+    out = []
+    try:
+        for mesh in doc.get("meshes", []):
+            for prim in mesh.get("primitives", []):
+                a = doc["accessors"][prim["attributes"]["POSITION"]]
+                if a.get("componentType") != 5126 or a.get("type") != "VEC3":
+                    fail(f"--mesh {path}: a POSITION accessor that is not float VEC3")
+                view = doc["bufferViews"][a["bufferView"]]
+                start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
+                stride, count = view.get("byteStride", 12), a["count"]
+                if count and start + (count - 1) * stride + 12 > len(blob):
+                    fail(f"--mesh {path}: a POSITION accessor runs past the buffer")
+                out.append(np.ndarray((count, 3), "<f4", blob, start, (stride, 4)).astype(np.float64))
+    except (KeyError, IndexError, TypeError):
+        fail(f"--mesh {path}: a mesh primitive without a readable POSITION accessor")
+    if not out or sum(len(v) for v in out) == 0:
+        fail(f"--mesh {path}: no vertices")
+    return np.concatenate(out)
+
+
+def read_tum(path):
+    """`--poses-out` lines by frame stem: (R world_from_camera, t)."""
+    out = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        c = line.split()
+        if len(c) != 8:
+            fail(f"--poses {path} line {n}: expected `frame tx ty tz qx qy qz qw`")
+        try:
+            t = np.array([float(x) for x in c[1:4]])
+            qx, qy, qz, qw = (float(x) for x in c[4:8])
+        except ValueError:
+            fail(f"--poses {path} line {n}: a value that is not a number")
+        q = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if not q > 0:
+            fail(f"--poses {path} line {n}: a zero quaternion")
+        qx, qy, qz, qw = qx / q, qy / q, qz / q, qw / q
+        r = np.array([
+            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+        ])
+        out[pathlib.Path(c[0]).stem] = (r, t)
+    return out
+
+
+def mesh_against_sfm(verts, ours, views, poses, pts, seen, depth_ours, depth_sfm, tau=0.1):
+    """The figures of `--mesh` (see the module's documentation), in units of `depth_sfm`: `verts`
+    and the poses `ours` (by stem) in millimetres, `depth_ours` their median scene depth, and
+    `depth_sfm` the SfM's, in its units."""
+    from scipy.spatial import cKDTree
+
+    keys = [(i, v) for i, v in enumerate(views) if f"{v:08d}" in ours]
+    axis = np.array([0.0, 0.0, 1.0])
+    src, dst = [], []
+    for i, v in keys:
+        r, t = ours[f"{v:08d}"]
+        rs, ts = poses[i]
+        src += [t, t + depth_ours * (r @ axis)]
+        dst += [ts, ts + depth_sfm * (rs @ axis)]
+    s, r, t = umeyama(np.array(src), np.array(dst))
+    mesh = s * verts @ r.T + t
+    tracked = {v for _, v in keys}
+    used = np.array([any(v in tracked for v in vs) for vs in seen])
+    ref = pts[used]
+    if len(ref) < 10:
+        fail("--mesh: fewer than 10 SfM points are seen by the tracked frames")
+    acc = cKDTree(ref).query(mesh)[0] / depth_sfm
+    comp = cKDTree(mesh).query(ref)[0] / depth_sfm
+    spacing = cKDTree(ref).query(ref, k=2)[0][:, 1] / depth_sfm
+    # Extents along the SfM cloud's principal axes, 2nd to 98th percentile.
+    centre = ref.mean(0)
+    _, _, axes = np.linalg.svd(ref - centre, full_matrices=False)
+    ext = lambda p: [float(x) for x in np.diff(np.percentile((p - centre) @ axes.T, [2, 98], axis=0), axis=0)[0] / depth_sfm]
+    prec, rec = float((acc <= tau).mean()), float((comp <= tau).mean())
+    return {"vertices": len(verts), "sfm_points": int(len(ref)), "tau": tau,
+            "accuracy_median": float(np.median(acc)), "accuracy_p90": float(np.percentile(acc, 90)),
+            "completeness_median": float(np.median(comp)), "completeness_p90": float(np.percentile(comp, 90)),
+            "precision": prec, "recall": rec, "f_score": 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0,
+            "sfm_spacing_median": float(np.median(spacing)), "extent_mesh": ext(mesh), "extent_sfm": ext(ref),
+            "alignment_scale": float(s)}
+
+
+def lift_depth(depth_dir, frames, poses_mm, f, cx, cy, step=8):
+    """Every `step`-th pixel of the depth maps of `frames`, lifted to the world of `poses_mm`."""
+    out = []
+    for v in frames:
+        png = depth_dir / f"{v:08d}.png"
+        if not png.is_file():
+            continue
+        d = np.asarray(Image.open(png), dtype=np.float64)[::step, ::step] / 100.0
+        ys, xs = np.nonzero(d > 0)
+        z = d[ys, xs]
+        r, t = poses_mm[f"{v:08d}"]
+        cam = np.stack([(xs * step - cx) / f * z, (ys * step - cy) / f * z, z], 1)
+        out.append(cam @ r.T + t)
+    if not out:
+        fail(f"--depth {depth_dir}: no map of a tracked frame to lift")
+    return np.concatenate(out)
+
+
 def umeyama(src, dst):
     """Similarity (s, R, t) minimising |dst - (s R src + t)|."""
     mu_s, mu_d = src.mean(0), dst.mean(0)
@@ -199,6 +341,14 @@ def main():
                     help="for --sfm-poses-out: the median SfM depth in millimetres (default: the scale of --depth)")
     ap.add_argument("--sfm-depth-out", type=pathlib.Path,
                     help="write the SfM points' depth interpolated per frame, at the scale of --sfm-poses-out")
+    ap.add_argument("--mesh", type=pathlib.Path,
+                    help="endo-edge run --mesh-out GLB of the --poses run, measured against the SfM points "
+                         "(needs --poses and --depth)")
+    ap.add_argument("--unfused", type=int, metavar="STEP",
+                    help="the same figures as --mesh for the depth maps themselves, unfused: every STEP-th "
+                         "frame's --depth lifted with --poses (every 8th pixel), the map fusion would start from")
+    ap.add_argument("--pose-unit-mm", type=float, default=1000.0,
+                    help="for --mesh: millimetres per unit of --poses' translation (1000: metres, as --poses-out)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     seq = args.seq
@@ -212,6 +362,12 @@ def main():
     f, cx, cy = (float(v) for v in (seq / "camera_intrinsics_per_view").read_text().split()[:3])
     result = {"sequence": str(seq), "views": len(views), "intrinsics": {"f": f, "cx": cx, "cy": cy}}
 
+    if (args.mesh or args.unfused) and not (args.poses and args.depth):
+        fail("--mesh and --unfused need --poses (to align the map) and --depth (its scale) of the same run")
+    if args.unfused is not None and args.unfused < 1:
+        fail(f"--unfused {args.unfused}: a step of at least 1")
+    if not args.pose_unit_mm > 0:
+        fail(f"--pose-unit-mm {args.pose_unit_mm}: must be positive")
     if args.sfm_depth_out and not args.sfm_poses_out:
         fail("--sfm-depth-out needs --sfm-poses-out (the maps are at its scale)")
     if args.depth or args.sfm_poses_out:
@@ -241,6 +397,7 @@ def main():
 
     if args.depth:
         ours, const, used, points, scales = [], [], 0, 0, []
+        medians_ours, medians_sfm = [], []
         for i, v in enumerate(views):
             png = args.depth / f"{v:08d}.png"
             if not png.is_file() or len(per_view[v]) < args.min_points:
@@ -260,6 +417,8 @@ def main():
             if ok.sum() < args.min_points:
                 continue
             z, dd = z[ok], dd[ok]
+            medians_ours.append(float(np.median(d[d > 0])))
+            medians_sfm.append(float(np.median(z)))
             s = np.median(z) / np.median(dd)
             scales.append(1.0 / s)
             ours.append(float(np.mean(np.abs(s * dd - z) / z)))
@@ -279,18 +438,11 @@ def main():
         result["sfm_depth_out"] = {"path": str(args.sfm_depth_out), "frames": n}
 
     if args.poses:
-        ours = {}
-        for n, line in enumerate(args.poses.read_text().splitlines(), 1):
-            if not line.strip() or line.startswith("#"):
-                continue
-            c = line.split()
-            if len(c) != 8:
-                fail(f"--poses {args.poses} line {n}: expected `frame tx ty tz qx qy qz qw`")
-            ours[pathlib.Path(c[0]).stem] = np.array([float(x) for x in c[1:4]])
+        ours = read_tum(args.poses)
         keys = [(i, v) for i, v in enumerate(views) if f"{v:08d}" in ours]
         if len(keys) < 3:
             fail(f"--poses {args.poses}: {len(keys)} frames in common with the SfM views")
-        src = np.array([ours[f"{v:08d}"] for _, v in keys])
+        src = np.array([ours[f"{v:08d}"][1] for _, v in keys])
         dst = np.array([poses[i][1] for i, _ in keys])
         s, r, t = umeyama(src, dst)
         err = dst - (s * (r @ src.T).T + t)
@@ -303,6 +455,16 @@ def main():
                             "ate_fraction_of_path": ate / path if path > 0 else float("nan"),
                             "still_fraction_of_path": still / path if path > 0 else float("nan"), "scale": s}
 
+    mm = {k: (r, t * args.pose_unit_mm) for k, (r, t) in ours.items()} if args.poses else {}
+    if args.mesh:
+        verts = read_glb_positions(args.mesh)
+        result["mesh"] = mesh_against_sfm(verts, mm, views, poses, pts, seen, float(np.median(medians_ours)),
+                                          float(np.median(medians_sfm)))
+    if args.unfused:
+        verts = lift_depth(args.depth, [v for v in views[::args.unfused] if f"{v:08d}" in mm], mm, f, cx, cy)
+        result["unfused"] = mesh_against_sfm(verts, mm, views, poses, pts, seen, float(np.median(medians_ours)),
+                                             float(np.median(medians_sfm)))
+
     if "depth" in result:
         d = result["depth"]
         print(f"depth: {d['frames']} frames, {d['points']} SfM points: AbsRel {d['abs_rel']:.3f} after per-frame median "
@@ -312,6 +474,17 @@ def main():
         print(f"motion: {m['tracked']} of {m['frames']} frames tracked ({100 * m['tracked_fraction']:.1f}%); ATE after "
               f"similarity alignment {m['ate_sfm_units']:.4f} SfM units = {100 * m['ate_fraction_of_path']:.1f}% of the "
               f"path ({m['sfm_path_length']:.3f}); a still camera: {100 * m['still_fraction_of_path']:.1f}%")
+    for key, what in (("mesh", "mesh"), ("unfused", "unfused depth")):
+        if key not in result:
+            continue
+        m = result[key]
+        fmt = lambda e: " x ".join(f"{x:.2f}" for x in e)
+        print(f"{what}: {m['vertices']} vertices against {m['sfm_points']} SfM points, in units of the median scene "
+              f"depth: accuracy median {m['accuracy_median']:.3f} p90 {m['accuracy_p90']:.3f} (SfM spacing "
+              f"{m['sfm_spacing_median']:.3f}), completeness median {m['completeness_median']:.3f} p90 "
+              f"{m['completeness_p90']:.3f}; within {m['tau']:g}: precision {100 * m['precision']:.1f}%, recall "
+              f"{100 * m['recall']:.1f}%, F {100 * m['f_score']:.1f}%; extent {fmt(m['extent_mesh'])} against the "
+              f"SfM's {fmt(m['extent_sfm'])}")
     if "sfm_depth_out" in result:
         o = result["sfm_depth_out"]
         print(f"SfM depth: {o['frames']} maps written to {o['path']} "

@@ -175,7 +175,9 @@ pub struct MeshConfig {
     /// Integration weight cap, 1 to 1000: the surface follows change after about this many
     /// observations. Default 32.
     pub max_weight: u32,
-    /// Fewest observations for a voxel to be meshed, 1 to `max_weight`. Default 1.
+    /// Fewest observations (fused keyframes) for a voxel to be meshed, 1 to `max_weight`; while
+    /// fewer keyframes have been fused, all of them. Default 1; the configurations for real
+    /// video, whose depth is estimated, use 3 (docs/map-and-mesh.md).
     pub min_weight: u32,
     /// Depths fused, 1 to 100000 mm: nearer or farther depth is ignored. Default 5 to 150.
     pub min_depth_mm: f64,

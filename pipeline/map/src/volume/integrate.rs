@@ -52,8 +52,18 @@ impl Volume {
             update_block(&mut self.blocks[slot as usize], base, &proj, view, min_mm, max_mm);
         }
         stats.blocks = touched.len();
-        for &slot in &touched {
-            self.mark_block_dirty(self.meta[slot as usize].key);
+        let before = self.mesh_weight();
+        self.fused = self.fused.saturating_add(1);
+        if self.mesh_weight() != before {
+            // The threshold rose: every chunk meshed at the lower one is meshed again, not only
+            // those this map touched (the set holds as many chunks as there are blocks).
+            for key in self.index.keys() {
+                self.dirty.insert(super::ChunkId::of_block(*key));
+            }
+        } else {
+            for &slot in &touched {
+                self.mark_block_dirty(self.meta[slot as usize].key);
+            }
         }
         self.touched = touched;
         stats

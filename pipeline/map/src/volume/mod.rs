@@ -203,7 +203,8 @@ pub struct VolumeParams {
     pub max_blocks: usize,
     /// Weight cap.
     pub max_weight: u16,
-    /// Fewest observations for a voxel to be meshed.
+    /// Fewest observations for a voxel to be meshed; while fewer depth maps than this have been
+    /// fused, every one of them (see [`Volume::mesh_weight`]).
     pub min_weight: u16,
     /// Depths fused, mm.
     pub min_depth_mm: f32,
@@ -268,6 +269,8 @@ pub struct Volume {
     free: Vec<u32>,
     touched: Vec<u32>,
     integration: u32,
+    /// Depth maps fused, saturating (`integration` wraps: it dates blocks).
+    fused: u32,
     dirty: CoordSet<ChunkId>,
     evicted_total: u64,
     refused_total: u64,
@@ -301,6 +304,7 @@ impl Volume {
             free: (0..n as u32).rev().collect(),
             touched: Vec::with_capacity(n),
             integration: 0,
+            fused: 0,
             dirty: CoordSet::with_capacity_and_hasher(n, Default::default()),
             evicted_total: 0,
             refused_total: 0,
@@ -327,6 +331,14 @@ impl Volume {
     /// Depth maps fused since the start.
     pub fn integrations(&self) -> u32 {
         self.integration
+    }
+
+    /// The fewest observations a voxel needs to be meshed now: `min_weight`, or the number of
+    /// depth maps fused while it is smaller, so that a camera held still over one or two
+    /// keyframes still shows what all of them saw.
+    pub fn mesh_weight(&self) -> u16 {
+        let fused = u16::try_from(self.fused).unwrap_or(u16::MAX);
+        self.p.min_weight.min(fused.max(1))
     }
 
     /// Bytes in use by the arena and index (the bound, since both are allocated up front).
@@ -432,6 +444,74 @@ mod tests {
                 Isometry3::from_parts(Translation3::new(8.0 * (f64::from(i) - 2.0), 1.5 * f64::from(i), 0.0), rot)
             })
             .collect()
+    }
+
+    /// The map as a subscriber holds it: each chunk's latest mesh, updated from the dirty set.
+    fn remesh(v: &mut Volume, held: &mut std::collections::HashMap<ChunkId, Mesh>) -> Mesh {
+        let mut dirty = Vec::new();
+        v.take_dirty(&mut dirty);
+        let mut scratch = ChunkScratch::default();
+        for id in dirty {
+            let mut m = Mesh::default();
+            v.mesh_chunk(id, &mut scratch, &mut m);
+            held.insert(id, m);
+        }
+        let mut all = Mesh::default();
+        for m in held.values() {
+            all.append(m);
+        }
+        all
+    }
+
+    #[test]
+    fn with_a_min_weight_only_what_enough_keyframes_saw_is_meshed() {
+        // Three keyframes of a sphere; the first also reads a stray surface 150 mm away in a
+        // corner of its view, which no other keyframe sees (a keyframe's depth gone wrong).
+        let c = Vector3::new(0.0, 2.0, 70.0);
+        let views: Vec<(Isometry3<f64>, Vec<f32>)> = poses()[1..4]
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| {
+                let mut d = sphere_depth(pose, c, 25.0);
+                if i == 0 {
+                    for y in 0..24 {
+                        for x in 0..24 {
+                            d[(y * W + x) as usize] = 150.0;
+                        }
+                    }
+                }
+                (*pose, d)
+            })
+            .collect();
+        let stray =
+            |m: &Mesh| m.positions.iter().filter(|p| (Vector3::from(**p) - c.cast::<f32>()).norm() > 40.0).count();
+        for min_weight in [1u16, 3] {
+            let mut v = Volume::new(VolumeParams { min_weight, ..params() });
+            let mut held = std::collections::HashMap::new();
+            v.integrate(&view(&views[0].1, views[0].0));
+            assert_eq!(v.mesh_weight(), 1, "one map fused: what it saw is shown");
+            let first = remesh(&mut v, &mut held);
+            assert!(
+                stray(&first) > 50 && first.positions.len() > 1000,
+                "{} stray of {}",
+                stray(&first),
+                first.positions.len()
+            );
+            for (pose, d) in &views[1..] {
+                v.integrate(&view(d, *pose));
+            }
+            assert_eq!(v.mesh_weight(), min_weight);
+            let all = remesh(&mut v, &mut held);
+            let on_sphere = all.positions.len() - stray(&all);
+            assert!(on_sphere > 1000, "min_weight {min_weight}: {on_sphere} vertices on the sphere");
+            if min_weight == 1 {
+                assert!(stray(&all) > 50, "the stray surface stays at min_weight 1");
+            } else {
+                // Its chunks were meshed again when the threshold rose, though no later map
+                // touched them.
+                assert_eq!(stray(&all), 0, "min_weight 3: the surface one keyframe saw is gone");
+            }
+        }
     }
 
     #[test]

@@ -33,7 +33,7 @@ impl Volume {
             return;
         }
         scratch.cube_vertex.fill(NOT_MESHED);
-        let net = Net { origin, voxel: self.p.voxel_mm, min_w: self.p.min_weight };
+        let net = Net { origin, voxel: self.p.voxel_mm, min_w: self.mesh_weight() };
         // One quad per crossing edge whose lower voxel is inside the chunk.
         for z in 1..GRID - 1 {
             for y in 1..GRID - 1 {
