@@ -65,6 +65,17 @@ def fail(msg):
     sys.exit(2)
 
 
+def rotation(qx, qy, qz, qw):
+    """The rotation matrix of a quaternion (normalised here)."""
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
+    return np.array([
+        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+        [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+        [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+    ])
+
+
 def read_motion(path):
     """world_from_camera per visible view: list of (R 3x3, t 3)."""
     poses, cur, block = [], {}, None
@@ -88,14 +99,7 @@ def read_motion(path):
             qx, qy, qz, qw = (p[("orientation", a)] for a in "xyzw")
         except KeyError:
             fail(f"{path}: a pose without position or orientation")
-        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
-        r = np.array([
-            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
-        ])
-        out.append((r, t))
+        out.append((rotation(qx, qy, qz, qw), t))
     return out
 
 
@@ -247,16 +251,9 @@ def read_tum(path):
             qx, qy, qz, qw = (float(x) for x in c[4:8])
         except ValueError:
             fail(f"--poses {path} line {n}: a value that is not a number")
-        q = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        if not q > 0:
+        if not math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw) > 0:
             fail(f"--poses {path} line {n}: a zero quaternion")
-        qx, qy, qz, qw = qx / q, qy / q, qz / q, qw / q
-        r = np.array([
-            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
-        ])
-        out[pathlib.Path(c[0]).stem] = (r, t)
+        out[pathlib.Path(c[0]).stem] = (rotation(qx, qy, qz, qw), t)
     return out
 
 
