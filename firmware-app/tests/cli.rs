@@ -143,7 +143,9 @@ fn check_config_names_file_key_and_range() {
 
     let out = bin().args(["check-config", "/nonexistent.toml"]).output().expect("runs");
     assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.toml: cannot read"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent.toml: cannot read"), "{err}");
+    assert_eq!(err.matches("(os error 2)").count(), 1, "{err}");
 }
 
 #[test]
@@ -238,6 +240,16 @@ fn unavailable_or_missing_inputs_fail_clearly() {
     let out = bin().arg("run").arg("--config").arg(&cfg).output().expect("runs");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/frames"));
+    // A missing model names the file and says the OS's reason once (not again as its cause).
+    let cfg = small_config(
+        tmp.path(),
+        "[pipeline]\npool_frames = 20\n[depth]\nkind = \"model\"\nmodel = \"/nonexistent/depth.onnx\"\n",
+    );
+    let out = bin().args(["run", "--no-publish", "--frames", "1", "--config"]).arg(&cfg).output().expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("/nonexistent/depth.onnx: cannot read"), "{err}");
+    assert_eq!(err.matches("(os error 2)").count(), 1, "{err}");
     // Durations that no clock can hold, and device names that would leave --out, are refused
     // with the argument named (no panic, nothing started).
     let out_dir = tmp.path().join("sub");

@@ -47,13 +47,12 @@ pub enum IgtlError {
     )]
     Plaintext(SocketAddr),
     /// The port could not be bound.
-    #[error("igtl.listen = {addr}: cannot listen: {source}")]
+    #[error("igtl.listen = {addr}: cannot listen: {error}")]
     Listen {
         /// The address.
         addr: SocketAddr,
-        /// The error.
-        #[source]
-        source: std::io::Error,
+        /// The OS error (in the message, not a separate cause, so it is said once).
+        error: std::io::Error,
     },
 }
 
@@ -511,9 +510,9 @@ impl IgtlServer {
     /// cannot be bound.
     pub fn start(opts: IgtlOptions, image_capacity: usize) -> Result<Self, IgtlError> {
         let listener =
-            TcpListener::bind(opts.listen).map_err(|source| IgtlError::Listen { addr: opts.listen, source })?;
-        let listen = listener.local_addr().map_err(|source| IgtlError::Listen { addr: opts.listen, source })?;
-        listener.set_nonblocking(true).map_err(|source| IgtlError::Listen { addr: opts.listen, source })?;
+            TcpListener::bind(opts.listen).map_err(|error| IgtlError::Listen { addr: opts.listen, error })?;
+        let listen = listener.local_addr().map_err(|error| IgtlError::Listen { addr: opts.listen, error })?;
+        listener.set_nonblocking(true).map_err(|error| IgtlError::Listen { addr: opts.listen, error })?;
         let images = opts.images;
         let shared = Arc::new(Shared {
             opts,
@@ -546,7 +545,7 @@ impl IgtlServer {
                     endo_core::priority::enter_background(name);
                     f()
                 })
-                .map_err(|source| IgtlError::Listen { addr: listen, source })
+                .map_err(|error| IgtlError::Listen { addr: listen, error })
         };
         let s = Arc::clone(&shared);
         let mut threads = vec![spawn("igtl-accept", Box::new(move || accept_loop(&s, &listener)))?];
