@@ -205,6 +205,7 @@ fn odometry(cfg: &Config, p: &mut Problems) {
     let k = &o.keyframe;
     p.range("odometry.keyframe.min_overlap", k.min_overlap, 0.05, 1.0);
     p.range("odometry.keyframe.max_translation_mm", k.max_translation_mm, 0.1, 1000.0);
+    p.range("odometry.keyframe.max_baseline_ratio", k.max_baseline_ratio, 0.0, 1.0);
     p.range("odometry.keyframe.max_rotation_deg", k.max_rotation_deg, 0.5, 180.0);
     p.range("odometry.keyframe.max_interval_s", k.max_interval_s, 0.0, 3600.0);
 }

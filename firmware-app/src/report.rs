@@ -24,6 +24,7 @@ pub fn tracking_json(t: &TrackerCounters) -> serde_json::Value {
         "recoveries": get(&t.recoveries),
         "segments": get(&t.segments),
         "fallbacks": get(&t.fallbacks),
+        "keyframe_reasons": t.keyframe_reasons.counts().iter().map(|(name, n)| (name.to_string(), serde_json::json!(n))).collect::<serde_json::Map<_, _>>(),
     })
 }
 

@@ -180,6 +180,14 @@ fn run_writes_statistics_per_stage() {
     assert_eq!(json["tracking"]["tracked"].as_u64().unwrap_or(0) + json["tracking"]["lost"].as_u64().unwrap_or(0), 60);
     assert!(json["tracking"]["tracked"].as_u64().unwrap_or(0) >= 55, "{}", json["tracking"]);
     assert!(json["tracking"]["keyframes"].as_u64().unwrap_or(0) >= 1);
+    // Every keyframe but each segment's first is counted under the rule that made it.
+    let reasons = json["tracking"]["keyframe_reasons"].as_object().expect("keyframe_reasons");
+    assert_eq!(
+        reasons.values().map(|n| n.as_u64().expect("a count")).sum::<u64>(),
+        json["tracking"]["keyframes"].as_u64().unwrap_or(0) - json["tracking"]["segments"].as_u64().unwrap_or(0),
+        "{}",
+        json["tracking"]
+    );
     for s in json["stages"].as_array().expect("stages") {
         assert!(s["latency_us"]["p99"].as_u64().is_some_and(|v| v > 0), "{s}");
         assert!(s["since_capture_us"]["max"].as_u64() >= s["latency_us"]["p50"].as_u64());

@@ -193,6 +193,11 @@ pub struct KeyframeConfig {
     /// New keyframe when the camera has moved this far from the keyframe, 0.1 to 1000 mm.
     /// Default 8.
     pub max_translation_mm: f64,
+    /// New keyframe when the camera has moved this fraction of the keyframe's median keypoint
+    /// depth, 0 (off) to 1. Default 0. The ratio of baseline to depth sets the parallax, and it
+    /// does not depend on the depth's scale: on real video, where that scale is a guess
+    /// (`depth.scale_mm`), depth estimators that disagree about it still space keyframes alike.
+    pub max_baseline_ratio: f64,
     /// New keyframe when the camera has turned this far from the keyframe, 0.5 to 180 degrees.
     /// Default 15.
     pub max_rotation_deg: f64,
@@ -202,7 +207,13 @@ pub struct KeyframeConfig {
 
 impl Default for KeyframeConfig {
     fn default() -> Self {
-        Self { min_overlap: 0.35, max_translation_mm: 8.0, max_rotation_deg: 15.0, max_interval_s: 0.0 }
+        Self {
+            min_overlap: 0.35,
+            max_translation_mm: 8.0,
+            max_baseline_ratio: 0.0,
+            max_rotation_deg: 15.0,
+            max_interval_s: 0.0,
+        }
     }
 }
 

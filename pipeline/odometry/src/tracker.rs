@@ -59,6 +59,40 @@ pub struct TrackerCounters {
     pub anchor_scaled: AtomicU64,
     /// Segments that started without a shaft measurement (the previous scale kept).
     pub anchor_missed: AtomicU64,
+    /// Why each keyframe after a segment's first was made: the first rule of
+    /// `odometry.keyframe` that held, in this order.
+    pub keyframe_reasons: KeyframeReasons,
+}
+
+/// Counts of keyframes by the rule that made them (`odometry.keyframe`), each keyframe under the
+/// first rule that held.
+#[derive(Debug, Default)]
+pub struct KeyframeReasons {
+    /// The keyframe could no longer be matched, and the pose came from the previous frame.
+    pub unmatched: AtomicU64,
+    /// The support left fell below `min_overlap`.
+    pub overlap: AtomicU64,
+    /// The camera moved more than `max_translation_mm`, or `max_baseline_ratio` of the
+    /// keyframe's median depth, from the keyframe.
+    pub translation: AtomicU64,
+    /// The camera turned more than `max_rotation_deg` from the keyframe.
+    pub rotation: AtomicU64,
+    /// More than `max_interval_s` passed since the keyframe.
+    pub interval: AtomicU64,
+}
+
+impl KeyframeReasons {
+    /// `(name, count)` of each rule, in the order they are checked.
+    pub fn counts(&self) -> [(&'static str, u64); 5] {
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        [
+            ("unmatched", get(&self.unmatched)),
+            ("overlap", get(&self.overlap)),
+            ("translation", get(&self.translation)),
+            ("rotation", get(&self.rotation)),
+            ("interval", get(&self.interval)),
+        ]
+    }
 }
 
 /// The keypoints of one frame with their descriptors and 3D points (camera frame).
@@ -107,6 +141,8 @@ struct Reference {
     base_inliers: usize,
     /// The factor its depth was given (`PoseEstimate::depth_scale`).
     scale: f64,
+    /// The median depth of its keypoints with depth (NaN when none has depth).
+    median_depth: f64,
 }
 
 /// The outcome of registering the current frame against a reference.
@@ -236,6 +272,7 @@ impl Tracker {
             present: false,
             base_inliers: 0,
             scale: 1.0,
+            median_depth: f64::NAN,
         };
         let detector = Detector::new(params, max_w, max_h);
         tracing::info!(
@@ -604,6 +641,16 @@ impl Tracker {
         self.kf.present = true;
         self.kf.base_inliers = 0;
         self.kf.scale = self.cur_scale;
+        // The median depth of its keypoints, the scale of the parallax a move from it gives
+        // (`max_baseline_ratio`), in the units its points are in.
+        self.depths.clear();
+        self.depths.extend(self.cur.pts.iter().map(|p| p.z).filter(|z| z.is_finite() && *z > 0.0));
+        self.kf.median_depth = if self.depths.is_empty() {
+            f64::NAN
+        } else {
+            let mid = self.depths.len() / 2;
+            *self.depths.select_nth_unstable_by(mid, f64::total_cmp).1
+        };
         if let Some(d) = &mut self.direct {
             d.keep_as_reference(frame, self.depth.as_ref(), &self.camera, self.cur_scale * self.metric);
         }
@@ -745,15 +792,28 @@ impl Tracker {
             self.kf.base_inliers = r.inliers;
         }
         let overlap = if from_keyframe { r.inliers as f64 / self.kf.base_inliers.max(1) as f64 } else { 0.0 };
-        let new_kf = !from_keyframe
-            || overlap < k.min_overlap
-            || from_kf.translation.vector.norm() > k.max_translation_mm
-            || from_kf.rotation.angle().to_degrees() > k.max_rotation_deg
-            || (k.max_interval_s > 0.0 && frame.stamp.t_source_s - self.kf.t_source_s > k.max_interval_s);
+        let reasons = &self.counters.keyframe_reasons;
+        let reason = if !from_keyframe {
+            Some(&reasons.unmatched)
+        } else if overlap < k.min_overlap {
+            Some(&reasons.overlap)
+        } else if from_kf.translation.vector.norm() > k.max_translation_mm
+            || (k.max_baseline_ratio > 0.0
+                && from_kf.translation.vector.norm() > k.max_baseline_ratio * self.kf.median_depth)
+        {
+            Some(&reasons.translation)
+        } else if from_kf.rotation.angle().to_degrees() > k.max_rotation_deg {
+            Some(&reasons.rotation)
+        } else if k.max_interval_s > 0.0 && frame.stamp.t_source_s - self.kf.t_source_s > k.max_interval_s {
+            Some(&reasons.interval)
+        } else {
+            None
+        };
         if !from_keyframe {
             self.counters.fallbacks.fetch_add(1, Ordering::Relaxed);
         }
-        if new_kf {
+        if let Some(counter) = reason {
+            counter.fetch_add(1, Ordering::Relaxed);
             out.keyframe_id = self.make_keyframe(frame, pose);
             out.keyframe = true;
         }
@@ -814,13 +874,22 @@ impl std::fmt::Display for TrackerCounters {
         let (tracked, lost) = (get(&self.tracked), get(&self.lost));
         write!(
             f,
-            "track {:.1}% ({} lost), {} keyframes, {} recoveries, {} segments",
+            "track {:.1}% ({} lost), {} keyframes",
             100.0 * tracked as f64 / (tracked + lost).max(1) as f64,
             lost,
             get(&self.keyframes),
-            get(&self.recoveries),
-            get(&self.segments)
         )?;
+        let reasons: Vec<String> = self
+            .keyframe_reasons
+            .counts()
+            .iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|(name, n)| format!("{name} {n}"))
+            .collect();
+        if !reasons.is_empty() {
+            write!(f, " (by {})", reasons.join(", "))?;
+        }
+        write!(f, ", {} recoveries, {} segments", get(&self.recoveries), get(&self.segments))?;
         let (refined, declined) = (get(&self.direct_refined), get(&self.direct_declined));
         if refined + declined > 0 {
             write!(f, ", {refined} of {} poses refined directly", refined + declined)?;
