@@ -61,7 +61,8 @@ from PIL import Image
 
 
 def fail(msg):
-    print(f"eval_sfm: {msg}", file=sys.stderr)
+    # Named after the script that runs (pair_photo.py reads poses with this module too).
+    print(f"{pathlib.Path(sys.argv[0]).stem or 'eval_sfm'}: {msg}", file=sys.stderr)
     sys.exit(2)
 
 

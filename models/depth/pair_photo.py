@@ -30,22 +30,19 @@ from scipy.ndimage import gaussian_filter, map_coordinates
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+sys.path.insert(0, str(Path(__file__).parent))
+import eval_sfm  # noqa: E402
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def read_poses(path: Path, unit_mm: float) -> dict[str, np.ndarray]:
-    """World-from-camera 4×4 matrices in millimetres, by frame stem."""
+    """World-from-camera 4×4 matrices in millimetres, by frame stem (eval_sfm.py's reader)."""
     poses = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        f = line.split()
-        if len(f) != 8:
-            sys.exit(f"{path}:{n}: expected `frame tx ty tz qx qy qz qw`, got {len(f)} fields")
+    for stem, (r, t) in eval_sfm.read_tum(path).items():
         m = np.eye(4)
-        m[:3, :3] = Rotation.from_quat([float(x) for x in f[4:8]]).as_matrix()
-        m[:3, 3] = np.array([float(x) for x in f[1:4]]) * unit_mm
-        poses[Path(f[0]).stem] = m
+        m[:3, :3], m[:3, 3] = r, t * unit_mm
+        poses[stem] = m
     return poses
 
 

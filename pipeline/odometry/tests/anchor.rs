@@ -5,28 +5,17 @@
 
 use config::{Config, IntrinsicsSource, SimLook};
 use endo_core::camera::CameraModel;
-use endo_core::frame::{CropInfo, Frame};
+use endo_core::frame::Frame;
 use endo_core::stage::Stage;
 use endo_odometry::anchor::{AnchorReject, AnchorScale};
-use endo_odometry::{DepthError, DepthProvider, Tracker, TruthDepth};
+use endo_odometry::{DepthProvider, Tracker, TruthDepth};
 use hil_sim::scene::ToolKind;
 use hil_sim::{SimFrame, Simulator};
+
 use std::sync::atomic::Ordering;
 
-/// The simulator's depth times a factor: an estimator whose unit is wrong.
-struct Scaled(TruthDepth, f32);
-
-impl DepthProvider for Scaled {
-    fn name(&self) -> &'static str {
-        "scaled truth"
-    }
-    fn prepare(&mut self, frame: &Frame) -> Result<(), DepthError> {
-        self.0.prepare(frame)
-    }
-    fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32> {
-        self.0.depth_at(frame, u, v).map(|z| z * self.1)
-    }
-}
+mod common;
+use common::{Scaled, to_frame};
 
 /// The surgical look with `seed`, whose instrument is the grasper (shaft 5.2 mm) or the stapler.
 fn surgical(seed: u64) -> (Config, Simulator) {
@@ -41,28 +30,6 @@ fn surgical(seed: u64) -> (Config, Simulator) {
 /// crop), the optics' circle, the truth (the tool mask only when `mask`).
 fn frame(sim: &Simulator, seq: u64, mask: bool) -> Frame {
     to_frame(&sim.render_frame(seq, 1), sim.view(seq, 1).fov_radius_px, seq, mask)
-}
-
-fn to_frame(s: &SimFrame, fov_radius_px: f32, seq: u64, mask: bool) -> Frame {
-    let (w, h) = (s.intrinsics.width, s.intrinsics.height);
-    let mut f = Frame::with_capacity(w, h, 1, true);
-    f.stamp.seq = seq;
-    f.stamp.t_source_s = s.time_s;
-    f.raw.set_size(w, h).expect("fits");
-    f.raw.as_bytes_mut().copy_from_slice(&s.rgb);
-    f.pre.set_size(w, h).expect("fits");
-    f.pre.as_bytes_mut().copy_from_slice(&s.rgb);
-    f.crop = CropInfo { x0: 0, y0: 0, cx: w as f32 / 2.0, cy: h as f32 / 2.0, radius: fov_radius_px };
-    f.truth.valid = true;
-    f.truth.intrinsics = s.intrinsics;
-    f.truth.world_from_camera = s.world_from_camera;
-    f.truth.depth_mm.clear();
-    f.truth.depth_mm.extend_from_slice(&s.depth_mm);
-    f.truth.tool_mask.clear();
-    if mask {
-        f.truth.tool_mask.extend_from_slice(&s.tool_mask);
-    }
-    f
 }
 
 /// The factor measured on frame `seq` with an estimator whose depth is the truth divided by

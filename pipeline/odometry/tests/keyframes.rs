@@ -4,44 +4,14 @@
 
 use config::{Config, IntrinsicsSource, MotionProfile};
 use endo_core::camera::CameraModel;
-use endo_core::frame::{CropInfo, Frame};
 use endo_core::stage::Stage;
-use endo_odometry::{DepthError, DepthProvider, Tracker, TruthDepth};
+use endo_odometry::{Tracker, TruthDepth};
 use hil_sim::{SimFrame, Simulator};
+
 use std::sync::atomic::Ordering;
 
-/// The simulator's depth times a factor: an estimator whose unit is wrong.
-struct Scaled(TruthDepth, f32);
-
-impl DepthProvider for Scaled {
-    fn name(&self) -> &'static str {
-        "scaled truth"
-    }
-    fn prepare(&mut self, frame: &Frame) -> Result<(), DepthError> {
-        self.0.prepare(frame)
-    }
-    fn depth_at(&self, frame: &Frame, u: f32, v: f32) -> Option<f32> {
-        self.0.depth_at(frame, u, v).map(|z| z * self.1)
-    }
-}
-
-fn to_frame(s: &SimFrame, fov_radius_px: f32, seq: u64) -> Frame {
-    let (w, h) = (s.intrinsics.width, s.intrinsics.height);
-    let mut f = Frame::with_capacity(w, h, 1, true);
-    f.stamp.seq = seq;
-    f.stamp.t_source_s = s.time_s;
-    f.raw.set_size(w, h).expect("fits");
-    f.raw.as_bytes_mut().copy_from_slice(&s.rgb);
-    f.pre.set_size(w, h).expect("fits");
-    f.pre.as_bytes_mut().copy_from_slice(&s.rgb);
-    f.crop = CropInfo { x0: 0, y0: 0, cx: w as f32 / 2.0, cy: h as f32 / 2.0, radius: fov_radius_px };
-    f.truth.valid = true;
-    f.truth.intrinsics = s.intrinsics;
-    f.truth.world_from_camera = s.world_from_camera;
-    f.truth.depth_mm.clear();
-    f.truth.depth_mm.extend_from_slice(&s.depth_mm);
-    f
-}
+mod common;
+use common::{Scaled, to_frame};
 
 #[test]
 fn keyframes_by_parallax_do_not_depend_on_the_depth_scale() {
@@ -67,7 +37,7 @@ fn keyframes_by_parallax_do_not_depend_on_the_depth_scale() {
         let counters = tracker.counters();
         let mut keyframes = Vec::new();
         for (s, seq) in rendered.iter().zip(0..) {
-            let mut f = to_frame(s, fov, seq);
+            let mut f = to_frame(s, fov, seq, false);
             tracker.process(&mut f).expect("frame");
             assert!(f.pose.has_pose(), "frame {seq}: {:?}", f.pose);
             if f.pose.keyframe {
