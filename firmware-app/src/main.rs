@@ -89,8 +89,23 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", describe(&e));
             std::process::ExitCode::from(2)
         }
     }
+}
+
+/// The error and its causes, as `{:#}` joins them, but without a cause whose text the message
+/// already holds: many errors name their cause in their own message and also keep it as
+/// `source()` for callers that inspect it, and the OS's reason should be said once.
+fn describe(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.contains(&cause) {
+            text.push_str(": ");
+            text.push_str(&cause);
+        }
+    }
+    text
 }

@@ -248,7 +248,8 @@ fn unavailable_or_missing_inputs_fail_clearly() {
     let out = bin().arg("run").arg("--config").arg(&cfg).output().expect("runs");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/frames"));
-    // A missing model names the file and says the OS's reason once (not again as its cause).
+    // A missing model names the file and says the OS's reason once, though the model error
+    // also keeps it as its source.
     let cfg = small_config(
         tmp.path(),
         "[pipeline]\npool_frames = 20\n[depth]\nkind = \"model\"\nmodel = \"/nonexistent/depth.onnx\"\n",

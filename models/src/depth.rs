@@ -16,12 +16,12 @@ use tract_onnx::prelude::*;
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     /// The file could not be read.
-    #[error("model file {file}: cannot read: {error}")]
+    #[error("model file {file}: cannot read: {source}")]
     Read {
         /// The model file.
         file: PathBuf,
-        /// The OS error (in the message, not a separate cause, so it is said once).
-        error: std::io::Error,
+        /// The OS error.
+        source: std::io::Error,
     },
     /// The checksum check failed.
     #[error(transparent)]
@@ -77,7 +77,7 @@ impl DepthNet {
     }
 
     fn load_unguarded(file: &Path) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(file).map_err(|error| ModelError::Read { file: file.to_path_buf(), error })?;
+        let bytes = std::fs::read(file).map_err(|source| ModelError::Read { file: file.to_path_buf(), source })?;
         let verified = manifest::verify(file, &bytes)?;
         if verified == Verified::Unlisted {
             tracing::warn!("model file {} is not listed in a MANIFEST.toml; loading it unverified", file.display());

@@ -87,14 +87,14 @@ pub enum TileError<E: std::error::Error = std::convert::Infallible> {
         got: usize,
     },
     /// The model failed on a tile.
-    #[error("model failed on the tile at ({x}, {y}): {error}")]
+    #[error("model failed on the tile at ({x}, {y}): {source}")]
     Model {
         /// Tile origin x.
         x: u32,
         /// Tile origin y.
         y: u32,
-        /// The model's error (in the message, not a separate cause, so it is said once).
-        error: E,
+        /// The model's error.
+        source: E,
     },
 }
 
@@ -287,7 +287,7 @@ impl Tiler {
             for t in 0..tiles {
                 let o = geo.origin(t);
                 geo.fill(frame, o, input);
-                workers[0](input, output).map_err(|error| TileError::Model { x: o.0, y: o.1, error })?;
+                workers[0](input, output).map_err(|source| TileError::Model { x: o.0, y: o.1, source })?;
                 geo.blend(o, output, &mut self.acc, &mut self.wsum);
             }
         } else {
@@ -304,8 +304,8 @@ impl Tiler {
                             // A poisoned lock means another worker panicked; the scope
                             // re-raises that panic, so this one just stops.
                             let Ok(mut guard) = shared.lock() else { return };
-                            if let Err(error) = result {
-                                guard.0.failed.get_or_insert(TileError::Model { x: o.0, y: o.1, error });
+                            if let Err(source) = result {
+                                guard.0.failed.get_or_insert(TileError::Model { x: o.0, y: o.1, source });
                                 turn_changed.notify_all();
                                 return;
                             }

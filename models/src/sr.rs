@@ -130,7 +130,7 @@ impl SrNet {
     }
 
     fn load_unguarded(file: &Path) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(file).map_err(|error| ModelError::Read { file: file.to_path_buf(), error })?;
+        let bytes = std::fs::read(file).map_err(|source| ModelError::Read { file: file.to_path_buf(), source })?;
         let verified = manifest::verify(file, &bytes)?;
         if verified == Verified::Unlisted {
             tracing::warn!("model file {} is not listed in a MANIFEST.toml; loading it unverified", file.display());
@@ -377,6 +377,6 @@ fn widen(e: TileError) -> TileError<ModelError> {
             TileError::Geometry { width, height, tile_w, tile_h, overlap, reason }
         }
         TileError::Buffer { what, expected, got } => TileError::Buffer { what, expected, got },
-        TileError::Model { error, .. } => match error {},
+        TileError::Model { source, .. } => match source {},
     }
 }

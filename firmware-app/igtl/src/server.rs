@@ -47,12 +47,13 @@ pub enum IgtlError {
     )]
     Plaintext(SocketAddr),
     /// The port could not be bound.
-    #[error("igtl.listen = {addr}: cannot listen: {error}")]
+    #[error("igtl.listen = {addr}: cannot listen: {source}")]
     Listen {
         /// The address.
         addr: SocketAddr,
-        /// The OS error (in the message, not a separate cause, so it is said once).
-        error: std::io::Error,
+        /// The error.
+        #[source]
+        source: std::io::Error,
     },
 }
 
@@ -510,9 +511,9 @@ impl IgtlServer {
     /// cannot be bound.
     pub fn start(opts: IgtlOptions, image_capacity: usize) -> Result<Self, IgtlError> {
         let listener =
-            TcpListener::bind(opts.listen).map_err(|error| IgtlError::Listen { addr: opts.listen, error })?;
-        let listen = listener.local_addr().map_err(|error| IgtlError::Listen { addr: opts.listen, error })?;
-        listener.set_nonblocking(true).map_err(|error| IgtlError::Listen { addr: opts.listen, error })?;
+            TcpListener::bind(opts.listen).map_err(|source| IgtlError::Listen { addr: opts.listen, source })?;
+        let listen = listener.local_addr().map_err(|source| IgtlError::Listen { addr: opts.listen, source })?;
+        listener.set_nonblocking(true).map_err(|source| IgtlError::Listen { addr: opts.listen, source })?;
         let images = opts.images;
         let shared = Arc::new(Shared {
             opts,
@@ -545,7 +546,7 @@ impl IgtlServer {
                     endo_core::priority::enter_background(name);
                     f()
                 })
-                .map_err(|error| IgtlError::Listen { addr: listen, error })
+                .map_err(|source| IgtlError::Listen { addr: listen, source })
         };
         let s = Arc::clone(&shared);
         let mut threads = vec![spawn("igtl-accept", Box::new(move || accept_loop(&s, &listener)))?];

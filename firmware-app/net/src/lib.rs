@@ -69,12 +69,12 @@ pub enum NetError {
     #[error("cannot start the network runtime: {0}")]
     Runtime(std::io::Error),
     /// A file of the subscriber's output could not be written.
-    #[error("cannot write {file}: {error}")]
+    #[error("cannot write {file}: {source}")]
     Write {
         /// The file.
         file: String,
-        /// The OS error (in the message, not a separate cause, so it is said once).
-        error: std::io::Error,
+        /// The OS error.
+        source: std::io::Error,
     },
 }
 

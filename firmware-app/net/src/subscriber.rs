@@ -177,7 +177,7 @@ enum Origin {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), NetError> {
-    let err = |error| NetError::Write { file: path.display().to_string(), error };
+    let err = |source| NetError::Write { file: path.display().to_string(), source };
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(err)?;
     }
@@ -358,7 +358,7 @@ impl State {
             return Ok(());
         };
         let file = r.dir.join("trajectory.tum");
-        let err = |error| NetError::Write { file: file.display().to_string(), error };
+        let err = |source| NetError::Write { file: file.display().to_string(), source };
         if d.tum.is_none() {
             std::fs::create_dir_all(&r.dir)
                 .and_then(|_| std::fs::File::create(&file))
@@ -399,9 +399,9 @@ impl State {
         for (name, d) in &mut self.devices {
             let dir = self.out.join(name);
             if let Some(w) = d.tum.as_mut() {
-                w.flush().map_err(|error| NetError::Write {
+                w.flush().map_err(|source| NetError::Write {
                     file: dir.join("trajectory.tum").display().to_string(),
-                    error,
+                    source,
                 })?;
             }
             let list: Vec<(ChunkMeta, &Mesh)> = d.chunks.values().map(|(m, mesh)| (*m, mesh)).collect();
@@ -410,12 +410,12 @@ impl State {
             r.faces += list.iter().map(|(_, m)| m.indices.len() / 3).sum::<usize>();
             if !list.is_empty() {
                 std::fs::create_dir_all(&dir)
-                    .map_err(|error| NetError::Write { file: dir.display().to_string(), error })?;
+                    .map_err(|source| NetError::Write { file: dir.display().to_string(), source })?;
                 for ext in ["glb", "ply"] {
                     let path = dir.join(format!("mesh.{ext}"));
                     endo_map::encode::write_file(&path, &list).map_err(|e| NetError::Write {
                         file: path.display().to_string(),
-                        error: std::io::Error::other(e.to_string()),
+                        source: std::io::Error::other(e.to_string()),
                     })?;
                 }
             }
@@ -509,7 +509,7 @@ fn ask_for_map(session: &zenoh::Session, device: &str, qtx: &tokio::sync::mpsc::
 async fn run_async(opts: SubscribeOptions, stop: Arc<AtomicBool>) -> Result<SubscribeReport, NetError> {
     let started = Instant::now();
     std::fs::create_dir_all(&opts.out)
-        .map_err(|error| NetError::Write { file: opts.out.display().to_string(), error })?;
+        .map_err(|source| NetError::Write { file: opts.out.display().to_string(), source })?;
     let session = zenoh::open(opts.zenoh.clone())
         .await
         .map_err(|e| NetError::Open { context: "subscriber".into(), reason: e.to_string() })?;

@@ -56,12 +56,12 @@ pub enum ViewerError {
         reason: String,
     },
     /// The socket could not be bound (the port is in use, the address is not this machine's).
-    #[error("viewer: cannot listen on {addr}: {error}")]
+    #[error("viewer: cannot listen on {addr}: {source}")]
     Bind {
         /// The address.
         addr: String,
-        /// The OS error (in the message, not a separate cause, so it is said once).
-        error: std::io::Error,
+        /// The OS error.
+        source: std::io::Error,
     },
     /// The runtime could not be built.
     #[error("viewer: cannot start the runtime: {0}")]
@@ -440,8 +440,8 @@ impl Viewer {
             .map_err(ViewerError::Runtime)?;
         let std_listener = std::net::TcpListener::bind(addr)
             .and_then(|l| l.set_nonblocking(true).map(|()| l))
-            .map_err(|error| ViewerError::Bind { addr: addr.to_string(), error })?;
-        let local = std_listener.local_addr().map_err(|error| ViewerError::Bind { addr: addr.to_string(), error })?;
+            .map_err(|source| ViewerError::Bind { addr: addr.to_string(), source })?;
+        let local = std_listener.local_addr().map_err(|source| ViewerError::Bind { addr: addr.to_string(), source })?;
         let scheme = if tls.is_some() { "https" } else { "http" };
         let host = if local.ip().is_unspecified() { "localhost".to_string() } else { local.ip().to_string() };
         let host = if local.is_ipv6() && host != "localhost" { format!("[{host}]") } else { host };
@@ -479,7 +479,7 @@ impl Viewer {
         let tasks = {
             let _guard = runtime.enter();
             let listener = tokio::net::TcpListener::from_std(std_listener)
-                .map_err(|error| ViewerError::Bind { addr: addr.to_string(), error })?;
+                .map_err(|source| ViewerError::Bind { addr: addr.to_string(), source })?;
             vec![
                 runtime.spawn(server::serve(Arc::clone(&shared), listener, tls, Arc::clone(&stop))),
                 runtime.spawn(server::encode_images(Arc::clone(&shared), opts.image_capacity)),

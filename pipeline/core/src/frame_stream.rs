@@ -46,7 +46,7 @@ pub const MAX_SIDE: u32 = 4096;
 #[derive(Debug, thiserror::Error)]
 pub enum StreamError {
     /// Reading failed.
-    #[error(transparent)]
+    #[error("{0}")]
     Io(#[from] io::Error),
     /// The bytes are not a frame stream, or a field is out of range.
     #[error("not a valid frame stream: {0}")]

@@ -29,12 +29,12 @@ pub enum PipelineError {
     #[error(transparent)]
     Stage(#[from] StageError),
     /// A thread could not be spawned.
-    #[error("cannot start thread {name}: {error}")]
+    #[error("cannot start thread {name}: {source}")]
     Spawn {
         /// Thread name.
         name: String,
-        /// The OS error (in the message, not a separate cause, so it is said once).
-        error: std::io::Error,
+        /// The OS error.
+        source: std::io::Error,
     },
     /// The pipeline was configured inconsistently.
     #[error("{0}")]
@@ -182,7 +182,7 @@ impl PipelineBuilder {
         let handle = std::thread::Builder::new()
             .name("source".into())
             .spawn(move || run_source(source, tx, ctx))
-            .map_err(|error| PipelineError::Spawn { name: "source".into(), error })?;
+            .map_err(|source| PipelineError::Spawn { name: "source".into(), source })?;
         threads.push(handle);
 
         Ok(RunningPipeline {
@@ -227,7 +227,7 @@ fn spawn_stages(
             .spawn(move || {
                 run_stage(&mut *stage, &stats, rx, tx, sink.as_mut(), &completed);
             })
-            .map_err(|error| PipelineError::Spawn { name, error })?;
+            .map_err(|source| PipelineError::Spawn { name, source })?;
         threads.push(handle);
     }
     Ok(threads)

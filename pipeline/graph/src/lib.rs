@@ -61,7 +61,7 @@ pub enum GraphError {
     Depth(#[from] DepthError),
     /// The super-resolution network of `enhancer.model` did not load.
     #[error("enhancer.model: {0}")]
-    SrModel(models::ModelError),
+    SrModel(#[source] models::ModelError),
     /// The super-resolution network upscales by another factor than `enhancer.scale`.
     #[error("enhancer.model {} upscales x{model_scale}, but enhancer.scale = {configured}", file.display())]
     SrScale {
@@ -166,7 +166,7 @@ pub fn standard_pipeline(cfg: &config::Config, source: Box<dyn FrameSource>) -> 
         let refiner: Option<Box<dyn endo_map::TextureRefiner>> =
             if cfg.sr_in_background() { Some(Box::new(SrTextures(load_sr(cfg)?))) } else { None };
         let (stage, handle) = endo_map::mapper(cfg, w, h, scale, w as usize * h as usize, Some(load), refiner)
-            .map_err(|error| PipelineError::Spawn { name: "mapper".into(), error })?;
+            .map_err(|source| PipelineError::Spawn { name: "mapper".into(), source })?;
         b = b.stage("map", rings.map.capacity, rings.map.when_full, Box::new(stage));
         mapping = Some(handle);
     }

@@ -37,7 +37,7 @@ pub enum AtlasError {
     TooLarge(u32, u32),
     /// The encoder failed.
     #[error("cannot encode the atlas as JPEG: {0}")]
-    Jpeg(jpeg_encoder::EncodingError),
+    Jpeg(#[from] jpeg_encoder::EncodingError),
 }
 
 /// The image format of an atlas.
@@ -354,7 +354,7 @@ pub fn encode_jpeg(rgb: &[u8], width: u32, height: u32, quality: u8) -> Result<V
     let mut out = Vec::with_capacity(rgb.len() / 8);
     let mut e = jpeg_encoder::Encoder::new(&mut out, quality.clamp(1, 100));
     e.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_2_0);
-    e.encode(rgb, w, h, jpeg_encoder::ColorType::Rgb).map_err(AtlasError::Jpeg)?;
+    e.encode(rgb, w, h, jpeg_encoder::ColorType::Rgb)?;
     Ok(out)
 }
 

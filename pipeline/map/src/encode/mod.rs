@@ -29,12 +29,12 @@ pub enum EncodeError {
     #[error("cannot encode glTF JSON: {0}")]
     Json(String),
     /// Writing failed.
-    #[error("cannot write {file}: {error}")]
+    #[error("cannot write {file}: {source}")]
     Io {
         /// The file.
         file: String,
-        /// The OS error (in the message, not a separate cause, so it is said once).
-        error: std::io::Error,
+        /// The OS error.
+        source: std::io::Error,
     },
     /// A GLB could not be read.
     #[error("not a valid endo-edge GLB: {0}")]
@@ -64,7 +64,7 @@ pub struct ChunkMeta {
 
 /// Writes `mesh` to `path`: GLB for `.glb`, PLY otherwise.
 pub fn write_file(path: &std::path::Path, chunks: &[(ChunkMeta, &Mesh)]) -> Result<(), EncodeError> {
-    let io = |error| EncodeError::Io { file: path.display().to_string(), error };
+    let io = |source| EncodeError::Io { file: path.display().to_string(), source };
     let is_glb = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb"));
     if is_glb {
         let bytes = glb(chunks)?;
