@@ -358,6 +358,7 @@ mod tests {
         load.record(Duration::from_millis(50));
         let (mut stage, handle) = mapper(&cfg, 64, 48, 1, 0, Some(Arc::clone(&load)), None).expect("mapper starts");
         let counters = handle.counters();
+        let handed = Instant::now();
         stage.process(&mut keyframe_frame(40.0)).expect("handed over");
         std::thread::sleep(Duration::from_millis(150));
         assert_eq!(counters.fused.load(Ordering::Relaxed), 0, "nothing fused while tracking is slow");
@@ -365,15 +366,20 @@ mod tests {
         for _ in 0..8 {
             load.record(Duration::from_millis(5));
         }
-        let t = Instant::now();
-        while counters.fused.load(Ordering::Relaxed) == 0 && t.elapsed() < Duration::from_secs(5) {
+        let sped_up = Instant::now();
+        while counters.fused.load(Ordering::Relaxed) == 0 && sped_up.elapsed() < Duration::from_secs(5) {
             std::thread::sleep(Duration::from_millis(5));
         }
+        let window_ms = handed.elapsed().as_secs_f64() * 1e3;
         drop(stage);
         let state = handle.join().expect("stops");
         assert_eq!(state.report.fused, 1);
         assert_eq!(state.report.yielded, 1);
-        assert!(state.report.yielded_ms >= 150.0 && state.report.yielded_ms < 1100.0, "{}", state.report.yielded_ms);
+        // The wait is counted, and lies inside the window the test watched. Its length has
+        // no lower bound worth asserting: on a loaded machine the worker may take the
+        // keyframe late in the 150 ms, and nothing fused in them is what matters.
+        let waited = state.report.yielded_ms;
+        assert!(waited > 0.0 && waited <= window_ms + 1.0, "waited {waited} ms in a {window_ms} ms window");
 
         // In lockstep, or with the level at 0, fusion never waits.
         for (lockstep, level) in [(true, 30.0), (false, 0.0)] {
