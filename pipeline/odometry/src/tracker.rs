@@ -642,9 +642,11 @@ impl Tracker {
         self.kf.base_inliers = 0;
         self.kf.scale = self.cur_scale;
         // The median depth of its keypoints, the scale of the parallax a move from it gives
-        // (`max_baseline_ratio`), in the units its points are in.
+        // (`max_baseline_ratio`, when that rule is on), in the units its points are in.
         self.depths.clear();
-        self.depths.extend(self.cur.pts.iter().map(|p| p.z).filter(|z| z.is_finite() && *z > 0.0));
+        if self.cfg.keyframe.max_baseline_ratio > 0.0 {
+            self.depths.extend(self.cur.pts.iter().map(|p| p.z).filter(|z| z.is_finite() && *z > 0.0));
+        }
         self.kf.median_depth = if self.depths.is_empty() {
             f64::NAN
         } else {
