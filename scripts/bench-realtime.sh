@@ -25,6 +25,8 @@
 #   file and with the configured one in turn, twice each (the summary lines print both's depth
 #   stage times). BASELINE_TEXTURE=vertex-colours does the same for the chunks' texture: R with
 #   that `mesh.texture` and with the configured one (atlas) in turn, twice each.
+# On a slower machine than this one, emulated (BENCHMARKS.md, "On an emulated slow box"):
+#   python3 scripts/slow_box.py --speed 0.56 -- scripts/bench-realtime.sh 30
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-30}
