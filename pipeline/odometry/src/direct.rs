@@ -387,6 +387,9 @@ pub struct DirectAligner {
     points: Vec<RefPoint>,
     starts: [usize; MAX_LEVELS + 1],
     has_reference: bool,
+    /// The median depth of the keyframe's points, in their units: a step of the translation
+    /// is small or not against it (the depth's scale may be anything).
+    median_z: f64,
     residuals: Vec<f64>,
 }
 
@@ -412,7 +415,8 @@ impl DirectAligner {
             points: Vec::with_capacity(n),
             starts: [0; MAX_LEVELS + 1],
             has_reference: false,
-            residuals: Vec::with_capacity(params.max_points.max(1)),
+            median_z: f64::NAN,
+            residuals: Vec::with_capacity(n),
         }
     }
 
@@ -472,6 +476,14 @@ impl DirectAligner {
         for li in self.kf.n..MAX_LEVELS {
             self.starts[li + 1] = self.points.len();
         }
+        self.residuals.clear();
+        self.residuals.extend(self.points.iter().map(|p| p.x.z));
+        self.median_z = if self.residuals.is_empty() {
+            f64::NAN
+        } else {
+            let mid = self.residuals.len() / 2;
+            *self.residuals.select_nth_unstable_by(mid, f64::total_cmp).1
+        };
         self.has_reference = self.kf.n > 0;
     }
 
@@ -605,8 +617,11 @@ impl DirectAligner {
                 let (mut h2, mut g2) = (Mat8::zeros(), Vec8::zeros());
                 let (c2, n2, s2) = self.evaluate(li, cam, &t2, a2, b2, sigma, Some((&mut h2, &mut g2)));
                 if n2 >= n / 2 && c2 <= cost {
-                    // Steps below a thousandth of a degree and a micrometre end the level.
-                    converged = w.norm() < 1e-6 && step.fixed_rows::<3>(3).norm() < 1e-5;
+                    // Steps below a hundredth of a degree and 1/6000 of the keyframe's median
+                    // depth (10 µm at 60 mm) end the level: under a tenth of a pixel at 640
+                    // pixels across, whatever the depth's scale.
+                    converged = w.norm() < 1e-2_f64.to_radians()
+                        && step.fixed_rows::<3>(3).norm() < self.median_z / 6000.0;
                     // The noise level follows the residuals; the cost the next step must beat
                     // is this pose's at the new level (from the residuals just computed).
                     sigma = s2;
