@@ -620,8 +620,8 @@ impl DirectAligner {
                     // Steps below a hundredth of a degree and 1/6000 of the keyframe's median
                     // depth (10 µm at 60 mm) end the level: under a tenth of a pixel at 640
                     // pixels across, whatever the depth's scale.
-                    converged = w.norm() < 1e-2_f64.to_radians()
-                        && step.fixed_rows::<3>(3).norm() < self.median_z / 6000.0;
+                    converged =
+                        w.norm() < 1e-2_f64.to_radians() && step.fixed_rows::<3>(3).norm() < self.median_z / 6000.0;
                     // The noise level follows the residuals; the cost the next step must beat
                     // is this pose's at the new level (from the residuals just computed).
                     sigma = s2;
