@@ -76,12 +76,19 @@ def residuals(p, rays, z, ref, target, target_inside, valid, k):
     return np.where(ok, map_coordinates(target, [v, u], order=1, mode="nearest") - ref, 0.0)
 
 
-def pair_errors(fa: Path, fb: Path, depth: np.ndarray, b_from_a: np.ndarray, k, width: int) -> dict | None:
+def pair_errors(fa: Path, fb: Path, depth: np.ndarray, b_from_a: np.ndarray, k, width: int,
+                far: tuple[Path, np.ndarray] | None = None) -> dict | None:
     """The mean texture error of frame `fb` warped onto frame `fa`: unwarped; through `depth`
     (z-depth of `fa` in mm, 0 = none, any size) and through a constant depth, each at the pose
     `b_from_a` (4×4, mm) and at the pose fitted from it; and through the best tilted plane at
     its fitted pose. `k` = (fx, fy, cx, cy) at the analysed size. None when fewer than 100
-    pixels can be compared."""
+    pixels can be compared.
+
+    With `far` = (frame `fc`, `c_from_a`), the plane is also held to a second pair, `fc` onto
+    `fa`: the tilt fitted on the first pair is kept and only the pose is fitted, beside a
+    constant depth at its fitted pose on that pair. Its tilt has two parameters the constant
+    lacks, fitted on the pair it is scored on; a tilt that is the scene's also helps on another
+    pair, freedom does not."""
     (inside, ref), (target_inside, target) = texture(fa, width), texture(fb, width)
     target_inside = target_inside.astype(np.uint8)
     h, w = ref.shape
@@ -114,6 +121,15 @@ def pair_errors(fa: Path, fb: Path, depth: np.ndarray, b_from_a: np.ndarray, k, 
 
     fit = least_squares(plane, np.r_[p0, 0.0, 0.0], loss="soft_l1", f_scale=5.0, diff_step=1e-4, max_nfev=80)
     row["plane, fitted pose"] = np.abs(plane(fit.x)).sum() / n
+    if far is not None:
+        far_inside, far_target = texture(far[0], width)
+        far_inside = far_inside.astype(np.uint8)
+        q0 = np.r_[Rotation.from_matrix(far[1][:3, :3]).as_rotvec(), far[1][:3, 3]]
+        tilt = 1.0 / np.maximum(inv0 + fit.x[6] * rays[:, 0] + fit.x[7] * rays[:, 1], 1e-6)
+        for name, zz in (("constant, far pair", np.full_like(z, 1.0 / inv0)), ("near pair's plane, far pair", tilt)):
+            args = (rays, zz, refv, far_target, far_inside, valid, k)
+            f2 = least_squares(residuals, q0, args=args, loss="soft_l1", f_scale=5.0, diff_step=1e-4, max_nfev=60)
+            row[name] = np.abs(residuals(f2.x, *args)).sum() / n
     return row
 
 
@@ -132,6 +148,9 @@ def main() -> None:
     ap.add_argument("--step", type=int, default=10, help="every this many frames starts a pair")
     ap.add_argument("--width", type=int, default=480, help="analyse wider frames at this width")
     ap.add_argument("--depth-unit-mm", type=float, default=0.01)
+    ap.add_argument("--plane-check", action="store_true",
+                    help="also hold each pair's fitted plane to the pair twice as far apart (its pose fitted, "
+                         "the tilt kept): does the tilt the plane finds transfer, as the scene's would?")
     a = ap.parse_args()
 
     frames = sorted(p for p in a.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -149,15 +168,22 @@ def main() -> None:
         k = (f, f, (full_w * s - 1) / 2, (full_h * s - 1) / 2)
 
     rows = []
-    for i in range(0, len(frames) - a.gap, a.step):
+    reach = 2 * a.gap if a.plane_check else a.gap
+    for i in range(0, len(frames) - reach, a.step):
         fa, fb = frames[i], frames[i + a.gap]
         if fa.stem not in poses or fb.stem not in poses:
             continue
+        far = None
+        if a.plane_check:
+            fc = frames[i + 2 * a.gap]
+            if fc.stem not in poses:
+                continue
+            far = (fc, np.linalg.inv(poses[fc.stem]) @ poses[fa.stem])
         dpath = a.depth / f"{fa.stem}.png"
         if not dpath.is_file():
             sys.exit(f"--depth {a.depth}: no {dpath.name} for frame {fa.name}")
         depth = np.asarray(Image.open(dpath), dtype=np.float64) * a.depth_unit_mm
-        row = pair_errors(fa, fb, depth, np.linalg.inv(poses[fb.stem]) @ poses[fa.stem], k, a.width)
+        row = pair_errors(fa, fb, depth, np.linalg.inv(poses[fb.stem]) @ poses[fa.stem], k, a.width, far)
         if row is None:
             continue
         rows.append(row)
@@ -170,6 +196,10 @@ def main() -> None:
     d, c = mean["depth, fitted pose"], mean["constant, fitted pose"]
     print(f"fitted poses: the depth's error is {100 * d / c:.1f}% of the constant's, the best plane's "
           f"{100 * mean['plane, fitted pose'] / c:.1f}%")
+    if a.plane_check:
+        held = 100 * mean["near pair's plane, far pair"] / mean["constant, far pair"]
+        print(f"the plane held to the pair {2 * a.gap} frames apart (tilt from the {a.gap}-frame pair, pose fitted): "
+              f"{held:.1f}% of the constant's there")
 
 
 if __name__ == "__main__":

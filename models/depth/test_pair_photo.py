@@ -105,3 +105,21 @@ def test_a_missing_depth_map_is_an_error_naming_it(tmp_path, capsys):
         assert "0000.png" in str(exit.code) and "--depth" in str(exit.code), exit.code
     else:
         raise AssertionError("no error for a missing depth map")
+
+
+def test_a_tilt_that_is_the_scene_s_holds_on_the_next_pair(tmp_path):
+    # Three views of the tilted wall: the plane fitted on the first pair is held to the second.
+    poses = [pose([0, 0, 0], [0, 0, 0]), pose([0.8, -1.5, 0.5], [3.0, 1.0, 2.0]), pose([1.6, -3.0, 1.0], [6.0, 2.0, 4.0])]
+    paths = []
+    for i, p in enumerate(poses):
+        img, depth = render(p)
+        if i == 0:
+            depth_a = depth
+        paths.append(tmp_path / f"{i}.png")
+        Image.fromarray(np.stack([img] * 3, -1)).save(paths[-1])
+    rel = [np.linalg.inv(p) @ poses[0] for p in poses]
+    e = pair_photo.pair_errors(paths[0], paths[1], depth_a, rel[1], K, 0, far=(paths[2], rel[2]))
+    # The wall's tilt is real: fitted on one pair, it warps the other better than a constant.
+    assert e["near pair's plane, far pair"] < 0.9 * e["constant, far pair"], e
+    # Without the far frame the row has no such entries.
+    assert "constant, far pair" not in pair_photo.pair_errors(paths[0], paths[1], depth_a, rel[1], K, 0)
