@@ -5,10 +5,11 @@
 #        (I): frame rate, late, dropped, tracking p50/p99, capture -> end of pipeline p50/p99.
 #   M.   the mapper at full load (fast-pan profile, a keyframe every few frames) beside
 #        tracking: the same run with the map off, on with the background threads at the
-#        real-time path's priority (background_nice = 0), on at the default (10), and on with
-#        vertex colours only (mesh.texture = "vertex-colours"), twice each in turn, 20 s each:
-#        tracking p99 and its ratio to the map-off run's; keyframe -> chunks with and without
-#        texture atlases.
+#        real-time path's priority (background_nice = 0), on with the mapper at nice 10
+#        (keyframe_priority = "nice"), on at the default (the mapper under SCHED_IDLE), and on
+#        with vertex colours only (mesh.texture = "vertex-colours"), M_REPS times (default twice) in turn, 20 s
+#        each: tracking p99 and its ratio to the map-off run's; keyframe -> chunks with and
+#        without texture atlases.
 #   R.   no simulator on the cores: 20 s of the slow survey exported as PNG frames
 #        (`sim-export`), replayed in real time at 30 fps, looping, for 60 s with the learned
 #        depth network, bicubic keyframes and the map: frame rate, late, dropped, tracking and
@@ -18,7 +19,8 @@
 # OpenCV in $PYTHON (default target/bench-venv/bin/python, made here from the pins of
 # models/requirements.txt: numpy and opencv-python-headless only).
 # Usage: scripts/bench-realtime.sh [S]
-#   RUNS=R (any of S, I, M, R; default SIMR) picks the runs. BASELINE=PATH, another build of
+#   RUNS=R (any of S, I, M, R; default SIMR) picks the runs; M_REPS=N (1 to 9, default 2) how
+#   many times M's five runs go in turn. BASELINE=PATH, another build of
 #   endo-edge (an earlier commit's), runs R with it and with this build in turn, twice each, so a
 #   change to the real-time path is measured against its baseline in the same command.
 #   BASELINE_MODEL=FILE.onnx, another depth network, does the same for the network: R with that
@@ -34,6 +36,11 @@ runs=${RUNS:-SIMR}
 baseline=${BASELINE:-}
 baseline_model=${BASELINE_MODEL:-}
 baseline_texture=${BASELINE_TEXTURE:-}
+m_reps=${M_REPS:-2}
+case "$m_reps" in
+[1-9]) ;;
+*) echo "M_REPS=$m_reps: 1 to 9" >&2; exit 2 ;;
+esac
 given=0
 for b in "$baseline" "$baseline_model" "$baseline_texture"; do [ -z "$b" ] || given=$((given + 1)); done
 if [ "$given" -gt 1 ]; then
@@ -106,6 +113,8 @@ if [[ $runs == *M* ]]; then
 sed 's/^profile = "slow-survey"/profile = "fast-pan"/' config/sim.toml >"$tmp/on10.toml"
 grep -q '^background_nice = 10' "$tmp/on10.toml"
 sed 's/^background_nice = 10/background_nice = 0/' "$tmp/on10.toml" >"$tmp/on0.toml"
+grep -q '^keyframe_priority = "idle"' "$tmp/on10.toml"
+sed 's/^keyframe_priority = "idle"/keyframe_priority = "nice"/' "$tmp/on10.toml" >"$tmp/nice.toml"
 grep -q '^texture = "atlas"' "$tmp/on10.toml"
 sed 's/^texture = "atlas"/texture = "vertex-colours"/' "$tmp/on10.toml" >"$tmp/vc.toml"
 python3 - "$tmp/on10.toml" "$tmp/off.toml" <<'PY'
@@ -114,20 +123,21 @@ s = open(sys.argv[1]).read()
 i = s.index("[map]"); j = s.index("enabled", i); k = s.index("\n", j)
 open(sys.argv[2], "w").write(s[:j] + "enabled = false" + s[k:])
 PY
-for rep in 1 2; do
-    for c in off on0 on10 vc; do
+for rep in $(seq 1 "$m_reps"); do
+    for c in off on0 nice on10 vc; do
         RUST_LOG=warn "$bin" run --config "$tmp/$c.toml" --seconds 20 --stats-json "$tmp/M-$c-$rep.json" >/dev/null 2>&1
     done
 done
-python3 - "$tmp" <<'PY'
+python3 - "$tmp" "$m_reps" <<'PY'
 import json, sys
 tmp = sys.argv[1]
 p99 = lambda f: {x["name"]: x for x in json.load(open(f))["stages"]}["track"]["latency_us"]["p99"] / 1e3
-for rep in (1, 2):
+for rep in range(1, int(sys.argv[2]) + 1):
     off = p99(f"{tmp}/M-off-{rep}.json")
-    on0 = p99(f"{tmp}/M-on0-{rep}.json"); on10 = p99(f"{tmp}/M-on10-{rep}.json")
+    on0 = p99(f"{tmp}/M-on0-{rep}.json"); nice = p99(f"{tmp}/M-nice-{rep}.json"); on10 = p99(f"{tmp}/M-on10-{rep}.json")
     print(f"run M{rep} (fast-pan, 20 s): tracking p99 map off {off:.2f} ms; map on, background at the same priority "
-          f"{on0:.2f} ms ({on0 / off:.2f}x); map on, background 10 nice levels lower {on10:.2f} ms ({on10 / off:.2f}x)")
+          f"{on0:.2f} ms ({on0 / off:.2f}x); map on, background 10 nice levels lower, mapper too {nice:.2f} ms "
+          f"({nice / off:.2f}x); map on, mapper under SCHED_IDLE (the default) {on10:.2f} ms ({on10 / off:.2f}x)")
     m = lambda c: json.load(open(f"{tmp}/M-{c}-{rep}.json"))["map"]
     vc = p99(f"{tmp}/M-vc-{rep}.json")
     print(f"run M{rep} chunks: texture atlases (default) tracking p99 {on10:.2f} ms, keyframe -> chunks p50 "

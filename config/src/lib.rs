@@ -287,6 +287,11 @@ mod tests {
         assert!(e.contains("`mesh.atlas_quality` = 101"), "{e}");
         let e = err("[mesh]\ntexture = \"png\"\n");
         assert!(e.contains("`mesh.texture`") && e.contains("vertex-colours"), "{e}");
+        let e = err("[pipeline]\nkeyframe_priority = \"low\"\n");
+        assert!(e.contains("`pipeline.keyframe_priority`") && e.contains("idle") && e.contains("nice"), "{e}");
+        let cfg = Config::from_toml_str("t.toml", "[pipeline]\nkeyframe_priority = \"nice\"\n").expect("valid");
+        assert_eq!(cfg.pipeline.keyframe_priority, KeyframePriority::Nice);
+        assert_eq!(Config::default().pipeline.keyframe_priority, KeyframePriority::Idle);
     }
 
     #[test]

@@ -128,7 +128,13 @@ pub fn stats_json(
         let (lowered, failed) = endo_core::priority::background_threads();
         obj.insert(
             "background_threads".into(),
-            serde_json::json!({ "nice": endo_core::priority::background_nice(), "lowered": lowered, "failed": failed }),
+            serde_json::json!({
+                "nice": endo_core::priority::background_nice(),
+                "keyframe_work": if endo_core::priority::keyframe_idle() { "idle" } else { "nice" },
+                "lowered": lowered,
+                "idle": endo_core::priority::idle_threads(),
+                "failed": failed,
+            }),
         );
     }
     Ok(value)

@@ -89,14 +89,34 @@ pub struct PipelineConfig {
     /// lower their scheduling priority below the real-time path's
     /// (Linux nice levels), 0 to 19; 0 = the same priority. Default 10.
     pub background_nice: u8,
+    /// How the keyframe work (the mapper and the OmDF-SR texture refiner) is scheduled when
+    /// `background_nice` is above 0. Default `idle`.
+    pub keyframe_priority: KeyframePriority,
     /// The rings between stages.
     pub rings: RingsConfig,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        Self { pool_frames: 16, lockstep: false, background_nice: 10, rings: RingsConfig::default() }
+        Self {
+            pool_frames: 16,
+            lockstep: false,
+            background_nice: 10,
+            keyframe_priority: KeyframePriority::Idle,
+            rings: RingsConfig::default(),
+        }
     }
+}
+
+/// `pipeline.keyframe_priority`: how the mapper and the texture refiner are scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum KeyframePriority {
+    /// Linux's `SCHED_IDLE`: a core runs them only when no other thread wants it, and a frame
+    /// thread that wakes takes the core from them at once (on other systems: nice 19).
+    Idle,
+    /// Nice levels: the mapper at `background_nice`, the refiner at 19.
+    Nice,
 }
 
 /// How the circular field of view is found.

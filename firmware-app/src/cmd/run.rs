@@ -286,6 +286,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     let cfg = configure(&args)?;
     // Before any thread starts: the background threads lower their own priority from this.
     endo_core::priority::set_background_nice(cfg.pipeline.background_nice);
+    endo_core::priority::set_keyframe_idle(cfg.pipeline.keyframe_priority == config::KeyframePriority::Idle);
     let stop = super::stop_on_signal()?;
     let source = make_source(&cfg, &stop)?;
     let mut cfg = cfg;

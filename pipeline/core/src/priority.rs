@@ -12,17 +12,33 @@
 //! as the real-time path). Raising a nice value needs no privilege; lowering it again would,
 //! which is why the real-time path is left alone rather than raised. Elsewhere nothing changes.
 //!
-//! The level is one setting for the process, set once by the binary before it starts threads
-//! ([`set_background_nice`]); each background thread calls [`enter_background`] first thing.
+//! Below the background class is the **keyframe work**: the mapper (fusion, meshing, texture
+//! atlases: bursts of tens of milliseconds per keyframe) and the OmDF-SR texture refiner. By
+//! default (`pipeline.keyframe_priority = "idle"`) they run under Linux's `SCHED_IDLE` policy
+//! ([`enter_keyframe_work`]). A nice value only shrinks a thread's share: a nice-10 thread that
+//! holds a core when a frame thread wakes may keep it for the rest of its slice, and the frames
+//! saw that as tracking p99 well above the map-off run. A `SCHED_IDLE` thread is preempted by any
+//! waking normal thread at once and runs only on a core nothing else wants. Entering it needs no
+//! privilege. The cost: on a machine the real-time path keeps saturated, the keyframe work gets
+//! almost nothing (keyframes wait in the mapper's inbox and, once it is full, are skipped and
+//! counted), which is the order the appliance wants. With `keyframe_priority = "nice"` the
+//! mapper takes the background class's nice value and the refiner nice 19, as before; where
+//! `SCHED_IDLE` is refused (or off Linux), nice 19 is used and the refusal logged.
+//!
+//! The levels are one setting for the process, set once by the binary before it starts threads
+//! ([`set_background_nice`], [`set_keyframe_idle`]); each background thread calls
+//! [`enter_background`] (or [`enter_keyframe_work`]) first thing.
 
-use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU32, AtomicU64, Ordering};
 use std::time::Duration;
 
 /// Highest nice value the kernel accepts.
 pub const MAX_NICE: u8 = 19;
 
 static BACKGROUND_NICE: AtomicU8 = AtomicU8::new(0);
+static KEYFRAME_IDLE: AtomicBool = AtomicBool::new(true);
 static LOWERED: AtomicU64 = AtomicU64::new(0);
+static IDLE: AtomicU64 = AtomicU64::new(0);
 static FAILED: AtomicU64 = AtomicU64::new(0);
 
 /// Sets how much background threads lower their priority (clamped to [`MAX_NICE`]); applies to
@@ -36,9 +52,25 @@ pub fn background_nice() -> u8 {
     BACKGROUND_NICE.load(Ordering::Relaxed)
 }
 
+/// Whether keyframe work enters `SCHED_IDLE` (true, the default) or takes nice levels; applies
+/// to threads that call [`enter_keyframe_work`] from now on.
+pub fn set_keyframe_idle(idle: bool) {
+    KEYFRAME_IDLE.store(idle, Ordering::Relaxed);
+}
+
+/// The choice set by [`set_keyframe_idle`].
+pub fn keyframe_idle() -> bool {
+    KEYFRAME_IDLE.load(Ordering::Relaxed)
+}
+
 /// Threads that lowered their priority, and threads that could not (their warning was logged).
 pub fn background_threads() -> (u64, u64) {
     (LOWERED.load(Ordering::Relaxed), FAILED.load(Ordering::Relaxed))
+}
+
+/// Of [`background_threads`]' lowered threads, those that run under `SCHED_IDLE`.
+pub fn idle_threads() -> u64 {
+    IDLE.load(Ordering::Relaxed)
 }
 
 /// Moves the calling thread to the background class (see the module documentation). Never
@@ -51,14 +83,62 @@ pub fn enter_background(what: &str) {
     }
 }
 
-/// Moves the calling thread below the background class, to the lowest priority there is
-/// ([`MAX_NICE`]), for work that should only take what nothing else wants (the keyframe
-/// texture refiner: a second of network per keyframe that must not slow the mapper or a
-/// frame). With `pipeline.background_nice = 0` nothing changes, as for [`enter_background`].
-pub fn enter_idle(what: &str) {
-    if background_nice() > 0 {
-        lower_counted(what, MAX_NICE);
+/// Moves the calling thread to the keyframe work's class (see the module documentation):
+/// `SCHED_IDLE`, or with [`set_keyframe_idle`]`(false)` the background class's nice value
+/// (`lowest = false`, the mapper) or the lowest there is, [`MAX_NICE`] (`lowest = true`, the
+/// texture refiner: a second of network per keyframe that must not slow the mapper). With
+/// `pipeline.background_nice = 0` nothing changes, as for [`enter_background`].
+pub fn enter_keyframe_work(what: &str, lowest: bool) {
+    let nice = background_nice();
+    if nice == 0 {
+        return;
     }
+    if keyframe_idle() {
+        match enter_sched_idle() {
+            Ok(()) => {
+                LOWERED.fetch_add(1, Ordering::Relaxed);
+                IDLE.fetch_add(1, Ordering::Relaxed);
+                return;
+            }
+            Err(e) => tracing::warn!(thread = what, "cannot enter SCHED_IDLE, using nice {MAX_NICE}: {e}"),
+        }
+        lower_counted(what, MAX_NICE);
+    } else {
+        lower_counted(what, if lowest { MAX_NICE } else { nice });
+    }
+}
+
+/// Puts the calling thread under `SCHED_IDLE`.
+#[cfg(target_os = "linux")]
+fn enter_sched_idle() -> Result<(), String> {
+    use thread_priority::unix::{NormalThreadSchedulePolicy, ThreadSchedulePolicy, thread_native_id};
+    let set = thread_priority::unix::set_thread_priority_and_policy(
+        thread_native_id(),
+        thread_priority::ThreadPriority::Min,
+        ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle),
+    );
+    // After the policy the crate also sets the nice value to 0, which a process already started
+    // at a higher one may not do; `SCHED_IDLE` ignores nice, so the policy is what counts.
+    if this_thread_is_idle() {
+        Ok(())
+    } else {
+        Err(set.err().map_or_else(|| "the policy did not change".to_owned(), |e| e.to_string()))
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn enter_sched_idle() -> Result<(), String> {
+    Err("SCHED_IDLE is a Linux policy".to_owned())
+}
+
+/// Whether the calling thread runs under `SCHED_IDLE` (Linux).
+#[cfg(target_os = "linux")]
+pub fn this_thread_is_idle() -> bool {
+    use thread_priority::unix::{NormalThreadSchedulePolicy, ThreadSchedulePolicy};
+    matches!(
+        thread_priority::unix::thread_schedule_policy(),
+        Ok(ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle))
+    )
 }
 
 /// Lowers the calling thread's priority by `by`; counted, and logged when refused.
@@ -144,28 +224,73 @@ mod load_tests {
 mod tests {
     use super::*;
 
+    // One test, because the settings are the process's.
     #[test]
-    fn a_background_thread_is_nicer_and_the_others_are_not() {
+    fn background_and_keyframe_threads_lower_themselves_and_the_others_do_not() {
         set_background_nice(7);
+        set_keyframe_idle(false);
         let main_before = this_thread_nice().expect("nice of this thread");
-        let (bg, idle, other) = std::thread::scope(|s| {
+        let (bg, mapper, refiner, other) = std::thread::scope(|s| {
             let bg = s.spawn(|| {
                 let before = this_thread_nice().expect("nice");
                 enter_background("test");
-                (before, this_thread_nice().expect("nice"))
+                (before, this_thread_nice().expect("nice"), this_thread_is_idle())
             });
-            let idle = s.spawn(|| {
-                enter_idle("test");
-                this_thread_nice().expect("nice")
+            let mapper = s.spawn(|| {
+                let before = this_thread_nice().expect("nice");
+                enter_keyframe_work("test", false);
+                (before, this_thread_nice().expect("nice"), this_thread_is_idle())
+            });
+            let refiner = s.spawn(|| {
+                enter_keyframe_work("test", true);
+                (this_thread_nice().expect("nice"), this_thread_is_idle())
             });
             let other = s.spawn(|| this_thread_nice().expect("nice"));
-            (bg.join().expect("thread"), idle.join().expect("thread"), other.join().expect("thread"))
+            (
+                bg.join().expect("thread"),
+                mapper.join().expect("thread"),
+                refiner.join().expect("thread"),
+                other.join().expect("thread"),
+            )
         });
         assert_eq!(bg.1, (bg.0 + 7).min(19), "the background thread lowered its own priority");
-        assert_eq!(idle, 19, "the idle thread went to the lowest priority");
+        assert!(!bg.2, "a background thread stays under the normal policy");
+        assert_eq!(mapper.1, (mapper.0 + 7).min(19), "with nice levels the mapper takes the background level");
+        assert!(!mapper.2);
+        assert_eq!(refiner, (19, false), "with nice levels the refiner goes to the lowest priority");
         assert_eq!(other, main_before, "a thread that did not ask keeps the process's priority");
-        assert_eq!(this_thread_nice().expect("nice"), main_before, "the calling thread is untouched");
-        assert!(background_threads().0 >= 1);
+
+        set_keyframe_idle(true);
+        let idle_before = idle_threads();
+        let (mapper, refiner, other) = std::thread::scope(|s| {
+            let mapper = s.spawn(|| {
+                enter_keyframe_work("test", false);
+                this_thread_is_idle()
+            });
+            let refiner = s.spawn(|| {
+                enter_keyframe_work("test", true);
+                this_thread_is_idle()
+            });
+            let other = s.spawn(this_thread_is_idle);
+            (mapper.join().expect("thread"), refiner.join().expect("thread"), other.join().expect("thread"))
+        });
+        assert!(mapper && refiner, "keyframe work runs under SCHED_IDLE by default");
+        assert!(!other, "a thread that did not ask keeps the normal policy");
+        assert_eq!(idle_threads() - idle_before, 2);
+
         set_background_nice(0);
+        let untouched = std::thread::scope(|s| {
+            s.spawn(|| {
+                let before = this_thread_nice().expect("nice");
+                enter_keyframe_work("test", true);
+                (this_thread_nice().expect("nice") == before, this_thread_is_idle())
+            })
+            .join()
+            .expect("thread")
+        });
+        assert_eq!(untouched, (true, false), "background_nice = 0 leaves keyframe work alone too");
+        assert!(!this_thread_is_idle());
+        assert_eq!(this_thread_nice().expect("nice"), main_before, "the calling thread is untouched");
+        assert!(background_threads().0 >= 4);
     }
 }

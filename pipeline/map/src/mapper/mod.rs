@@ -223,7 +223,7 @@ pub fn mapper(
             let (j, wake, c, l) =
                 (Arc::clone(&jobs), parker.unparker().clone(), Arc::clone(&counters), Arc::clone(&latency));
             let thread = std::thread::Builder::new().name("enhancer".into()).spawn(move || {
-                endo_core::priority::enter_idle("enhancer");
+                endo_core::priority::enter_keyframe_work("enhancer", true);
                 refine::run_refiner(r, j, refiner_parker, wake, c, l);
             })?;
             refiner_thread = Some((thread, Arc::clone(&jobs)));
@@ -261,7 +261,7 @@ pub fn mapper(
         refiner_name,
     };
     let thread = std::thread::Builder::new().name("mapper".into()).spawn(move || {
-        endo_core::priority::enter_background("mapper");
+        endo_core::priority::enter_keyframe_work("mapper", false);
         worker.run(parker)
     })?;
     let camera = CameraModel::from_config(&cfg.camera);
