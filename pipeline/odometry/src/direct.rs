@@ -193,32 +193,38 @@ impl Level {
                 };
                 self.cols.clear();
                 self.cols.extend((0..w).map(|x| at(x, mw)));
-                for y in 0..h {
+                self.val.resize(w * h, 0.0);
+                let rows =
+                    self.val.chunks_exact_mut(w).zip(self.grey.chunks_exact(w).zip(self.bad.chunks_exact_mut(w)));
+                for (y, (val, (grey, bad))) in rows.enumerate() {
                     let (my0, my1, fy) = at(y, mh);
                     let (r0, r1) = (&m[my0 * mw..(my0 + 1) * mw], &m[my1 * mw..(my1 + 1) * mw]);
-                    let grey = &self.grey[y * w..(y + 1) * w];
-                    let bad = &mut self.bad[y * w..(y + 1) * w];
-                    for (&(mx0, mx1, fx), (&g, b)) in self.cols.iter().zip(grey.iter().zip(bad.iter_mut())) {
+                    for ((&(mx0, mx1, fx), v), (&g, b)) in
+                        self.cols.iter().zip(val).zip(grey.iter().zip(bad.iter_mut()))
+                    {
                         let (a, b2, c, d) = (r0[mx0], r0[mx1], r1[mx0], r1[mx1]);
                         let top = a + fx * (b2 - a);
                         let local = top + fy * (c + fx * (d - c) - top);
                         if a <= 1.0 || b2 <= 1.0 || c <= 1.0 || d <= 1.0 {
                             *b = true;
-                            self.val.push(0.0);
+                            *v = 0.0;
                         } else {
-                            self.val.push(100.0 * g / local);
+                            *v = 100.0 * g / local;
                         }
                     }
                 }
             }
         }
         if edge > 0 {
-            // A window cut by the image's edge is not the same patch of tissue in another frame.
-            for y in 0..h {
-                for x in 0..w {
-                    if x < edge || y < edge || x + edge >= w || y + edge >= h {
-                        self.bad[y * w + x] = true;
-                    }
+            // A window cut by the image's edge is not the same patch of tissue in another frame:
+            // the first and last `edge` rows, and the first and last `edge` pixels of the others.
+            for (y, row) in self.bad.chunks_exact_mut(w).enumerate() {
+                if y < edge || y + edge >= h {
+                    row.fill(true);
+                } else {
+                    let e = edge.min(w);
+                    row[..e].fill(true);
+                    row[w - e..].fill(true);
                 }
             }
         }
@@ -226,11 +232,17 @@ impl Level {
         self.gy.clear();
         self.gx.resize(w * h, 0.0);
         self.gy.resize(w * h, 0.0);
+        // Row by row on slices, so the loops carry no bounds checks and vectorise.
         for y in 1..h - 1 {
-            for x in 1..w - 1 {
-                let k = y * w + x;
-                self.gx[k] = 0.5 * (self.val[k + 1] - self.val[k - 1]);
-                self.gy[k] = 0.5 * (self.val[k + w] - self.val[k - w]);
+            let (up, mid, down) =
+                (&self.val[(y - 1) * w..y * w], &self.val[y * w..(y + 1) * w], &self.val[(y + 1) * w..(y + 2) * w]);
+            let gx = &mut self.gx[y * w + 1..(y + 1) * w - 1];
+            for (g, m) in gx.iter_mut().zip(mid.windows(3)) {
+                *g = 0.5 * (m[2] - m[0]);
+            }
+            let gy = &mut self.gy[y * w + 1..(y + 1) * w - 1];
+            for ((g, &u), &d) in gy.iter_mut().zip(&up[1..w - 1]).zip(&down[1..w - 1]) {
+                *g = 0.5 * (d - u);
             }
         }
     }
@@ -303,28 +315,38 @@ impl Pyramid {
         for y in 0..lh * f0 {
             let row = &gray[y * w..y * w + lw * f0];
             let out = (y / f0) * lw;
-            for (lx, block) in row.chunks_exact(f0).enumerate() {
-                let (mut sum, mut bad) = (0u32, false);
+            let (grey, bad) = (&mut l0.grey[out..out + lw], &mut l0.bad[out..out + lw]);
+            let unusable = |v: u8| v >= spec || v < dark;
+            if f0 == 2 {
+                // The usual case (640 pixels across, levels up to 480): pairs, without an inner loop.
+                for ((g, b), pair) in grey.iter_mut().zip(bad.iter_mut()).zip(row.chunks_exact(2)) {
+                    *g += (u32::from(pair[0]) + u32::from(pair[1])) as f32;
+                    *b |= unusable(pair[0]) | unusable(pair[1]);
+                }
+                continue;
+            }
+            for ((g, b), block) in grey.iter_mut().zip(bad.iter_mut()).zip(row.chunks_exact(f0)) {
+                let (mut sum, mut any) = (0u32, false);
                 for &v in block {
                     sum += u32::from(v);
-                    bad |= v >= spec || v < dark;
+                    any |= unusable(v);
                 }
-                l0.grey[out + lx] += sum as f32;
-                l0.bad[out + lx] |= bad;
+                *g += sum as f32;
+                *b |= any;
             }
         }
         let norm = 1.0 / (f0 * f0) as f32;
-        let px = (f0 * base) as f32;
-        let margin = 1.5 * px;
-        for ly in 0..lh {
-            for lx in 0..lw {
-                let k = ly * lw + lx;
-                l0.grey[k] *= norm;
-                if crop.radius > 0.0 {
-                    let (dx, dy) = ((lx as f32 + 0.5) * px - crop.cx, (ly as f32 + 0.5) * px - crop.cy);
-                    if (dx * dx + dy * dy).sqrt() > crop.radius - margin {
-                        l0.bad[k] = true;
-                    }
+        l0.grey.iter_mut().for_each(|g| *g *= norm);
+        if crop.radius > 0.0 {
+            // Outside the optics' circle, less a margin: compared squared, no root per pixel.
+            let px = (f0 * base) as f32;
+            let limit = crop.radius - 1.5 * px;
+            let limit2 = if limit > 0.0 { limit * limit } else { -1.0 };
+            for (ly, row) in l0.bad.chunks_exact_mut(lw).enumerate() {
+                let dy = (ly as f32 + 0.5) * px - crop.cy;
+                for (lx, b) in row.iter_mut().enumerate() {
+                    let dx = (lx as f32 + 0.5) * px - crop.cx;
+                    *b |= dx * dx + dy * dy > limit2;
                 }
             }
         }
@@ -340,12 +362,15 @@ impl Pyramid {
             (b.w, b.h, b.step) = (nw, nh, a.step * 2.0);
             b.grey.clear();
             b.bad.clear();
-            for y in 0..nh {
-                for x in 0..nw {
-                    let k = 2 * y * a.w + 2 * x;
-                    let s = a.grey[k] + a.grey[k + 1] + a.grey[k + a.w] + a.grey[k + a.w + 1];
-                    b.grey.push(0.25 * s);
-                    b.bad.push(a.bad[k] || a.bad[k + 1] || a.bad[k + a.w] || a.bad[k + a.w + 1]);
+            b.grey.resize(nw * nh, 0.0);
+            b.bad.resize(nw * nh, false);
+            for (y, (grey, bad)) in b.grey.chunks_exact_mut(nw).zip(b.bad.chunks_exact_mut(nw)).enumerate() {
+                let (g0, g1) = (&a.grey[2 * y * a.w..][..2 * nw], &a.grey[(2 * y + 1) * a.w..][..2 * nw]);
+                let (b0, b1) = (&a.bad[2 * y * a.w..][..2 * nw], &a.bad[(2 * y + 1) * a.w..][..2 * nw]);
+                for (x, (g, bd)) in grey.iter_mut().zip(bad.iter_mut()).enumerate() {
+                    let i = 2 * x;
+                    *g = 0.25 * (g0[i] + g0[i + 1] + g1[i] + g1[i + 1]);
+                    *bd = b0[i] || b0[i + 1] || b1[i] || b1[i + 1];
                 }
             }
             self.n += 1;
