@@ -112,9 +112,10 @@ struct Level {
     bad: Vec<bool>,
     /// What is compared: `grey` over its local mean (× 100), or `grey` itself.
     val: Vec<f32>,
-    /// Central differences of `val` along x and y (0 on the border).
-    gx: Vec<f32>,
-    gy: Vec<f32>,
+    /// Per pixel, what alignment samples, packed so that a bilinear sample reads two runs of
+    /// 32 bytes: `val`, its central differences along x and y (0 on the border), and 1 where
+    /// the pixel is `bad` (0 elsewhere).
+    packed: Vec<[f32; 4]>,
     /// Scratch: integral images of the usable grey values and of their count.
     sum: Vec<f64>,
     count: Vec<u32>,
@@ -134,8 +135,7 @@ impl Level {
             grey: Vec::with_capacity(px),
             bad: Vec::with_capacity(px),
             val: Vec::with_capacity(px),
-            gx: Vec::with_capacity(px),
-            gy: Vec::with_capacity(px),
+            packed: Vec::with_capacity(px),
             sum: Vec::with_capacity(integral),
             count: Vec::with_capacity(integral),
             cols: Vec::with_capacity(w),
@@ -228,21 +228,15 @@ impl Level {
                 }
             }
         }
-        self.gx.clear();
-        self.gy.clear();
-        self.gx.resize(w * h, 0.0);
-        self.gy.resize(w * h, 0.0);
-        // Row by row on slices, so the loops carry no bounds checks and vectorise.
+        self.packed.clear();
+        self.packed.extend(self.val.iter().zip(&self.bad).map(|(&v, &b)| [v, 0.0, 0.0, f32::from(u8::from(b))]));
+        // Row by row on slices, so the loops carry no bounds checks.
         for y in 1..h - 1 {
             let (up, mid, down) =
                 (&self.val[(y - 1) * w..y * w], &self.val[y * w..(y + 1) * w], &self.val[(y + 1) * w..(y + 2) * w]);
-            let gx = &mut self.gx[y * w + 1..(y + 1) * w - 1];
-            for (g, m) in gx.iter_mut().zip(mid.windows(3)) {
-                *g = 0.5 * (m[2] - m[0]);
-            }
-            let gy = &mut self.gy[y * w + 1..(y + 1) * w - 1];
-            for ((g, &u), &d) in gy.iter_mut().zip(&up[1..w - 1]).zip(&down[1..w - 1]) {
-                *g = 0.5 * (d - u);
+            let out = &mut self.packed[y * w + 1..(y + 1) * w - 1];
+            for (((o, m), &u), &d) in out.iter_mut().zip(mid.windows(3)).zip(&up[1..w - 1]).zip(&down[1..w - 1]) {
+                (o[1], o[2]) = (0.5 * (m[2] - m[0]), 0.5 * (d - u));
             }
         }
     }
@@ -255,16 +249,16 @@ impl Level {
         }
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
         let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-        let k = y0 * self.w + x0;
-        if self.bad[k] || self.bad[k + 1] || self.bad[k + self.w] || self.bad[k + self.w + 1] {
+        let (k, w) = (y0 * self.w + x0, self.w);
+        let (a, b, c, d) = (self.packed[k], self.packed[k + 1], self.packed[k + w], self.packed[k + w + 1]);
+        if a[3] + b[3] + c[3] + d[3] != 0.0 {
             return None;
         }
-        let w = self.w;
-        let bil = |m: &[f32]| {
-            let (a, b, c, d) = (f64::from(m[k]), f64::from(m[k + 1]), f64::from(m[k + w]), f64::from(m[k + w + 1]));
+        let bil = |i: usize| {
+            let (a, b, c, d) = (f64::from(a[i]), f64::from(b[i]), f64::from(c[i]), f64::from(d[i]));
             (1.0 - fy) * ((1.0 - fx) * a + fx * b) + fy * ((1.0 - fx) * c + fx * d)
         };
-        Some((bil(&self.val), bil(&self.gx), bil(&self.gy)))
+        Some((bil(0), bil(1), bil(2)))
     }
 }
 
@@ -473,7 +467,7 @@ impl DirectAligner {
                             if l.bad[k] || l.bad[k - 1] || l.bad[k + 1] || l.bad[k - l.w] || l.bad[k + l.w] {
                                 continue;
                             }
-                            let (gx, gy) = (f64::from(l.gx[k]), f64::from(l.gy[k]));
+                            let (gx, gy) = (f64::from(l.packed[k][1]), f64::from(l.packed[k][2]));
                             let g2 = gx * gx + gy * gy;
                             if g2 >= g2min && best.is_none_or(|b| g2 > b.0) {
                                 best = Some((g2, x, y));

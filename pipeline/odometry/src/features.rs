@@ -169,9 +169,9 @@ pub struct Detector {
     kept: Vec<Candidate>,
     pattern: Vec<[[i8; 4]; 256]>,
     /// `pattern` as offsets into a row-major image `pattern_width` pixels wide.
-    pattern_offsets: Vec<[[isize; 2]; 256]>,
+    pattern_offsets: Vec<[[i32; 2]; 256]>,
     pattern_width: usize,
-    umax: [i32; PATCH_RADIUS as usize + 1],
+    moments: Moments,
     simd: pulp::Arch,
     /// The box-averaged copy of an image wider than `params.max_width`.
     small: RgbImage,
@@ -182,6 +182,18 @@ pub struct Detector {
     gray_h: u32,
     /// One reduced row's channel sums.
     reduce_acc: Vec<u32>,
+}
+
+/// Pixels of a row block in the orientation moments: the patch's 31 columns and one of weight 0.
+const MOMENT_LANES: usize = 32;
+
+/// Weights of the orientation moments, per row offset `v` from the centre (0 to
+/// [`PATCH_RADIUS`]) and lane (column offset `lane − 16`): the column offset `u` inside the
+/// circular patch and 0 outside (`u`), and 1 inside and 0 outside (`inside`).
+#[derive(Debug)]
+struct Moments {
+    u: [[i32; MOMENT_LANES]; PATCH_RADIUS as usize + 1],
+    inside: [[i32; MOMENT_LANES]; PATCH_RADIUS as usize + 1],
 }
 
 /// The 16 pixels of the radius-3 Bresenham circle, in order.
@@ -239,10 +251,19 @@ impl Detector {
             }
             pattern.push(rot);
         }
-        let mut umax = [0i32; PATCH_RADIUS as usize + 1];
-        for (v, u) in umax.iter_mut().enumerate() {
+        let mut moments = Moments {
+            u: [[0; MOMENT_LANES]; PATCH_RADIUS as usize + 1],
+            inside: [[0; MOMENT_LANES]; PATCH_RADIUS as usize + 1],
+        };
+        for v in 0..=PATCH_RADIUS as usize {
             let r = f64::from(PATCH_RADIUS);
-            *u = (r * r - (v * v) as f64).max(0.0).sqrt().floor() as i32;
+            let umax = (r * r - (v * v) as f64).max(0.0).sqrt().floor() as i32;
+            for l in 0..MOMENT_LANES {
+                let u = l as i32 - (MOMENT_LANES / 2) as i32;
+                if u.abs() <= umax {
+                    (moments.u[v][l], moments.inside[v][l]) = (u, 1);
+                }
+            }
         }
         Self {
             params,
@@ -264,7 +285,7 @@ impl Detector {
             pattern_offsets: vec![[[0; 2]; 256]; ANGLE_BINS],
             pattern_width: 0,
             pattern,
-            umax,
+            moments,
             simd: pulp::Arch::new(),
             small: RgbImage::with_capacity(small_px),
             factor: 1,
@@ -378,7 +399,8 @@ impl Detector {
         if self.pattern_width != w {
             for (offs, pat) in self.pattern_offsets.iter_mut().zip(&self.pattern) {
                 for (o, p) in offs.iter_mut().zip(pat) {
-                    let at = |dx: i8, dy: i8| isize::from(dy) * w as isize + isize::from(dx);
+                    // (Images are far narrower than 2^31 / 13 pixels.)
+                    let at = |dx: i8, dy: i8| i32::from(dy) * w as i32 + i32::from(dx);
                     *o = [at(p[0], p[1]), at(p[2], p[3])];
                 }
             }
@@ -386,7 +408,7 @@ impl Detector {
         }
         let cap = self.params.max_features.min(keypoints.capacity()).min(descriptors.capacity());
         simd.dispatch(Describe { det: self, w, n: self.kept.len().min(cap), keypoints, descriptors });
-        // Leave the score map zeroed for the next frame.
+        // Leave the score map zeroed for the next frame (only candidates hold a score).
         for c in &self.raw {
             self.score[c.y as usize * w + c.x as usize] = 0;
         }
@@ -398,22 +420,41 @@ impl Detector {
     #[inline(always)]
     fn prepare(&mut self, img: &RgbImage, w: usize, h: usize) {
         for y in 0..h {
-            let row = img.row(y as u32);
+            let row = &img.row(y as u32)[..3 * w];
             let g = &mut self.gray[y * w..(y + 1) * w];
-            for (o, px) in g.iter_mut().zip(row.chunks_exact(3)) {
+            // Blocks of 16 pixels in u16 lanes (77 r + 150 g + 29 b + 128 < 2^16), then the rest.
+            let (blocks, rest) = row.as_chunks::<48>();
+            let (g_blocks, g_rest) = g.as_chunks_mut::<16>();
+            for (o, px) in g_blocks.iter_mut().zip(blocks) {
+                for l in 0..16 {
+                    let (r, gr, b) = (u16::from(px[3 * l]), u16::from(px[3 * l + 1]), u16::from(px[3 * l + 2]));
+                    o[l] = ((77 * r + 150 * gr + 29 * b + 128) >> 8) as u8;
+                }
+            }
+            for (o, px) in g_rest.iter_mut().zip(rest.chunks_exact(3)) {
                 *o = luma(px[0], px[1], px[2]);
             }
         }
-        // Horizontal 5-tap box sums with a running sum (edges clamped), then vertical sums of
-        // five rows, written as whole-row additions the compiler vectorises.
+        // Horizontal 5-tap box sums (edges clamped): the interior as whole-row additions the
+        // compiler vectorises, the two pixels at each end apart. Then vertical sums of five rows.
         for y in 0..h {
             let g = &self.gray[y * w..(y + 1) * w];
             let t = &mut self.tmp[y * w..(y + 1) * w];
             let at = |x: isize| u16::from(g[x.clamp(0, w as isize - 1) as usize]);
-            let mut s: u16 = (-2..=2).map(at).sum();
-            for (x, tx) in t.iter_mut().enumerate() {
-                *tx = s;
-                s = s + at(x as isize + 3) - at(x as isize - 2);
+            let clamped = |x: isize| (x - 2..=x + 2).map(at).sum::<u16>();
+            if w < 5 {
+                for (x, tx) in t.iter_mut().enumerate() {
+                    *tx = clamped(x as isize);
+                }
+                continue;
+            }
+            for x in [0, 1, w - 2, w - 1] {
+                t[x] = clamped(x as isize);
+            }
+            let n = w - 4;
+            let (g0, g1, g2, g3, g4) = (&g[..n], &g[1..n + 1], &g[2..n + 2], &g[3..n + 3], &g[4..n + 4]);
+            for (k, o) in t[2..n + 2].iter_mut().enumerate() {
+                *o = u16::from(g0[k]) + u16::from(g1[k]) + u16::from(g2[k]) + u16::from(g3[k]) + u16::from(g4[k]);
             }
         }
         for y in 0..h {
@@ -421,24 +462,27 @@ impl Detector {
             let (r0, r1, r2, r3, r4) = (r(-2), r(-1), r(0), r(1), r(2));
             let out = &mut self.smooth[y * w..(y + 1) * w];
             let t = &self.tmp;
+            let (t0, t1, t2, t3, t4) = (&t[r0..r0 + w], &t[r1..r1 + w], &t[r2..r2 + w], &t[r3..r3 + w], &t[r4..r4 + w]);
             for (x, o) in out.iter_mut().enumerate() {
-                let s = u32::from(t[r0 + x])
-                    + u32::from(t[r1 + x])
-                    + u32::from(t[r2 + x])
-                    + u32::from(t[r3 + x])
-                    + u32::from(t[r4 + x]);
+                let s = u32::from(t0[x]) + u32::from(t1[x]) + u32::from(t2[x]) + u32::from(t3[x]) + u32::from(t4[x]);
                 *o = ((s * 2622) >> 16) as u8; // s / 25
             }
         }
+        // The integral image of highlights: each row's running count (serial, one addition a
+        // pixel), then the row above added as a whole-row addition.
         let level = self.params.specular_level;
         let iw = w + 1;
         self.specular[..iw].fill(0);
         for y in 0..h {
+            let (above, this) = self.specular[y * iw..(y + 2) * iw].split_at_mut(iw);
             let mut run = 0u32;
-            self.specular[(y + 1) * iw] = 0;
-            for x in 0..w {
-                run += u32::from(self.gray[y * w + x] >= level);
-                self.specular[(y + 1) * iw + x + 1] = self.specular[y * iw + x + 1] + run;
+            this[0] = 0;
+            for (o, &g) in this[1..].iter_mut().zip(&self.gray[y * w..(y + 1) * w]) {
+                run += u32::from(g >= level);
+                *o = run;
+            }
+            for (o, &a) in this.iter_mut().zip(above.iter()) {
+                *o += a;
             }
         }
         if self.params.instruments {
@@ -462,8 +506,10 @@ impl Detector {
 
     /// FAST-9 with a sum-of-excess score and 3×3 non-maximum suppression into `self.raw`.
     ///
-    /// The segment test runs on [`LANES`] pixels at a time ([`arc_flags`]); only the pixels it
-    /// flags are scored one by one. Inlined into the caller's dispatched instruction set.
+    /// The segment test and the score run on [`LANES`] pixels at a time ([`fast_scores`]); a
+    /// row's last block overlaps the one before it rather than running short. Only blocks that
+    /// hold a corner are written to the score map, whose other pixels stay zero. Inlined into
+    /// the caller's dispatched instruction set.
     #[inline(always)]
     fn fast(&mut self, w: usize, h: usize) {
         let t = self.threshold;
@@ -471,32 +517,45 @@ impl Detector {
         let b = BORDER as usize;
         self.raw.clear();
         let gray = &self.gray[..w * h];
-        let mut flags = [false; LANES];
+        let mut scores = [0u16; LANES];
+        let end = w - b;
         for y in b..h - b {
-            let mut x = b;
-            while x < w - b {
-                let n = LANES.min(w - b - x);
-                let i = y * w + x;
-                if n == LANES {
-                    arc_flags(gray, i, &offs, t, &mut flags);
-                    if !flags.iter().any(|&f| f) {
-                        x += LANES;
-                        continue;
-                    }
-                } else {
-                    flags.fill(true);
-                }
-                for (l, &flagged) in flags.iter().enumerate().take(n) {
-                    if !flagged {
-                        continue;
-                    }
-                    let s = corner_score(gray, i + l, &offs, t);
+            if end - b < LANES {
+                // A row narrower than a block: pixel by pixel.
+                for x in b..end {
+                    let i = y * w + x;
+                    let s = corner_score(gray, i, &offs, t);
                     if s > 0 && self.raw.len() < MAX_CANDIDATES {
-                        self.score[i + l] = s;
-                        self.raw.push(Candidate { x: (x + l) as u16, y: y as u16, cell: 0, score: s });
+                        self.score[i] = s;
+                        self.raw.push(Candidate { x: x as u16, y: y as u16, cell: 0, score: s });
                     }
                 }
-                x += n;
+                continue;
+            }
+            let mut x = b;
+            while x < end {
+                // The last block ends at the row's end; its lanes before `x` were done already.
+                let start = x.min(end - LANES);
+                let i = y * w + start;
+                if self.raw.len() == MAX_CANDIDATES {
+                    break;
+                }
+                let mut corners = fast_scores(gray, i, &offs, t, &mut scores) & (u32::MAX << (x - start));
+                if corners != 0 {
+                    self.score[i..i + LANES].copy_from_slice(&scores);
+                    while corners != 0 {
+                        let l = corners.trailing_zeros() as usize;
+                        corners &= corners - 1;
+                        if self.raw.len() < MAX_CANDIDATES {
+                            let score = scores[l];
+                            self.raw.push(Candidate { x: (start + l) as u16, y: y as u16, cell: 0, score });
+                        } else {
+                            // Not a candidate: its score must not suppress its neighbours.
+                            self.score[i + l] = 0;
+                        }
+                    }
+                }
+                x = start + LANES;
             }
         }
         // The score map keeps every candidate's score until detect() clears it, for the
@@ -594,30 +653,37 @@ impl Detector {
     }
 
     /// Intensity-centroid orientation over the circular patch. The moments are exact in `i32`
-    /// (at most 15 × 255 × 709 in magnitude), row by row over slices the compiler vectorises;
-    /// inlined into the caller's dispatched instruction set.
+    /// (at most 15 × 255 × 709 in magnitude). Each pair of rows `y ± v` is one 32-pixel block
+    /// from column `x − 16`, weighted by [`Moments`] (zero outside the circle), so the loops
+    /// are fixed-size arrays the compiler vectorises; inlined into the caller's dispatched
+    /// instruction set. The caller keeps [`BORDER`] pixels from the edges, so every block lies
+    /// inside the image.
     #[inline(always)]
     fn orientation(&self, x: i32, y: i32, w: usize) -> f32 {
         let (x, y) = (x as usize, y as usize);
-        let row = |dy: isize, r: usize| {
-            let start = (y as isize + dy) as usize * w + x - r;
-            &self.gray[start..=start + 2 * r]
-        };
-        let r = PATCH_RADIUS as usize;
-        let mut m10: i32 = row(0, r).iter().zip(-PATCH_RADIUS..).map(|(&a, u)| u * i32::from(a)).sum();
-        let mut m01 = 0i32;
-        for v in 1..=r {
-            let rv = self.umax[v] as usize;
-            let (below, above) = (row(v as isize, rv), row(-(v as isize), rv));
-            let (mut sum, mut diff) = (0i32, 0i32);
-            for ((&a, &b), u) in below.iter().zip(above).zip(-(rv as i32)..) {
-                let (a, b) = (i32::from(a), i32::from(b));
-                sum += u * (a + b);
-                diff += a - b;
+        let block = |row: usize| -> [i32; MOMENT_LANES] {
+            let start = row * w + x - MOMENT_LANES / 2;
+            let mut v = [0i32; MOMENT_LANES];
+            for (o, &g) in v.iter_mut().zip(&self.gray[start..start + MOMENT_LANES]) {
+                *o = i32::from(g);
             }
-            m10 += sum;
-            m01 += v as i32 * diff;
+            v
+        };
+        let m = &self.moments;
+        let centre = block(y);
+        let (mut m10, mut m01) = ([0i32; MOMENT_LANES], [0i32; MOMENT_LANES]);
+        for l in 0..MOMENT_LANES {
+            m10[l] = m.u[0][l] * centre[l];
         }
+        for v in 1..=PATCH_RADIUS as usize {
+            let (below, above) = (block(y + v), block(y - v));
+            let (u, inside) = (&m.u[v], &m.inside[v]);
+            for l in 0..MOMENT_LANES {
+                m10[l] += u[l] * (below[l] + above[l]);
+                m01[l] += v as i32 * inside[l] * (below[l] - above[l]);
+            }
+        }
+        let (m10, m01) = (m10.iter().sum::<i32>(), m01.iter().sum::<i32>());
         (m01 as f32).atan2(m10 as f32)
     }
 
@@ -626,12 +692,15 @@ impl Detector {
         let turns = angle.rem_euclid(std::f32::consts::TAU) / std::f32::consts::TAU;
         let bin = ((turns * ANGLE_BINS as f32).round() as usize) % ANGLE_BINS;
         let centre = y as isize * w as isize + x as isize;
-        let at = |o: isize| self.smooth[(centre + o) as usize];
+        let at = |o: i32| self.smooth[(centre + o as isize) as usize];
+        // A word of 64 tests at a time, its bits gathered in a register.
         let mut d = [0u64; 4];
-        for (k, [a, b]) in self.pattern_offsets[bin].iter().enumerate() {
-            if at(*a) < at(*b) {
-                d[k / 64] |= 1 << (k % 64);
+        for (word, pairs) in d.iter_mut().zip(self.pattern_offsets[bin].chunks_exact(64)) {
+            let mut bits = 0u64;
+            for (k, &[a, b]) in pairs.iter().enumerate() {
+                bits |= u64::from(at(a) < at(b)) << k;
             }
+            *word = bits;
         }
         d
     }
@@ -719,13 +788,14 @@ impl pulp::WithSimd for Describe<'_> {
 /// Pixels the vectorised segment test handles at once: one AVX2 register of bytes, two SSE ones.
 const LANES: usize = 32;
 
-/// The FAST-9 segment test on the [`LANES`] pixels from index `i` of `gray`: `flags[l]` is set
-/// when 9 contiguous pixels of pixel `i + l`'s circle are all brighter than it by more than `t`,
+/// FAST-9 on the [`LANES`] pixels from index `i` of `gray`: `scores[l]` is pixel `i + l`'s
+/// [`corner_score`] (0 when it is no corner), and bit `l` of the result is set when it is a
+/// corner. A corner has 9 contiguous pixels of its circle all brighter than it by more than `t`,
 /// or all darker. Written as whole-array operations on fixed-size arrays so that the compiler
 /// vectorises it for the instruction set the caller was dispatched to; the circle of every pixel
 /// must lie inside `gray` (the caller keeps [`BORDER`] pixels from the edges).
 #[inline(always)]
-fn arc_flags(gray: &[u8], i: usize, offs: &[isize; 16], t: u8, flags: &mut [bool; LANES]) {
+fn fast_scores(gray: &[u8], i: usize, offs: &[isize; 16], t: u8, scores: &mut [u16; LANES]) -> u32 {
     let lanes = |start: usize| -> [u8; LANES] {
         let mut v = [0u8; LANES];
         v.copy_from_slice(&gray[start..start + LANES]);
@@ -739,22 +809,43 @@ fn arc_flags(gray: &[u8], i: usize, offs: &[isize; 16], t: u8, flags: &mut [bool
         lo[l] = p[l].saturating_sub(t);
     }
     // The longest run of circle pixels brighter (darker) than the centre by more than t,
-    // walking the circle once and 8 more steps across the wrap.
+    // walking the circle once and 8 more steps across the wrap, and the summed excess over the
+    // threshold of the brighter (darker) ones. A threshold saturated at 255 (0) is one no pixel
+    // passes, as in `corner_score`.
     let (mut run_b, mut run_d) = ([0u8; LANES], [0u8; LANES]);
     let (mut best_b, mut best_d) = ([0u8; LANES], [0u8; LANES]);
-    for step in 0..16 + 8 {
-        let c = lanes((i as isize + offs[step % 16]) as usize);
+    let (mut sum_b, mut sum_d) = ([0u16; LANES], [0u16; LANES]);
+    for &o in offs {
+        let c = lanes((i as isize + o) as usize);
         for l in 0..LANES {
-            let (b, d) = (if c[l] > hi[l] { 0xff } else { 0 }, if c[l] < lo[l] { 0xff } else { 0 });
-            run_b[l] = (run_b[l] + 1) & b;
-            run_d[l] = (run_d[l] + 1) & d;
+            let (eb, ed) = (c[l].saturating_sub(hi[l]), lo[l].saturating_sub(c[l]));
+            run_b[l] = (run_b[l] + 1) & if eb > 0 { 0xff } else { 0 };
+            run_d[l] = (run_d[l] + 1) & if ed > 0 { 0xff } else { 0 };
+            best_b[l] = best_b[l].max(run_b[l]);
+            best_d[l] = best_d[l].max(run_d[l]);
+            sum_b[l] += u16::from(eb);
+            sum_d[l] += u16::from(ed);
+        }
+    }
+    for &o in &offs[..8] {
+        let c = lanes((i as isize + o) as usize);
+        for l in 0..LANES {
+            run_b[l] = (run_b[l] + 1) & if c[l] > hi[l] { 0xff } else { 0 };
+            run_d[l] = (run_d[l] + 1) & if c[l] < lo[l] { 0xff } else { 0 };
             best_b[l] = best_b[l].max(run_b[l]);
             best_d[l] = best_d[l].max(run_d[l]);
         }
     }
     for l in 0..LANES {
-        flags[l] = best_b[l].max(best_d[l]) >= 9;
+        let b = if best_b[l] >= 9 { sum_b[l] } else { 0 };
+        let d = if best_d[l] >= 9 { sum_d[l] } else { 0 };
+        scores[l] = b.max(d);
     }
+    let mut corners = 0u32;
+    for (l, &s) in scores.iter().enumerate() {
+        corners |= u32::from(s != 0) << l;
+    }
+    corners
 }
 
 /// FAST-9 score of pixel `i`: the summed excess over the threshold of the brighter (or darker)
@@ -863,13 +954,14 @@ mod tests {
     }
 
     #[test]
-    fn the_vectorised_segment_test_finds_exactly_the_corners_of_the_pixel_by_pixel_one() {
+    fn the_vectorised_segment_test_scores_exactly_the_corners_of_the_pixel_by_pixel_one() {
         let (w, h) = (181usize, 97usize); // rows that end in a partial block of lanes
         let offs: [isize; 16] = CIRCLE.map(|(dx, dy)| dy as isize * w as isize + dx as isize);
         let b = BORDER as usize;
-        let mut flags = [false; LANES];
+        let mut scores = [0u16; LANES];
         let mut corners = 0;
-        for (seed, amp) in [(1u64, 0u32), (2, 20), (3, 60), (4, 120)] {
+        // Amplitude 255 saturates pixels at 0 and 255, where the thresholds saturate too.
+        for (seed, amp) in [(1u64, 0u32), (2, 20), (3, 60), (4, 120), (5, 255)] {
             let img = noisy(w as u32, h as u32, seed, amp);
             let gray: Vec<u8> = img.as_bytes().chunks_exact(3).map(|p| p[0]).collect();
             for t in [MIN_THRESHOLD, 9, 20, 45, MAX_THRESHOLD] {
@@ -877,11 +969,12 @@ mod tests {
                     let mut x = b;
                     while x + LANES <= w - b {
                         let i = y * w + x;
-                        arc_flags(&gray, i, &offs, t, &mut flags);
-                        for (l, &f) in flags.iter().enumerate() {
+                        let mask = fast_scores(&gray, i, &offs, t, &mut scores);
+                        for (l, &got) in scores.iter().enumerate() {
                             let s = corner_score(&gray, i + l, &offs, t);
-                            assert_eq!(f, s > 0, "pixel ({}, {y}) at threshold {t}, seed {seed}", x + l);
-                            corners += usize::from(f);
+                            assert_eq!(got, s, "pixel ({}, {y}) at threshold {t}, seed {seed}", x + l);
+                            assert_eq!(mask >> l & 1 == 1, s > 0, "pixel ({}, {y})", x + l);
+                            corners += usize::from(s > 0);
                         }
                         x += LANES;
                     }
@@ -889,6 +982,61 @@ mod tests {
             }
         }
         assert!(corners > 1000, "the images should hold corners to compare: {corners}");
+    }
+
+    #[test]
+    fn the_detector_finds_the_corners_orientations_and_descriptors_of_a_pixel_by_pixel_scan() {
+        // 181 wide: rows end in a block overlapping the one before; 60 wide: rows narrower than
+        // a block, done pixel by pixel.
+        for (w, h) in [(181usize, 97usize), (60, 50)] {
+            let mut det = Detector::new(params(), w as u32, h as u32);
+            let (mut kp, mut ds) = (Vec::with_capacity(300), Vec::with_capacity(300));
+            for seed in 0..4u64 {
+                let img = noisy(w as u32, h as u32, seed, 40 + 30 * seed as u32);
+                let t = det.threshold();
+                det.detect(&img, |_, _| true, &mut kp, &mut ds);
+                let gray = det.gray().to_vec();
+                let offs: [isize; 16] = CIRCLE.map(|(dx, dy)| dy as isize * w as isize + dx as isize);
+                let b = BORDER as usize;
+                let mut want = Vec::new();
+                for y in b..h - b {
+                    for x in b..w - b {
+                        let s = corner_score(&gray, y * w + x, &offs, t);
+                        if s > 0 {
+                            want.push((x as u16, y as u16, s));
+                        }
+                    }
+                }
+                let got: Vec<_> = det.raw.iter().map(|c| (c.x, c.y, c.score)).collect();
+                assert!(!want.is_empty(), "{w}x{h} seed {seed}");
+                assert_eq!(got, want, "{w}x{h} seed {seed}");
+                assert!(det.score.iter().all(|&s| s == 0), "the score map is left zeroed");
+                assert!(!kp.is_empty(), "{w}x{h} seed {seed}");
+                assert_eq!(kp.len(), det.kept.len().min(300));
+                for ((k, d), c) in kp.iter().zip(&ds).zip(&det.kept) {
+                    let (x, y) = (i32::from(c.x), i32::from(c.y));
+                    // The moments over the circular patch, pixel by pixel.
+                    let (mut m10, mut m01) = (0i32, 0i32);
+                    for v in -PATCH_RADIUS..=PATCH_RADIUS {
+                        for u in -PATCH_RADIUS..=PATCH_RADIUS {
+                            if u * u + v * v <= PATCH_RADIUS * PATCH_RADIUS {
+                                let g = i32::from(gray[(y + v) as usize * w + (x + u) as usize]);
+                                (m10, m01) = (m10 + u * g, m01 + v * g);
+                            }
+                        }
+                    }
+                    assert_eq!(k.angle, (m01 as f32).atan2(m10 as f32), "orientation at ({x}, {y})");
+                    let turns = k.angle.rem_euclid(std::f32::consts::TAU) / std::f32::consts::TAU;
+                    let bin = ((turns * ANGLE_BINS as f32).round() as usize) % ANGLE_BINS;
+                    let at =
+                        |dx: i8, dy: i8| det.smooth[(y + i32::from(dy)) as usize * w + (x + i32::from(dx)) as usize];
+                    for (bit, p) in det.pattern[bin].iter().enumerate() {
+                        let set = d[bit / 64] >> (bit % 64) & 1 == 1;
+                        assert_eq!(set, at(p[0], p[1]) < at(p[2], p[3]), "bit {bit} at ({x}, {y})");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
