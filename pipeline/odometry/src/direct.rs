@@ -228,15 +228,26 @@ impl Level {
                 }
             }
         }
+        // One pass row by row on slices, so the loops carry no bounds checks; the border rows
+        // and columns have no gradient.
         self.packed.clear();
-        self.packed.extend(self.val.iter().zip(&self.bad).map(|(&v, &b)| [v, 0.0, 0.0, f32::from(u8::from(b))]));
-        // Row by row on slices, so the loops carry no bounds checks.
-        for y in 1..h - 1 {
-            let (up, mid, down) =
-                (&self.val[(y - 1) * w..y * w], &self.val[y * w..(y + 1) * w], &self.val[(y + 1) * w..(y + 2) * w]);
-            let out = &mut self.packed[y * w + 1..(y + 1) * w - 1];
-            for (((o, m), &u), &d) in out.iter_mut().zip(mid.windows(3)).zip(&up[1..w - 1]).zip(&down[1..w - 1]) {
-                (o[1], o[2]) = (0.5 * (m[2] - m[0]), 0.5 * (d - u));
+        self.packed.resize(w * h, [0.0; 4]);
+        let flag = |b: bool| f32::from(u8::from(b));
+        for y in 0..h {
+            let (val, bad) = (&self.val[y * w..(y + 1) * w], &self.bad[y * w..(y + 1) * w]);
+            let out = &mut self.packed[y * w..(y + 1) * w];
+            if y == 0 || y == h - 1 {
+                for ((o, &v), &b) in out.iter_mut().zip(val).zip(bad) {
+                    *o = [v, 0.0, 0.0, flag(b)];
+                }
+                continue;
+            }
+            let (up, down) = (&self.val[(y - 1) * w..y * w], &self.val[(y + 1) * w..(y + 2) * w]);
+            out[0] = [val[0], 0.0, 0.0, flag(bad[0])];
+            out[w - 1] = [val[w - 1], 0.0, 0.0, flag(bad[w - 1])];
+            let inner = out[1..w - 1].iter_mut().zip(val.windows(3)).zip(&bad[1..w - 1]);
+            for (((o, m), &b), (&u, &d)) in inner.zip(up[1..w - 1].iter().zip(&down[1..w - 1])) {
+                *o = [m[1], 0.5 * (m[2] - m[0]), 0.5 * (d - u), flag(b)];
             }
         }
     }
@@ -410,6 +421,16 @@ pub struct DirectAligner {
     /// is small or not against it (the depth's scale may be anything).
     median_z: f64,
     residuals: Vec<f64>,
+    /// The last evaluation's samples in the keyframe points' order: the signed residual and,
+    /// when asked for, its Jacobian row.
+    terms: Vec<Term>,
+}
+
+/// One sample of an evaluation: residual and Jacobian row (rotation, translation, gain, offset).
+#[derive(Debug, Clone, Copy)]
+struct Term {
+    r: f64,
+    j: [f64; 8],
 }
 
 /// The mean of Huber's cost at 1.5 `sigma` over absolute residuals.
@@ -436,6 +457,7 @@ impl DirectAligner {
             has_reference: false,
             median_z: f64::NAN,
             residuals: Vec::with_capacity(n),
+            terms: Vec::with_capacity(params.max_points.max(1)),
         }
     }
 
@@ -516,10 +538,11 @@ impl DirectAligner {
         (0..self.kf.n).map(|l| self.starts[l + 1] - self.starts[l])
     }
 
-    /// Residuals of level `li` at `t`, `(a, b)`, with Huber's threshold at 1.5 `sigma`:
-    /// accumulates the normal equations when `system` is given and returns the mean robust
-    /// cost, the count of samples and the robust standard deviation of these residuals.
-    #[allow(clippy::too_many_arguments)]
+    /// Samples level `li` at `t`, `(a, b)`: the residuals into `terms` (with their Jacobian rows
+    /// when `jacobian`) and their absolute values into `residuals`. Returns the count of samples
+    /// and the residuals' robust standard deviation, `None` without a sample. One pass over the
+    /// keyframe's points serves both the noise level and the normal equations weighted by it
+    /// ([`Self::accumulate`]).
     fn evaluate(
         &mut self,
         li: usize,
@@ -527,15 +550,13 @@ impl DirectAligner {
         t: &Isometry3<f64>,
         a: f64,
         b: f64,
-        sigma: f64,
-        mut system: Option<(&mut Mat8, &mut Vec8)>,
-    ) -> (f64, usize, f64) {
+        jacobian: bool,
+    ) -> (usize, Option<f64>) {
         let l = &self.cur.levels[li];
         let (fx, fy) = (cam.fx / l.step, cam.fy / l.step);
         let pts = &self.points[self.starts[li]..self.starts[li + 1]];
         self.residuals.clear();
-        let k = 1.5 * sigma;
-        let (mut cost, mut n) = (0.0, 0usize);
+        self.terms.clear();
         for p in pts {
             let y = t * p.x;
             if !(y.z > 1e-3) {
@@ -548,25 +569,42 @@ impl DirectAligner {
             let Some((value, gx, gy)) = l.sample(lu, lv) else { continue };
             let r = value - (a * p.grey + b);
             self.residuals.push(r.abs());
-            n += 1;
-            let ar = r.abs();
-            let (rho, w) = if ar <= k { (0.5 * r * r, 1.0) } else { (k * (ar - 0.5 * k), k / ar) };
-            cost += rho;
-            if let Some((h, g)) = system.as_mut() {
+            let j = if jacobian {
                 let iz = 1.0 / y.z;
                 let d = Vector3::new(gx * fx * iz, gy * fy * iz, -(gx * fx * xn + gy * fy * yn) * iz);
                 let jw = y.coords.cross(&d);
-                let j = Vec8::from_column_slice(&[jw.x, jw.y, jw.z, d.x, d.y, d.z, -p.grey, -1.0]);
+                [jw.x, jw.y, jw.z, d.x, d.y, d.z, -p.grey, -1.0]
+            } else {
+                [0.0; 8]
+            };
+            self.terms.push(Term { r, j });
+        }
+        let n = self.terms.len();
+        if n == 0 {
+            return (0, None);
+        }
+        let mid = n / 2;
+        let med = *self.residuals.select_nth_unstable_by(mid, f64::total_cmp).1;
+        (n, Some((1.4826 * med).max(0.5)))
+    }
+
+    /// The mean of Huber's cost at 1.5 `sigma` over the last evaluation's samples, in their
+    /// order (infinite without one); accumulates the normal equations with Huber's weights when
+    /// `system` is given (the evaluation must have computed the Jacobian rows).
+    fn accumulate(&self, sigma: f64, mut system: Option<(&mut Mat8, &mut Vec8)>) -> f64 {
+        let k = 1.5 * sigma;
+        let mut cost = 0.0;
+        for term in &self.terms {
+            let (r, ar) = (term.r, term.r.abs());
+            let (rho, w) = if ar <= k { (0.5 * r * r, 1.0) } else { (k * (ar - 0.5 * k), k / ar) };
+            cost += rho;
+            if let Some((h, g)) = system.as_mut() {
+                let j = Vec8::from_column_slice(&term.j);
                 h.ger(w, &j, &j, 1.0);
                 g.axpy(w * r, &j, 1.0);
             }
         }
-        if n == 0 {
-            return (f64::INFINITY, 0, sigma);
-        }
-        let mid = n / 2;
-        let med = *self.residuals.select_nth_unstable_by(mid, f64::total_cmp).1;
-        (cost / n as f64, n, (1.4826 * med).max(0.5))
+        if self.terms.is_empty() { f64::INFINITY } else { cost / self.terms.len() as f64 }
     }
 
     /// Refines `cur_from_ref` (keyframe camera coordinates to current ones) against the keyframe
@@ -585,9 +623,11 @@ impl DirectAligner {
             }
         }
         t.rotation.renormalize();
-        let (_, _, sigma) = self.evaluate(0, cam, &t, a, b, 1.0, None);
-        let (cost_end, n, _) = self.evaluate(0, cam, &t, a, b, sigma, None);
-        let (cost_start, _, _) = self.evaluate(0, cam, cur_from_ref, a, b, sigma, None);
+        let (n, sigma) = self.evaluate(0, cam, &t, a, b, false);
+        let sigma = sigma.unwrap_or(1.0);
+        let cost_end = self.accumulate(sigma, None);
+        self.evaluate(0, cam, cur_from_ref, a, b, false);
+        let cost_start = self.accumulate(sigma, None);
         let need = self.params.min_points.min((self.starts[1] - self.starts[0]) / 3).max(8);
         if n < need || !cost_end.is_finite() || cost_end > cost_start {
             return None;
@@ -606,9 +646,10 @@ impl DirectAligner {
     ) -> (Isometry3<f64>, f64, f64) {
         let (mut t, mut a, mut b) = (t0, a0, b0);
         let mut lambda = 1e-4;
-        let (_, _, mut sigma) = self.evaluate(li, cam, &t, a, b, 1.0, None);
+        let (mut n, sigma0) = self.evaluate(li, cam, &t, a, b, true);
+        let mut sigma = sigma0.unwrap_or(1.0);
         let (mut h, mut g) = (Mat8::zeros(), Vec8::zeros());
-        let (mut cost, mut n, _) = self.evaluate(li, cam, &t, a, b, sigma, Some((&mut h, &mut g)));
+        let mut cost = self.accumulate(sigma, Some((&mut h, &mut g)));
         for _ in 0..self.params.iterations {
             if n < 8 {
                 break;
@@ -634,7 +675,9 @@ impl DirectAligner {
                 // The trial's normal equations are the next step's when it is taken (their
                 // weights use the noise level of the last pose, a step behind).
                 let (mut h2, mut g2) = (Mat8::zeros(), Vec8::zeros());
-                let (c2, n2, s2) = self.evaluate(li, cam, &t2, a2, b2, sigma, Some((&mut h2, &mut g2)));
+                let (n2, s2) = self.evaluate(li, cam, &t2, a2, b2, true);
+                let c2 = self.accumulate(sigma, Some((&mut h2, &mut g2)));
+                let s2 = s2.unwrap_or(sigma);
                 if n2 >= n / 2 && c2 <= cost {
                     // Steps below a hundredth of a degree and 1/6000 of the keyframe's median
                     // depth (10 µm at 60 mm) end the level: under a tenth of a pixel at 640
