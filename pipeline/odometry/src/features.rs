@@ -22,11 +22,11 @@
 //! A single scale is enough frame to keyframe because keyframes are renewed before the scale
 //! changes much (see the tracker).
 //!
-//! The pixel loops (luminance, smoothing, the FAST segment test on 32 pixels at a time, the
-//! orientation moments) are compiled once per instruction set by `pulp` and chosen when the
-//! detector is built: the release binary targets x86-64-v2 and runs them with AVX2 or AVX-512
-//! where the CPU has them. Every instruction set gives identical keypoints and descriptors (all
-//! integer arithmetic; tested), so results never depend on the machine.
+//! The pixel loops (luminance, smoothing, the FAST segment test and score on 32 pixels at a
+//! time, the orientation moments, BRIEF) are compiled once per instruction set by `pulp` and
+//! chosen when the detector is built: the release binary targets x86-64-v2 and runs them with
+//! AVX2 or AVX-512 where the CPU has them. Every instruction set gives identical keypoints and
+//! descriptors (all integer arithmetic; tested), so results never depend on the machine.
 
 use endo_core::image::{RgbImage, luma};
 
