@@ -133,6 +133,7 @@ pub fn stats_json(
                 "keyframe_work": if endo_core::priority::keyframe_idle() { "idle" } else { "nice" },
                 "lowered": lowered,
                 "idle": endo_core::priority::idle_threads(),
+                "batch": endo_core::priority::batch_threads(),
                 "failed": failed,
             }),
         );

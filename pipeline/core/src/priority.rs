@@ -25,6 +25,19 @@
 //! mapper takes the background class's nice value and the refiner nice 19, as before; where
 //! `SCHED_IDLE` is refused (or off Linux), nice 19 is used and the refusal logged.
 //!
+//! Between the two are the **keyframe path's stages**: the enhancer and the map stage threads,
+//! which every frame passes on its way to the pose publisher but which only the frames they
+//! choose load (an upscaled texture, a copy into the mapper's inbox: milliseconds per
+//! keyframe). A higher nice value would make every frame's pose wait behind the background, and
+//! a ring in front of them that filled would drop frames. So they keep the real-time path's nice
+//! value, and with it its share, but run under Linux's `SCHED_BATCH` policy
+//! ([`enter_keyframe_path`]): a waking batch thread does not preempt a running thread of the
+//! normal policy; it waits for that thread to sleep, or for the scheduler's tick. Under the
+//! normal policy a keyframe's enhancement that woke on the tracker's core took it mid-frame
+//! (a scheduler trace with a keyframe every other frame: the tracker spent 401 ms of 12 s
+//! preempted, 68 ms with the stages under `SCHED_BATCH`, 34 ms with the map off; BENCHMARKS.md,
+//! "The mapper at saturation"). Entering it needs no privilege.
+//!
 //! The levels are one setting for the process, set once by the binary before it starts threads
 //! ([`set_background_nice`], [`set_keyframe_idle`]); each background thread calls
 //! [`enter_background`] (or [`enter_keyframe_work`]) first thing.
@@ -39,6 +52,7 @@ static BACKGROUND_NICE: AtomicU8 = AtomicU8::new(0);
 static KEYFRAME_IDLE: AtomicBool = AtomicBool::new(true);
 static LOWERED: AtomicU64 = AtomicU64::new(0);
 static IDLE: AtomicU64 = AtomicU64::new(0);
+static BATCH: AtomicU64 = AtomicU64::new(0);
 static FAILED: AtomicU64 = AtomicU64::new(0);
 
 /// Sets how much background threads lower their priority (clamped to [`MAX_NICE`]); applies to
@@ -106,6 +120,71 @@ pub fn enter_keyframe_work(what: &str, lowest: bool) {
     } else {
         lower_counted(what, if lowest { MAX_NICE } else { nice });
     }
+}
+
+/// Moves the calling thread, a stage on the keyframe path, to `SCHED_BATCH` at the nice value
+/// it has (see the module documentation). With `pipeline.background_nice = 0` nothing changes,
+/// as for [`enter_background`]. Never fails the caller: a refusal is logged and counted, and the
+/// thread runs on under the normal policy.
+pub fn enter_keyframe_path(what: &str) {
+    if background_nice() == 0 {
+        return;
+    }
+    match enter_sched_batch() {
+        Ok(()) => {
+            BATCH.fetch_add(1, Ordering::Relaxed);
+        }
+        Err(e) => {
+            FAILED.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(thread = what, "cannot enter SCHED_BATCH: {e}");
+        }
+    }
+}
+
+/// Threads that run under `SCHED_BATCH` ([`enter_keyframe_path`]); they are not among
+/// [`background_threads`]' lowered ones, since their nice value is the real-time path's.
+pub fn batch_threads() -> u64 {
+    BATCH.load(Ordering::Relaxed)
+}
+
+/// Puts the calling thread under `SCHED_BATCH`, keeping its nice value.
+#[cfg(target_os = "linux")]
+fn enter_sched_batch() -> Result<(), String> {
+    use thread_priority::unix::{NormalThreadSchedulePolicy, ThreadSchedulePolicy, thread_native_id};
+    use thread_priority::{ThreadPriority, ThreadPriorityValue};
+    let nice = this_thread_nice().map_err(|e| format!("cannot read the nice value: {e}"))?;
+    let policy = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Batch);
+    // The crate sets a normal policy's priority as a nice value mapped from 0–99; take the value
+    // that maps to the thread's own, so that the call changes the policy and nothing else.
+    let same = (0..=99u8)
+        .filter_map(|p| ThreadPriorityValue::try_from(p).ok())
+        .map(ThreadPriority::Crossplatform)
+        .find(|p| p.to_posix(policy).ok() == Some(nice))
+        .ok_or_else(|| format!("no priority of the crate maps to nice {nice}"))?;
+    thread_priority::unix::set_thread_priority_and_policy(thread_native_id(), same, policy)
+        .map_err(|e| e.to_string())?;
+    match (this_thread_is_batch(), this_thread_nice()) {
+        (true, Ok(n)) if n == nice => Ok(()),
+        (batch, n) => Err(format!(
+            "after the call the policy is {} and the nice value {n:?}, was {nice}",
+            if batch { "SCHED_BATCH" } else { "not SCHED_BATCH" }
+        )),
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn enter_sched_batch() -> Result<(), String> {
+    Err("SCHED_BATCH is a Linux policy".to_owned())
+}
+
+/// Whether the calling thread runs under `SCHED_BATCH` (Linux).
+#[cfg(target_os = "linux")]
+pub fn this_thread_is_batch() -> bool {
+    use thread_priority::unix::{NormalThreadSchedulePolicy, ThreadSchedulePolicy};
+    matches!(
+        thread_priority::unix::thread_schedule_policy(),
+        Ok(ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Batch))
+    )
 }
 
 /// Puts the calling thread under `SCHED_IDLE`.
@@ -260,6 +339,21 @@ mod tests {
         assert_eq!(refiner, (19, false), "with nice levels the refiner goes to the lowest priority");
         assert_eq!(other, main_before, "a thread that did not ask keeps the process's priority");
 
+        let batch_before = batch_threads();
+        let (stage, other) = std::thread::scope(|s| {
+            let stage = s.spawn(|| {
+                let before = this_thread_nice().expect("nice");
+                enter_keyframe_path("test");
+                (before, this_thread_nice().expect("nice"), this_thread_is_batch(), this_thread_is_idle())
+            });
+            let other = s.spawn(this_thread_is_batch);
+            (stage.join().expect("thread"), other.join().expect("thread"))
+        });
+        assert_eq!(stage.1, stage.0, "a keyframe path stage keeps the real-time path's nice value");
+        assert!(stage.2 && !stage.3, "a keyframe path stage runs under SCHED_BATCH");
+        assert!(!other, "a thread that did not ask keeps the normal policy");
+        assert_eq!(batch_threads() - batch_before, 1);
+
         set_keyframe_idle(true);
         let idle_before = idle_threads();
         let (mapper, refiner, other) = std::thread::scope(|s| {
@@ -289,6 +383,15 @@ mod tests {
             .expect("thread")
         });
         assert_eq!(untouched, (true, false), "background_nice = 0 leaves keyframe work alone too");
+        let untouched = std::thread::scope(|s| {
+            s.spawn(|| {
+                enter_keyframe_path("test");
+                this_thread_is_batch()
+            })
+            .join()
+            .expect("thread")
+        });
+        assert!(!untouched, "background_nice = 0 leaves the keyframe path's stages alone too");
         assert!(!this_thread_is_idle());
         assert_eq!(this_thread_nice().expect("nice"), main_before, "the calling thread is untouched");
         assert!(background_threads().0 >= 4);

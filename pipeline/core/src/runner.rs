@@ -335,6 +335,9 @@ fn run_stage(
     mut sink: Option<&mut Sink>,
     completed: &AtomicU64,
 ) {
+    if stage.keyframe_path() {
+        crate::priority::enter_keyframe_path(stage.name());
+    }
     while let Some(mut frame) = rx.recv() {
         let t0 = Instant::now();
         if let Err(e) = stage.process(&mut frame) {

@@ -27,6 +27,13 @@ pub trait Stage: Send {
     }
     /// Processes one frame in place.
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError>;
+    /// Whether this stage is on the keyframe path (enhancement, the hand-over to the mapper:
+    /// every frame passes it, the frames it works on are chosen ones): its thread then runs in
+    /// the keyframe path's class, with the real-time path's share but without preempting it
+    /// ([`crate::priority::enter_keyframe_path`]). Default `false`.
+    fn keyframe_path(&self) -> bool {
+        false
+    }
 }
 
 impl<S: Stage + ?Sized> Stage for Box<S> {
@@ -38,5 +45,8 @@ impl<S: Stage + ?Sized> Stage for Box<S> {
     }
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
         (**self).process(frame)
+    }
+    fn keyframe_path(&self) -> bool {
+        (**self).keyframe_path()
     }
 }

@@ -131,6 +131,10 @@ impl Stage for BicubicEnhancer {
         "enhance-bicubic"
     }
 
+    fn keyframe_path(&self) -> bool {
+        true
+    }
+
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
         if !self.cadence.chooses(frame) {
             return Ok(());

@@ -30,6 +30,10 @@ impl Stage for SrEnhancer {
         "enhance-omdf-sr"
     }
 
+    fn keyframe_path(&self) -> bool {
+        true
+    }
+
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
         if !self.cadence.chooses(frame) {
             return Ok(());

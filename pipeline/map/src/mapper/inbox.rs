@@ -118,6 +118,10 @@ impl Stage for MapStage {
         "map"
     }
 
+    fn keyframe_path(&self) -> bool {
+        true
+    }
+
     fn process(&mut self, frame: &mut Frame) -> Result<(), StageError> {
         if self.first_truth.is_none() && frame.truth.valid {
             self.first_truth = Some(frame.truth.world_from_camera);
