@@ -9,7 +9,10 @@
 #        (keyframe_priority = "nice"), on at the default (the mapper under SCHED_IDLE), and on
 #        with vertex colours only (mesh.texture = "vertex-colours"), M_REPS times (default twice) in turn, 20 s
 #        each: tracking p99 and its ratio to the map-off run's; keyframe -> chunks with and
-#        without texture atlases.
+#        without texture atlases. The fast-pan profile makes about 28 keyframes in 20 s, which
+#        keeps the mapper busy about a sixth of the time; so each repetition also runs the map
+#        off and on (the default) at saturation, with keyframes at 0.5 mm and 1 degree (about
+#        every other frame, more than the mapper fuses: it never waits for one).
 #   R.   no simulator on the cores: 20 s of the slow survey exported as PNG frames
 #        (`sim-export`), replayed in real time at 30 fps, looping, for 60 s with the learned
 #        depth network, bicubic keyframes and the map: frame rate, late, dropped, tracking and
@@ -123,8 +126,15 @@ s = open(sys.argv[1]).read()
 i = s.index("[map]"); j = s.index("enabled", i); k = s.index("\n", j)
 open(sys.argv[2], "w").write(s[:j] + "enabled = false" + s[k:])
 PY
+# At saturation: keyframes every other frame or so (0.5 mm, 1 degree), more than the mapper
+# fuses, so that it never waits for one.
+for c in off on10; do
+    grep -q '^max_translation_mm = 8.0 ' "$tmp/$c.toml" && grep -q '^max_rotation_deg = 15.0 ' "$tmp/$c.toml"
+    sed -e 's/^max_translation_mm = 8.0 /max_translation_mm = 0.5 /' -e 's/^max_rotation_deg = 15.0 /max_rotation_deg = 1.0 /' \
+        "$tmp/$c.toml" >"$tmp/sat-$c.toml"
+done
 for rep in $(seq 1 "$m_reps"); do
-    for c in off on0 nice on10 vc; do
+    for c in off on0 nice on10 vc sat-off sat-on10; do
         RUST_LOG=warn "$bin" run --config "$tmp/$c.toml" --seconds 20 --stats-json "$tmp/M-$c-$rep.json" >/dev/null 2>&1
     done
 done
@@ -146,6 +156,10 @@ for rep in range(1, int(sys.argv[2]) + 1):
           f"vertex colours only tracking p99 {vc:.2f} ms ({vc / off:.2f}x), keyframe -> chunks p50 "
           f"{m('vc')['fuse_to_chunks_ms']['p50']:.1f} / p99 {m('vc')['fuse_to_chunks_ms']['p99']:.1f} ms, "
           f"{m('vc')['fused']} fused, {m('vc')['skipped']} skipped")
+    soff = p99(f"{tmp}/M-sat-off-{rep}.json"); son = p99(f"{tmp}/M-sat-on10-{rep}.json")
+    kfs = json.load(open(f"{tmp}/M-sat-on10-{rep}.json"))["tracking"]["keyframes"]
+    print(f"run M{rep} at saturation ({kfs} keyframes in 20 s): tracking p99 map off {soff:.2f} ms, map on (the default) "
+          f"{son:.2f} ms ({son / soff:.2f}x), {m('sat-on10')['fused']} fused, {m('sat-on10')['skipped']} skipped")
 PY
 fi
 
