@@ -3,8 +3,8 @@
 #   S/I. the default configuration in real time for S seconds (default 30), fed by `endo-edge
 #        hil-sim` in its own process over a Unix socket (S), then with the simulator in-process
 #        (I): frame rate, late, dropped, tracking p50/p99, capture -> end of pipeline p50/p99.
-#   M.   the mapper at full load (fast-pan profile, a keyframe every few frames) beside
-#        tracking: the same run with the map off, on with the background threads at the
+#   M.   the mapper beside tracking (fast-pan profile, about one keyframe in 21 frames): the
+#        same run with the map off, on with the background threads at the
 #        real-time path's priority (background_nice = 0), on with the mapper at nice 10
 #        (keyframe_priority = "nice"), on at the default (the mapper under SCHED_IDLE), and on
 #        with vertex colours only (mesh.texture = "vertex-colours"), M_REPS times (default twice) in turn, 20 s
