@@ -180,11 +180,14 @@ fn enter_sched_batch() -> Result<(), String> {
 /// Whether the calling thread runs under `SCHED_BATCH` (Linux).
 #[cfg(target_os = "linux")]
 pub fn this_thread_is_batch() -> bool {
-    use thread_priority::unix::{NormalThreadSchedulePolicy, ThreadSchedulePolicy};
-    matches!(
-        thread_priority::unix::thread_schedule_policy(),
-        Ok(ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Batch))
-    )
+    this_thread_has(thread_priority::unix::NormalThreadSchedulePolicy::Batch)
+}
+
+/// Whether the calling thread runs under the normal-class policy `policy` (Linux).
+#[cfg(target_os = "linux")]
+fn this_thread_has(policy: thread_priority::unix::NormalThreadSchedulePolicy) -> bool {
+    use thread_priority::unix::ThreadSchedulePolicy;
+    thread_priority::unix::thread_schedule_policy().is_ok_and(|p| p == ThreadSchedulePolicy::Normal(policy))
 }
 
 /// Puts the calling thread under `SCHED_IDLE`.
@@ -213,11 +216,7 @@ fn enter_sched_idle() -> Result<(), String> {
 /// Whether the calling thread runs under `SCHED_IDLE` (Linux).
 #[cfg(target_os = "linux")]
 pub fn this_thread_is_idle() -> bool {
-    use thread_priority::unix::{NormalThreadSchedulePolicy, ThreadSchedulePolicy};
-    matches!(
-        thread_priority::unix::thread_schedule_policy(),
-        Ok(ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle))
-    )
+    this_thread_has(thread_priority::unix::NormalThreadSchedulePolicy::Idle)
 }
 
 /// Lowers the calling thread's priority by `by`; counted, and logged when refused.
